@@ -1,0 +1,146 @@
+"""State/action encodings of the rail joints (seed paper §III), as pure jax.numpy functions.
+
+Every encoding is two small facts about the rail dims r (the other dims stay absolute):
+  - what the policy sees of the state, and
+  - the reference subtracted from the action targets (decoding adds it back).
+
+| name        | state fed to the policy        | action targets learned            |
+|-------------|--------------------------------|-----------------------------------|
+| `abs`       | s_t                            | a_t                               |
+| `eps`       | s_t[r] - s_0[r]                | a_t[r] - s_0[r]                   |
+| `chunk`     | s_t[r] = 0                     | a_{t+k}[r] - s_t[r] for every k   |
+| `statefree` | 0 (the whole state)            | a_{t+k}[r] - s_t[r] for every k   |
+
+`statefree` is the state-free reading of 0/Chunk (the paper's reference on state-free
+policies): no proprioception at all, chunk-relative rail actions.
+
+Shapes: state, state0: (..., D); actions: (..., H, D) with the same leading dims as state.
+All functions are jit- and vmap-able; shape checks run on static shapes at trace time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax.numpy as jnp
+
+ArrayFn = Callable[..., jnp.ndarray]
+
+
+def _rail_mask(rail_dims: tuple[int, ...], dim: int, dtype) -> jnp.ndarray:
+    bad = [d for d in rail_dims if not 0 <= d < dim]
+    if bad:
+        raise ValueError(
+            f"rail dims {bad} out of range for a {dim}-D state: expected indices in [0, {dim})"
+        )
+    mask = [0.0] * dim
+    for d in rail_dims:
+        mask[d] = 1.0
+    return jnp.asarray(mask, dtype=dtype)
+
+
+def _check_state_pair(state, state0) -> None:
+    if state.ndim < 1:
+        raise ValueError(f"state must have shape (..., D), got a scalar")
+    if state.shape != state0.shape:
+        raise ValueError(
+            f"state and state0 must have the same shape (..., D): got {state.shape} and "
+            f"{state0.shape}"
+        )
+
+
+def _check_actions(actions, state) -> None:
+    if actions.ndim != state.ndim + 1:
+        raise ValueError(
+            f"actions must have shape (..., H, D) = state.shape[:-1] + (H, {state.shape[-1]}): "
+            f"got actions {actions.shape} for state {state.shape}"
+        )
+    if actions.shape[:-2] != state.shape[:-1] or actions.shape[-1] != state.shape[-1]:
+        raise ValueError(
+            f"actions must have shape {state.shape[:-1]} + (H, {state.shape[-1]}) to match the "
+            f"state {state.shape}: got {actions.shape}"
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Encoding:
+    """One encoding, bound to its rail dims. Hashable, so it can be a static jit argument."""
+
+    name: str
+    rail_dims: tuple[int, ...]
+    zero_state: str  # "none" | "rails" | "all": what of the state the policy never sees
+    state_origin: str  # "none" | "episode": subtract s_0 from the rail state
+    action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
+
+    def encode_state(self, state, state0):
+        state, state0 = jnp.asarray(state), jnp.asarray(state0)
+        _check_state_pair(state, state0)
+        mask = _rail_mask(self.rail_dims, state.shape[-1], state.dtype)
+        if self.zero_state == "all":
+            return jnp.zeros_like(state)
+        if self.zero_state == "rails":
+            return state * (1 - mask)
+        if self.state_origin == "episode":
+            return state - mask * state0
+        return state
+
+    def reference(self, state, state0):
+        """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
+        state, state0 = jnp.asarray(state), jnp.asarray(state0)
+        _check_state_pair(state, state0)
+        mask = _rail_mask(self.rail_dims, state.shape[-1], state.dtype)
+        if self.action_reference == "episode":
+            return mask * state0
+        if self.action_reference == "current":
+            return mask * state
+        return jnp.zeros_like(state)
+
+    def encode_actions(self, actions, state, state0):
+        actions, state = jnp.asarray(actions), jnp.asarray(state)
+        _check_actions(actions, state)
+        return actions - self.reference(state, state0)[..., None, :]
+
+    def decode_actions(self, actions_encoded, state, state0):
+        actions_encoded, state = jnp.asarray(actions_encoded), jnp.asarray(state)
+        _check_actions(actions_encoded, state)
+        return actions_encoded + self.reference(state, state0)[..., None, :]
+
+
+_REGISTRY: dict[str, dict[str, str]] = {
+    "abs": dict(zero_state="none", state_origin="none", action_reference="none"),
+    "eps": dict(zero_state="none", state_origin="episode", action_reference="episode"),
+    "chunk": dict(zero_state="rails", state_origin="none", action_reference="current"),
+    "statefree": dict(zero_state="all", state_origin="none", action_reference="current"),
+}
+
+
+def names() -> tuple[str, ...]:
+    return tuple(_REGISTRY)
+
+
+def get(name: str, rail_dims=(0, 1)) -> Encoding:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown encoding {name!r}: expected one of {list(_REGISTRY)}")
+    dims = tuple(int(d) for d in rail_dims)
+    if any(d < 0 for d in dims):
+        raise ValueError(f"rail dims must be non-negative indices, got {dims}")
+    if len(set(dims)) != len(dims):
+        raise ValueError(f"rail dims must be distinct, got {dims}")
+    return Encoding(name=name, rail_dims=dims, **_REGISTRY[name])
+
+
+def zero_ft(ft, ft0):
+    """F/T calibrated to zero at the episode's start (every encoding): ft - ft0."""
+    ft, ft0 = jnp.asarray(ft), jnp.asarray(ft0)
+    ok = ft.shape[-1:] == (6,) and ft0.shape[-1:] == (6,)
+    try:
+        ok = ok and jnp.broadcast_shapes(ft.shape, ft0.shape) == ft.shape
+    except ValueError:
+        ok = False
+    if not ok:
+        raise ValueError(
+            "ft must have shape (..., 6) and ft0 a shape that broadcasts to it (e.g. (6,) or "
+            f"the same): got ft {ft.shape} and ft0 {ft0.shape}"
+        )
+    return ft - ft0

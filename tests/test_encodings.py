@@ -1,0 +1,164 @@
+"""Encodings: equations against an independent numpy implementation, round trips, jit/vmap."""
+
+import numpy as np
+import pytest
+import jax
+import jax.numpy as jnp
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra import numpy as hnp
+
+import jaxact.encodings as encodings
+
+RAILS = (0, 1)
+
+
+def reference_numpy(name, state, state0, actions, rails):
+    """The paper's equations, written element by element with numpy (independent of the lib)."""
+    state, state0, actions = (np.array(a, np.float64) for a in (state, state0, actions))
+    s_out, a_out = state.copy(), actions.copy()
+    D = state.shape[-1]
+    for d in range(D):
+        if d not in rails:
+            if name == "statefree":
+                s_out[..., d] = 0.0
+            continue
+        if name == "eps":
+            s_out[..., d] = state[..., d] - state0[..., d]
+            a_out[..., d] = actions[..., d] - state0[..., None, d]
+        elif name in ("chunk", "statefree"):
+            s_out[..., d] = 0.0
+            a_out[..., d] = actions[..., d] - state[..., None, d]
+    return s_out, a_out
+
+
+def test_names_lists_the_four_encodings():
+    assert encodings.names() == ("abs", "eps", "chunk", "statefree")
+
+
+@pytest.mark.parametrize("name", encodings.names())
+@pytest.mark.parametrize("rails", [(0, 1), (1,), (0, 3, 9)])
+def test_equations_match_independent_numpy(name, rails):
+    rng = np.random.default_rng(0)
+    B, H, D = 5, 7, 10
+    state, state0 = rng.normal(size=(B, D)), rng.normal(size=(B, D))
+    actions = rng.normal(size=(B, H, D))
+    enc = encodings.get(name, rail_dims=rails)
+    s_ref, a_ref = reference_numpy(name, state, state0, actions, rails)
+    args = [jnp.asarray(a, jnp.float32) for a in (state, state0, actions)]
+    np.testing.assert_allclose(enc.encode_state(args[0], args[1]), s_ref, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(
+        enc.encode_actions(args[2], args[0], args[1]), a_ref, rtol=1e-6, atol=1e-6
+    )
+
+
+def test_paper_equations_on_a_hand_example():
+    state0 = jnp.array([1.0, 2.0, 5.0])
+    state = jnp.array([1.5, 2.5, 6.0])
+    actions = jnp.array([[2.0, 3.0, 7.0], [3.0, 4.0, 8.0]])
+    eps = encodings.get("eps", rail_dims=(0, 1))
+    np.testing.assert_allclose(eps.encode_state(state, state0), [0.5, 0.5, 6.0])
+    np.testing.assert_allclose(eps.encode_actions(actions, state, state0), [[1, 1, 7], [2, 2, 8]])
+    chunk = encodings.get("chunk", rail_dims=(0, 1))
+    np.testing.assert_allclose(chunk.encode_state(state, state0), [0.0, 0.0, 6.0])
+    np.testing.assert_allclose(
+        chunk.encode_actions(actions, state, state0), [[0.5, 0.5, 7], [1.5, 1.5, 8]]
+    )
+    free = encodings.get("statefree", rail_dims=(0, 1))
+    np.testing.assert_allclose(free.encode_state(state, state0), [0.0, 0.0, 0.0])
+    absolute = encodings.get("abs")
+    np.testing.assert_allclose(absolute.encode_actions(actions, state, state0), actions)
+
+
+@st.composite
+def _episode_batch(draw):
+    batch = draw(hnp.array_shapes(min_dims=0, max_dims=2, min_side=1, max_side=4))
+    horizon = draw(st.integers(1, 12))
+    dim = draw(st.integers(2, 12))
+    floats = st.floats(-10.0, 10.0, width=32, allow_nan=False, allow_infinity=False)
+    state = draw(hnp.arrays(np.float32, batch + (dim,), elements=floats))
+    state0 = draw(hnp.arrays(np.float32, batch + (dim,), elements=floats))
+    actions = draw(hnp.arrays(np.float32, batch + (horizon, dim), elements=floats))
+    rails = draw(st.lists(st.integers(0, dim - 1), min_size=1, max_size=dim, unique=True))
+    return state, state0, actions, tuple(rails)
+
+
+@pytest.mark.parametrize("name", encodings.names())
+@settings(max_examples=40, deadline=None)
+@given(batch=_episode_batch())
+def test_decode_inverts_encode(name, batch):
+    state, state0, actions, rails = batch
+    enc = encodings.get(name, rail_dims=rails)
+    encoded = enc.encode_actions(actions, state, state0)
+    decoded = enc.decode_actions(encoded, state, state0)
+    # a - r + r is exact up to one rounding of the subtraction: |err| <= ulp(|a| + |r|).
+    bound = 2 * np.finfo(np.float32).eps * (np.abs(actions) + 2 * np.abs(state).max() + 2 * np.abs(state0).max())
+    assert np.all(np.abs(np.asarray(decoded) - actions) <= bound + 1e-30)
+    # Non-rail dims are never touched: bit-exact.
+    others = [d for d in range(state.shape[-1]) if d not in rails]
+    np.testing.assert_array_equal(np.asarray(encoded)[..., others], actions[..., others])
+
+
+@pytest.mark.parametrize("name", encodings.names())
+def test_jit_and_vmap_match_eager(name):
+    rng = np.random.default_rng(1)
+    B, H, D = 6, 5, 10
+    state, state0 = (jnp.asarray(rng.normal(size=(B, D)), jnp.float32) for _ in range(2))
+    actions = jnp.asarray(rng.normal(size=(B, H, D)), jnp.float32)
+    enc = encodings.get(name)
+    eager = (enc.encode_state(state, state0), enc.encode_actions(actions, state, state0))
+    jitted = jax.jit(lambda s, s0, a: (enc.encode_state(s, s0), enc.encode_actions(a, s, s0)))(
+        state, state0, actions
+    )
+    vmapped = jax.vmap(lambda s, s0, a: (enc.encode_state(s, s0), enc.encode_actions(a, s, s0)))(
+        state, state0, actions
+    )
+    for got in (jitted, vmapped):
+        for x, y in zip(got, eager):
+            np.testing.assert_array_equal(x, y)
+    dec = jax.jit(enc.decode_actions)(eager[1], state, state0)
+    np.testing.assert_allclose(dec, actions, atol=1e-6)
+
+
+def test_encoding_is_hashable_static_argument():
+    enc = encodings.get("eps")
+    f = jax.jit(lambda e, s, s0: e.encode_state(s, s0), static_argnums=0)
+    np.testing.assert_allclose(f(enc, jnp.ones(10), jnp.ones(10)), [0, 0] + [1] * 8)
+
+
+def test_unknown_name_is_a_clear_error():
+    with pytest.raises(ValueError, match=r"unknown encoding 'relative'.*abs.*eps.*chunk.*statefree"):
+        encodings.get("relative")
+
+
+def test_rail_dims_out_of_range():
+    enc = encodings.get("eps", rail_dims=(0, 12))
+    with pytest.raises(ValueError, match=r"rail dims \[12\] out of range for a 10-D state"):
+        enc.encode_state(jnp.zeros(10), jnp.zeros(10))
+    with pytest.raises(ValueError, match="non-negative"):
+        encodings.get("eps", rail_dims=(-1,))
+    with pytest.raises(ValueError, match="distinct"):
+        encodings.get("eps", rail_dims=(0, 0))
+
+
+def test_mismatched_shapes_are_clear_errors():
+    enc = encodings.get("chunk")
+    with pytest.raises(ValueError, match="same shape"):
+        enc.encode_state(jnp.zeros((2, 10)), jnp.zeros((3, 10)))
+    with pytest.raises(ValueError, match=r"actions must have shape \(..., H, D\)"):
+        enc.encode_actions(jnp.zeros((2, 10)), jnp.zeros((2, 10)), jnp.zeros((2, 10)))
+    with pytest.raises(ValueError, match="to match the state"):
+        enc.encode_actions(jnp.zeros((2, 4, 9)), jnp.zeros((2, 10)), jnp.zeros((2, 10)))
+    with pytest.raises(ValueError, match="to match the state"):
+        enc.decode_actions(jnp.zeros((3, 4, 10)), jnp.zeros((2, 10)), jnp.zeros((2, 10)))
+    with pytest.raises(ValueError, match="scalar"):
+        enc.encode_state(jnp.zeros(()), jnp.zeros(()))
+
+
+def test_zero_ft():
+    ft = jnp.arange(18.0).reshape(3, 6)
+    np.testing.assert_array_equal(encodings.zero_ft(ft, ft[0]), ft - ft[0])
+    np.testing.assert_array_equal(encodings.zero_ft(ft, ft)[0], np.zeros(6))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 6\)"):
+        encodings.zero_ft(jnp.zeros((3, 5)), jnp.zeros(5))
+    with pytest.raises(ValueError, match="broadcasts"):
+        encodings.zero_ft(jnp.zeros((3, 6)), jnp.zeros((2, 6)))
