@@ -1,0 +1,558 @@
+"""The native on-disk dataset format (see data/README.md): writer, appender, reader.
+
+A dataset is a directory of immutable *parts* (flat, memory-mappable .npy arrays of whole
+episodes) and *versions* (a meta.json that lists the parts and the episodes). `CURRENT` names the
+live version and is replaced atomically, so a reader always sees a complete version, and an
+append writes only the new episodes (a new part) plus a new meta.json.
+
+Pure numpy: no jax import, so tools that only read data stay light.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime
+import json
+import os
+import shutil
+import uuid
+import warnings
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from jaxact.datasets import validate as V
+from jaxact.spec import RobotSpec
+
+FORMAT_NAME = "jaxact-dataset"
+FORMAT_VERSION = 1
+SUPPORTED_FORMAT_VERSIONS = (1,)
+CURRENT_FILE = "CURRENT"
+META_FILE = "meta.json"
+PARTS_DIR = "parts"
+LOCK_FILE = ".lock"
+
+
+# --------------------------------------------------------------------------------------------
+# writing
+
+
+def _now() -> str:
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _fsync_write(path: Path, text: str) -> None:
+    with open(path, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _check_episodes(episodes, spec: RobotSpec, layout: Mapping[str, Any] | None):
+    """Validate every episode before anything is written; returns the normalised episodes."""
+    episodes = list(episodes)
+    if not episodes:
+        raise ValueError("write_dataset: empty dataset (expected at least one episode)")
+    image_shape = layout["image_shape"] if layout else None
+    sim = layout["sim"] if layout else None
+    sim_ep = layout["sim_episode"] if layout else None
+    first = layout["first_index"] if layout else 0
+    stores_images = layout["stores_images"] if layout else None
+    checked = []
+    for i, ep in enumerate(episodes):
+        c = V.check_episode(ep, spec, first + i, image_shape, sim, sim_ep)
+        if stores_images is None:
+            image_shape = c["image_shape"]
+            sim = {k: (a.shape[1:], a.dtype.str) for k, a in c["sim"].items()}
+            sim_ep = {k: (a.shape, a.dtype.str) for k, a in c["sim_episode"].items()}
+            stores_images = bool(c["images"])
+        elif bool(c["images"]) != stores_images:
+            raise ValueError(
+                f"episode {first + i}, key 'images': "
+                + ("missing, but the other episodes of the dataset have images"
+                   if stores_images else "given, but the other episodes of the dataset have none")
+            )
+        checked.append(c)
+    return checked
+
+
+def _write_part(part_dir: Path, checked: list[dict], spec: RobotSpec, first_episode: int) -> dict:
+    """Write one part (the arrays of `checked` episodes, concatenated) into `part_dir`."""
+    part_dir.mkdir(parents=True)
+    lengths = np.array([c["length"] for c in checked], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    n = int(lengths.sum())
+
+    def save_concat(rel: str, arrays: list[np.ndarray]) -> None:
+        path = part_dir / f"{rel}.npy"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tail, dtype = arrays[0].shape[1:], arrays[0].dtype
+        out = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=(n, *tail))
+        for s, a in zip(starts, arrays):
+            out[s : s + len(a)] = a
+        out.flush()
+        del out
+
+    for key in ("state", "action") + (("ft",) if spec.has_ft else ()):
+        save_concat(key, [c[key] for c in checked])
+    save_concat(
+        "episode_index",
+        [np.full(c["length"], first_episode + i, np.int32) for i, c in enumerate(checked)],
+    )
+    save_concat("frame_index", [np.arange(c["length"], dtype=np.int32) for c in checked])
+    if checked[0]["images"]:
+        for cam in spec.cameras:
+            save_concat(f"images/{cam}", [c["images"][cam] for c in checked])
+    for k in checked[0]["sim"]:
+        save_concat(f"sim/{k}", [c["sim"][k] for c in checked])
+    for k in checked[0]["sim_episode"]:
+        (part_dir / "sim_episode").mkdir(exist_ok=True)
+        np.save(part_dir / "sim_episode" / f"{k}.npy", np.stack([c["sim_episode"][k] for c in checked]))
+    np.save(part_dir / "episode_starts.npy", starts)
+    np.save(part_dir / "episode_lengths.npy", lengths)
+    return {"num_frames": n, "num_episodes": len(checked), "starts": starts, "lengths": lengths}
+
+
+def _array_layout(checked: list[dict], spec: RobotSpec) -> dict[str, Any]:
+    c = checked[0]
+    arrays = {
+        "state": {"shape": [spec.state_dim], "dtype": "float32"},
+        "action": {"shape": [spec.action_dim], "dtype": "float32"},
+        "episode_index": {"shape": [], "dtype": "int32"},
+        "frame_index": {"shape": [], "dtype": "int32"},
+    }
+    if spec.has_ft:
+        arrays["ft"] = {"shape": [spec.ft_dim], "dtype": "float32"}
+    if c["images"]:
+        h, w = c["image_shape"]
+        for cam in spec.cameras:
+            arrays[f"images/{cam}"] = {"shape": [h, w, 3], "dtype": "uint8"}
+    for k, a in c["sim"].items():
+        arrays[f"sim/{k}"] = {"shape": list(a.shape[1:]), "dtype": a.dtype.str}
+    sim_episode = {k: {"shape": list(a.shape), "dtype": a.dtype.str} for k, a in c["sim_episode"].items()}
+    return {"arrays": arrays, "sim_episode_arrays": sim_episode}
+
+
+def _episode_records(checked, part_index: int, info: dict) -> list[dict]:
+    return [
+        {
+            "part": part_index,
+            "part_episode": j,
+            "start": int(info["starts"][j]),
+            "length": int(info["lengths"][j]),
+            "meta": c["meta"],
+        }
+        for j, c in enumerate(checked)
+    ]
+
+
+def write_dataset(
+    path,
+    episodes: Sequence[Mapping[str, Any]],
+    spec: RobotSpec,
+    fps: float | None = None,
+    source: str = "",
+    extra_meta: Mapping[str, Any] | None = None,
+    render_shape: tuple[int, int] | None = None,
+    overwrite: bool = False,
+) -> "Dataset":
+    """Write a new dataset at `path` (built in a temporary sibling directory, then renamed).
+
+    episodes: [{"state": (T, D) f32, "ft": (T, 6) f32 raw, "action": (T, D) f32,
+                "images": {cam: (T, H, W, 3) uint8} (optional), "sim": {key: (T, ...)} (optional),
+                "sim_episode": {key: array} (optional, per-episode layout), "meta": {...}}]
+    fps overrides spec.fps (the stored spec carries the dataset's rate). `render_shape` records
+    the (H, W) a render_fn produces when no images are stored. Returns the opened dataset.
+    """
+    path = Path(path)
+    if fps is not None and float(fps) != spec.fps:
+        spec = RobotSpec(spec.joint_names, spec.rail_dims, spec.cameras, float(fps), spec.has_ft)
+    if path.exists() and not overwrite:
+        raise ValueError(f"write_dataset: {path} already exists (pass overwrite=True, or append)")
+    checked = _check_episodes(episodes, spec, None)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        info = _write_part(tmp / PARTS_DIR / "p000001", checked, spec, 0)
+        stores_images = bool(checked[0]["images"])
+        image_shape = checked[0]["image_shape"] if stores_images else render_shape
+        meta = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "version": 1,
+            "created": _now(),
+            "updated": _now(),
+            "source": str(source),
+            "fps": spec.fps,
+            "spec": spec.to_dict(),
+            "has_ft": spec.has_ft,
+            "cameras": [
+                {
+                    "name": cam,
+                    "height": None if image_shape is None else int(image_shape[0]),
+                    "width": None if image_shape is None else int(image_shape[1]),
+                    "stored": stores_images,
+                }
+                for cam in spec.cameras
+            ],
+            **_array_layout(checked, spec),
+            "parts": [{"name": "p000001", "num_frames": info["num_frames"],
+                       "num_episodes": info["num_episodes"]}],
+            "episodes": _episode_records(checked, 0, info),
+            "extra": V._json_able("extra_meta", dict(extra_meta or {})),
+        }
+        _write_version(tmp, meta)
+        _fsync_write(tmp / CURRENT_FILE, "v000001\n")
+        if path.exists():
+            trash = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
+            os.rename(path, trash)
+            os.rename(tmp, path)
+            shutil.rmtree(trash)
+        else:
+            os.rename(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return open_dataset(path)
+
+
+def _write_version(root: Path, meta: dict) -> str:
+    name = f"v{meta['version']:06d}"
+    tmp = root / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    _fsync_write(tmp / META_FILE, json.dumps(meta, indent=1, allow_nan=False))
+    os.rename(tmp, root / name)
+    return name
+
+
+@contextlib.contextmanager
+def _lock(root: Path):
+    lock = root / LOCK_FILE
+    try:
+        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        raise ValueError(
+            f"{lock}: another writer is appending to this dataset (remove the file if that "
+            f"writer died)"
+        ) from None
+    try:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        yield
+    finally:
+        os.unlink(lock)
+
+
+def append_episodes(path, episodes: Sequence[Mapping[str, Any]]) -> "Dataset":
+    """Append episodes as a new part and a new version; readers of the old version are unaffected.
+
+    The new part and the new meta.json are complete before `CURRENT` is atomically replaced, so a
+    crash at any point leaves the previous version live (at worst an unreferenced part directory).
+    """
+    root = Path(path)
+    with _lock(root):
+        ds = open_dataset(root)
+        meta = ds.meta
+        layout = {
+            "image_shape": ds.image_shape if ds.stores_images else None,
+            "stores_images": ds.stores_images,
+            "sim": {k[4:]: (tuple(v["shape"]), v["dtype"]) for k, v in meta["arrays"].items()
+                    if k.startswith("sim/")},
+            "sim_episode": {k: (tuple(v["shape"]), v["dtype"])
+                            for k, v in meta["sim_episode_arrays"].items()},
+            "first_index": ds.num_episodes,
+        }
+        checked = _check_episodes(episodes, ds.spec, layout)
+        part_index = len(meta["parts"])
+        name = f"p{part_index + 1:06d}"
+        tmp_part = root / PARTS_DIR / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+        try:
+            info = _write_part(tmp_part, checked, ds.spec, ds.num_episodes)
+            os.rename(tmp_part, root / PARTS_DIR / name)
+        except BaseException:
+            shutil.rmtree(tmp_part, ignore_errors=True)
+            raise
+        new = dict(meta)
+        new["version"] = meta["version"] + 1
+        new["updated"] = _now()
+        new["parts"] = meta["parts"] + [
+            {"name": name, "num_frames": info["num_frames"], "num_episodes": info["num_episodes"]}
+        ]
+        new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, info)
+        vname = _write_version(root, new)
+        tmp_current = root / f".{CURRENT_FILE}.tmp-{uuid.uuid4().hex[:8]}"
+        _fsync_write(tmp_current, vname + "\n")
+        os.replace(tmp_current, root / CURRENT_FILE)
+    return open_dataset(root)
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+
+
+class Column:
+    """One array key over all parts, addressed by global row (parts concatenated virtually)."""
+
+    def __init__(self, key: str, arrays: list[np.ndarray], offsets: np.ndarray):
+        self.key = key
+        self.arrays = arrays
+        self.offsets = offsets  # (n_parts + 1,) global row where each part starts
+        self.shape = (int(offsets[-1]), *arrays[0].shape[1:])
+        self.dtype = arrays[0].dtype
+
+    def take(self, rows: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Rows gathered from the memory-mapped parts (`out`, if given, receives them)."""
+        rows = np.asarray(rows)
+        shape = (*rows.shape, *self.shape[1:])
+        if out is None:
+            out = np.empty(shape, self.dtype)
+        elif out.shape != shape or not out.flags.c_contiguous:
+            raise ValueError(f"Column {self.key!r}: out must be C-contiguous {shape}, got {out.shape}")
+        if len(self.arrays) == 1:
+            np.take(self.arrays[0], rows.reshape(-1), axis=0, out=out.reshape(-1, *self.shape[1:]))
+            return out
+        flat = rows.reshape(-1)
+        part = np.searchsorted(self.offsets, flat, side="right") - 1
+        dst = out.reshape(-1, *self.shape[1:])
+        for p in np.unique(part):
+            sel = np.nonzero(part == p)[0]
+            dst[sel] = self.arrays[p][flat[sel] - self.offsets[p]]
+        return out
+
+    def slice(self, start: int, stop: int) -> np.ndarray:
+        p = int(np.searchsorted(self.offsets, start, side="right") - 1)
+        return self.arrays[p][start - self.offsets[p] : stop - self.offsets[p]]
+
+
+class Dataset:
+    """A read-only view of one version of a native dataset; arrays are memory-mapped."""
+
+    def __init__(self, root: Path, version_name: str, meta: dict):
+        self.root = root
+        self.version_name = version_name
+        self.meta = meta
+        self.spec = RobotSpec.from_dict(meta["spec"])
+        eps = meta["episodes"]
+        self.episode_lengths = np.array([e["length"] for e in eps], np.int64)
+        part_frames = np.array([p["num_frames"] for p in meta["parts"]], np.int64)
+        self.part_offsets = np.concatenate([[0], np.cumsum(part_frames)]).astype(np.int64)
+        self.episode_starts = np.array(
+            [self.part_offsets[e["part"]] + e["start"] for e in eps], np.int64
+        )
+        cams = meta["cameras"]
+        self.stores_images = bool(cams) and bool(cams[0]["stored"])
+        h, w = (cams[0]["height"], cams[0]["width"]) if cams else (None, None)
+        self.image_shape = None if h is None else (int(h), int(w))
+        self.columns: dict[str, Column] = {}
+        for key, info in meta["arrays"].items():
+            mms = []
+            for p in meta["parts"]:
+                file = root / PARTS_DIR / p["name"] / f"{key}.npy"
+                mms.append(_load_checked(file, p["num_frames"], info))
+            self.columns[key] = Column(key, mms, self.part_offsets)
+        self.sim_episode: dict[str, Column] = {}
+        ep_offsets = np.concatenate(
+            [[0], np.cumsum([p["num_episodes"] for p in meta["parts"]])]
+        ).astype(np.int64)
+        for key, info in meta["sim_episode_arrays"].items():
+            mms = []
+            for p in meta["parts"]:
+                file = root / PARTS_DIR / p["name"] / "sim_episode" / f"{key}.npy"
+                mms.append(_load_checked(file, p["num_episodes"], info))
+            self.sim_episode[key] = Column(key, mms, ep_offsets)
+
+    # -- facts ----------------------------------------------------------------------------
+    @property
+    def path(self) -> Path:
+        return self.root
+
+    @property
+    def version(self) -> int:
+        return int(self.meta["version"])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_lengths)
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.part_offsets[-1])
+
+    @property
+    def fps(self) -> float:
+        return float(self.meta["fps"])
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.spec.cameras
+
+    @property
+    def sim_keys(self) -> tuple[str, ...]:
+        return tuple(k[4:] for k in self.columns if k.startswith("sim/"))
+
+    @property
+    def sim_episode_keys(self) -> tuple[str, ...]:
+        return tuple(self.sim_episode)
+
+    def episode_meta(self, i: int) -> dict:
+        return self.meta["episodes"][self._check_index(i)]["meta"]
+
+    def _check_index(self, i: int) -> int:
+        i = int(i)
+        if not 0 <= i < self.num_episodes:
+            raise ValueError(
+                f"{self.root}: episode {i} out of range (the dataset has {self.num_episodes})"
+            )
+        return i
+
+    # -- data -----------------------------------------------------------------------------
+    def episode(self, i: int) -> dict[str, Any]:
+        """Episode i as a dict shaped like write_dataset's input (memory-mapped slices)."""
+        i = self._check_index(i)
+        a, b = int(self.episode_starts[i]), int(self.episode_starts[i] + self.episode_lengths[i])
+        out: dict[str, Any] = {"state": self.columns["state"].slice(a, b),
+                               "action": self.columns["action"].slice(a, b)}
+        if self.spec.has_ft:
+            out["ft"] = self.columns["ft"].slice(a, b)
+        if self.stores_images:
+            out["images"] = {c: self.columns[f"images/{c}"].slice(a, b) for c in self.cameras}
+        if self.sim_keys:
+            out["sim"] = {k: self.columns[f"sim/{k}"].slice(a, b) for k in self.sim_keys}
+        if self.sim_episode:
+            out["sim_episode"] = {k: col.take(np.array(i)) for k, col in self.sim_episode.items()}
+        out["meta"] = self.episode_meta(i)
+        return out
+
+    def episodes(self) -> Iterable[dict[str, Any]]:
+        for i in range(self.num_episodes):
+            yield self.episode(i)
+
+    def __len__(self) -> int:
+        return self.num_episodes
+
+    def __repr__(self) -> str:
+        return (
+            f"Dataset({str(self.root)!r}, version={self.version}, episodes={self.num_episodes}, "
+            f"frames={self.num_frames}, cameras={list(self.cameras)}, image_shape="
+            f"{self.image_shape}, source={self.meta.get('source')!r})"
+        )
+
+
+def _load_checked(file: Path, rows: int, info: Mapping[str, Any]) -> np.ndarray:
+    if not file.exists():
+        raise ValueError(f"{file}: missing array file (meta.json lists it; expected {rows} rows)")
+    try:
+        mm = np.load(file, mmap_mode="r")
+    except Exception as e:  # a truncated header is a ValueError, a short file an OSError
+        raise ValueError(f"{file}: unreadable .npy ({e})") from e
+    expect = (rows, *info["shape"])
+    if mm.shape != expect or mm.dtype != np.dtype(info["dtype"]):
+        raise ValueError(
+            f"{file}: shape {mm.shape} dtype {mm.dtype}, expected {expect} {np.dtype(info['dtype'])}"
+            f" as meta.json says"
+        )
+    return mm
+
+
+_REQUIRED_META = (
+    "format", "format_version", "version", "fps", "spec", "cameras", "arrays",
+    "sim_episode_arrays", "parts", "episodes",
+)
+
+
+def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"{root}: not a dataset directory (it does not exist)")
+    if version is None:
+        current = root / CURRENT_FILE
+        if not current.exists():
+            raise ValueError(f"{current}: missing (expected the name of the live version)")
+        name = current.read_text().strip()
+    else:
+        name = version if isinstance(version, str) else f"v{int(version):06d}"
+    file = root / name / META_FILE
+    if not file.exists():
+        raise ValueError(f"{file}: missing (version {name!r} not found in {root})")
+    try:
+        meta = json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{file}: not valid JSON ({e})") from e
+    missing = [k for k in _REQUIRED_META if k not in meta]
+    if missing:
+        raise ValueError(f"{file}: missing keys {missing} (expected {list(_REQUIRED_META)})")
+    if meta["format"] != FORMAT_NAME:
+        raise ValueError(f"{file}: key 'format' is {meta['format']!r}, expected {FORMAT_NAME!r}")
+    if meta["format_version"] not in SUPPORTED_FORMAT_VERSIONS:
+        raise ValueError(
+            f"{file}: unknown format version {meta['format_version']!r} (this jaxact reads "
+            f"versions {list(SUPPORTED_FORMAT_VERSIONS)}; upgrade jaxact)"
+        )
+    if not meta["episodes"]:
+        raise ValueError(f"{file}: empty dataset (key 'episodes' lists no episode)")
+    try:
+        RobotSpec.from_dict(meta["spec"])
+    except ValueError as e:
+        raise ValueError(f"{file}, key 'spec': {e}") from e
+    return name, meta
+
+
+def open_dataset(path, version: int | str | None = None) -> Dataset:
+    """Open the live version (or `version`) of the dataset at `path`, memory-mapping its arrays."""
+    root = Path(path)
+    name, meta = read_meta(root, version)
+    return Dataset(root, name, meta)
+
+
+def validate_dataset(path, version=None, check_values: bool = True) -> Dataset:
+    """Open a dataset and check it end to end: layout, index arrays, and (optionally) values."""
+    ds = open_dataset(path, version)
+    where = lambda p, key: f"{ds.root / PARTS_DIR / p / key}.npy"  # noqa: E731
+    ep0 = 0
+    for pi, part in enumerate(ds.meta["parts"]):
+        pdir = ds.root / PARTS_DIR / part["name"]
+        recs = [e for e in ds.meta["episodes"] if e["part"] == pi]
+        lengths = np.load(pdir / "episode_lengths.npy")
+        if len(recs) != part["num_episodes"] or not np.array_equal(
+            lengths, [e["length"] for e in recs]
+        ):
+            raise ValueError(
+                f"{pdir / 'episode_lengths.npy'}: {lengths.tolist()} does not match meta.json's "
+                f"episode lengths {[e['length'] for e in recs]}"
+            )
+        epi = ds.columns["episode_index"].arrays[pi]
+        fri = ds.columns["frame_index"].arrays[pi]
+        for j, e in enumerate(recs):
+            s, n = e["start"], e["length"]
+            if not (np.all(epi[s : s + n] == ep0 + j) and np.array_equal(fri[s : s + n], np.arange(n))):
+                raise ValueError(
+                    f"{where(part['name'], 'episode_index')}: episode {ep0 + j} rows {s}..{s + n} "
+                    f"have the wrong episode/frame index (expected {ep0 + j} and 0..{n - 1})"
+                )
+        ep0 += len(recs)
+        if check_values:
+            for key, col in ds.columns.items():
+                a = col.arrays[pi]
+                if np.issubdtype(a.dtype, np.floating):
+                    for s in range(0, len(a), 65536):
+                        block = np.asarray(a[s : s + 65536])
+                        if not np.all(np.isfinite(block)):
+                            r = s + int(np.argwhere(~np.all(np.isfinite(block.reshape(len(block), -1)), 1))[0, 0])
+                            e = int(epi[r])
+                            raise ValueError(
+                                f"{where(part['name'], key)}: episode {e}, key {key!r}: non-finite "
+                                f"value at frame {int(fri[r])} (expected finite numbers)"
+                            )
+    return ds
+
+
+def warn_short_episodes(ds: Dataset, episodes, chunk: int) -> None:
+    short = [int(e) for e in episodes if ds.episode_lengths[e] < chunk]
+    if short:
+        warnings.warn(
+            f"{ds.root}: {len(short)} episode(s) shorter than the action chunk ({chunk} steps), "
+            f"e.g. episode {short[0]} with {int(ds.episode_lengths[short[0]])} frames; their "
+            f"chunks are padded (action_mask False past the end)",
+            stacklevel=3,
+        )

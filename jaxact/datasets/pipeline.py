@@ -1,0 +1,337 @@
+"""The ACT batch pipeline: (seed, step) -> a batch of encoded, normalized training samples.
+
+Host part (numpy): draw (episode, t) uniformly over the frames of the split, gather s_t, s_0,
+F/T at t and at the episode start, the next `chunk` actions (edge-padded past the episode end,
+with a mask) and the images (or the sim arrays a `render_fn` draws them from) straight from the
+memory-mapped arrays. Device part (one jitted function): the encoding, the F/T zeroing, the
+normalization, the on-device rendering and the image augmentation.
+
+Statistics are computed once over the *encoded* training split — every (episode, t) sample,
+padded chunk steps masked out — with the same jnp encoding functions the batch uses.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import json
+import warnings
+from typing import Any, Callable, Iterator, Mapping
+
+import numpy as np
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+
+from jaxact import encodings, normalize
+from jaxact.datasets import validate as V
+from jaxact.datasets.format import Dataset
+from jaxact.datasets.image_augment import AugmentConfig, augment_images
+
+STATS_KEYS = ("state", "ft", "action")
+
+
+def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0):
+    """Episode-wise split: (train_ids, val_ids), sorted int arrays; no episode is in both.
+
+    At least one episode goes to validation when val_fraction > 0 and there are two or more
+    episodes, and at least one always stays in training.
+    """
+    n = ds.num_episodes
+    if not 0 <= val_fraction < 1:
+        raise ValueError(f"split_episodes: val_fraction must be in [0, 1), got {val_fraction}")
+    if n == 0:
+        raise ValueError(f"split_episodes: {ds.root} is an empty dataset (no episodes to split)")
+    n_val = int(round(n * val_fraction))
+    if val_fraction > 0 and n >= 2:
+        n_val = max(n_val, 1)
+    n_val = min(n_val, n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
+
+
+def _as_stats(stats, where: str) -> dict[str, normalize.Stats]:
+    if isinstance(stats, str):
+        stats = normalize.from_json(stats, where=where)
+    return dict(stats)
+
+
+class BatchPipeline:
+    """Deterministic ACT batches: `batch(step)` is a pure function of (seed, step).
+
+    Args beyond the contract: `render_fn(sim_batch) -> (B, n_cam, H, W, 3) uint8` draws the
+    images on device from the dataset's 'sim' / 'sim_episode' arrays (one dict of both, each
+    (B, ...)) instead of reading stored images; `stats` reuses statistics (e.g. the training
+    split's, for a validation pipeline, or a checkpoint's `meta()["stats"]` JSON);
+    `stats_samples` caps how many (episode, t) samples the action statistics use (a seeded
+    uniform subset beyond it; state and F/T statistics always use every frame of the split).
+    """
+
+    def __init__(
+        self,
+        ds: Dataset,
+        episodes=None,
+        encoding: str = "eps",
+        chunk: int = 100,
+        batch_size: int = 128,
+        norm_mode: str = "mean_std",
+        image_size: tuple[int, int] | None = None,
+        augment: AugmentConfig | Mapping[str, Any] | None = None,
+        seed: int = 0,
+        render_fn: Callable[[dict], jnp.ndarray] | None = None,
+        stats: Mapping[str, normalize.Stats] | str | None = None,
+        stats_samples: int = 20000,
+        threads: int = 4,
+    ):
+        self.ds = ds
+        self.spec = ds.spec
+        where = f"BatchPipeline({ds.root})"
+        if episodes is None:
+            episodes = np.arange(ds.num_episodes)
+        self.episodes = np.asarray(episodes, np.int64).reshape(-1)
+        if self.episodes.size == 0:
+            raise ValueError(f"{where}: empty episode list (expected at least one episode id)")
+        bad = self.episodes[(self.episodes < 0) | (self.episodes >= ds.num_episodes)]
+        if bad.size:
+            raise ValueError(
+                f"{where}: episode ids {bad[:5].tolist()} out of range [0, {ds.num_episodes})"
+            )
+        if len(np.unique(self.episodes)) != self.episodes.size:
+            raise ValueError(f"{where}: episode ids must be distinct")
+        if chunk < 1 or batch_size < 1:
+            raise ValueError(f"{where}: chunk and batch_size must be >= 1, got {chunk}, {batch_size}")
+        if norm_mode not in normalize.MODES:
+            raise ValueError(f"{where}: unknown norm_mode {norm_mode!r}, expected {normalize.MODES}")
+        self.encoding = encodings.get(encoding, self.spec.rail_dims)
+        self.chunk, self.batch_size, self.norm_mode = int(chunk), int(batch_size), norm_mode
+        self.seed = int(seed)
+        self.augment = AugmentConfig.make(augment)
+        self.render_fn = render_fn
+        self._lengths = ds.episode_lengths[self.episodes]
+        self._cum = np.cumsum(self._lengths)
+        self.num_frames = int(self._cum[-1])
+        self._pool = concurrent.futures.ThreadPoolExecutor(max(1, threads)) if threads else None
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            short = self.episodes[self._lengths < self.chunk]
+            if short.size:
+                warnings.warn(
+                    f"{where}: {short.size} episode(s) shorter than the action chunk "
+                    f"({self.chunk} steps), e.g. episode {int(short[0])} with "
+                    f"{int(ds.episode_lengths[short[0]])} frames; their chunks are padded "
+                    f"(action_mask False past the end)",
+                    stacklevel=2,
+                )
+
+        self.image_shape = self._image_shape(where)
+        V.check_image_size(self.image_shape, image_size, where)
+
+        self.stats_sample_count = 0  # (episode, t) samples the action statistics used
+        if stats is None:
+            self.stats = self._compute_stats(stats_samples)
+        else:
+            self.stats = _as_stats(stats, where=f"{where}: stats")
+            need = [k for k in STATS_KEYS if k != "ft" or self.spec.has_ft]
+            missing = [k for k in need if k not in self.stats]
+            if missing:
+                raise ValueError(f"{where}: stats lack keys {missing} (expected {need})")
+            for k, d in (("state", self.spec.state_dim), ("action", self.spec.action_dim),
+                         ("ft", self.spec.ft_dim)):
+                if k in self.stats and self.stats[k].dim != d:
+                    raise ValueError(f"{where}: stats[{k!r}] is {self.stats[k].dim}-D, expected {d}")
+        self._device_fn = jax.jit(self._device_batch)
+
+    # ------------------------------------------------------------------------------------
+    # images
+
+    def _image_shape(self, where):
+        ds = self.ds
+        if self.render_fn is None:
+            return ds.image_shape if ds.stores_images else None
+        if not (ds.sim_keys or ds.sim_episode_keys):
+            raise ValueError(f"{where}: render_fn given but the dataset has no 'sim' arrays")
+        spec_in = {}
+        for k in ds.sim_keys:
+            col = ds.columns[f"sim/{k}"]
+            spec_in[k] = jax.ShapeDtypeStruct((self.batch_size, *col.shape[1:]), col.dtype)
+        for k, col in ds.sim_episode.items():
+            spec_in[k] = jax.ShapeDtypeStruct((self.batch_size, *col.shape[1:]), col.dtype)
+        out = jax.eval_shape(self.render_fn, spec_in)
+        n_cam = len(self.spec.cameras)
+        if (len(out.shape) != 5 or out.shape[:2] != (self.batch_size, n_cam)
+                or out.shape[-1] != 3 or out.dtype != jnp.uint8):
+            raise ValueError(
+                f"{where}: render_fn returned {out.shape} {out.dtype}, expected "
+                f"({self.batch_size}, {n_cam}, H, W, 3) uint8 for cameras {list(self.spec.cameras)}"
+            )
+        return (int(out.shape[2]), int(out.shape[3]))
+
+    # ------------------------------------------------------------------------------------
+    # host side
+
+    def sample_indices(self, step: int) -> tuple[np.ndarray, np.ndarray]:
+        """The (episode, t) pairs of batch `step`: uniform over the frames of the split."""
+        rng = np.random.default_rng([self.seed, int(step)])
+        u = rng.integers(0, self.num_frames, self.batch_size)
+        return self._locate(u)
+
+    def _locate(self, u):
+        k = np.searchsorted(self._cum, u, side="right")
+        t = u - (self._cum[k] - self._lengths[k])
+        return self.episodes[k], t.astype(np.int64)
+
+    def _lowdim(self, ep, t, with_actions=True) -> dict[str, np.ndarray]:
+        ds = self.ds
+        start = ds.episode_starts[ep]
+        length = ds.episode_lengths[ep]
+        row = start + t
+        out = {
+            "state": ds.columns["state"].take(row),
+            "state0": ds.columns["state"].take(start),
+        }
+        if self.spec.has_ft:
+            out["ft"] = ds.columns["ft"].take(row)
+            out["ft0"] = ds.columns["ft"].take(start)
+        if with_actions:
+            k = np.arange(self.chunk)
+            mask = (t[:, None] + k) < length[:, None]
+            rows = np.minimum(row[:, None] + k, (start + length - 1)[:, None])
+            out["actions"] = ds.columns["action"].take(rows)
+            out["action_mask"] = mask
+        return out
+
+    def host_batch(self, step: int) -> dict[str, np.ndarray]:
+        """Everything batch(step) needs, gathered on the host (numpy)."""
+        ep, t = self.sample_indices(step)
+        out = self._lowdim(ep, t)
+        out["episode_index"] = ep.astype(np.int32)
+        out["frame_index"] = t.astype(np.int32)
+        row = self.ds.episode_starts[ep] + t
+        if self.render_fn is not None:
+            sim = {k: self.ds.columns[f"sim/{k}"].take(row) for k in self.ds.sim_keys}
+            sim.update({k: col.take(ep) for k, col in self.ds.sim_episode.items()})
+            out["sim"] = sim
+        elif self.image_shape is not None:
+            cams = self.spec.cameras
+            h, w = self.image_shape
+            # Camera-major so every camera's gather writes one contiguous block.
+            buf = np.empty((len(cams), self.batch_size, h, w, 3), np.uint8)
+            cols = [self.ds.columns[f"images/{c}"] for c in cams]
+            if self._pool is not None and len(cams) > 1:
+                list(self._pool.map(lambda i: cols[i].take(row, out=buf[i]), range(len(cams))))
+            else:
+                for i, col in enumerate(cols):
+                    col.take(row, out=buf[i])
+            out["images_cam_major"] = buf
+        return out
+
+    # ------------------------------------------------------------------------------------
+    # device side
+
+    def _device_batch(self, h: dict, key) -> dict:
+        enc, mode, st = self.encoding, self.norm_mode, self.stats
+        s, s0 = h["state"], h["state0"]
+        out = {
+            "state": normalize.normalize(enc.encode_state(s, s0), st["state"], mode),
+            "actions": normalize.normalize(enc.encode_actions(h["actions"], s, s0),
+                                           st["action"], mode),
+            "action_mask": h["action_mask"],
+            "state_raw": s,
+            "state0": s0,
+            "episode_index": h["episode_index"],
+            "frame_index": h["frame_index"],
+        }
+        if self.spec.has_ft:
+            out["ft"] = normalize.normalize(encodings.zero_ft(h["ft"], h["ft0"]), st["ft"], mode)
+        else:
+            out["ft"] = jnp.zeros((s.shape[0], 0), jnp.float32)
+        if "sim" in h:
+            images = self.render_fn(h["sim"])
+        elif "images_cam_major" in h:
+            images = jnp.swapaxes(h["images_cam_major"], 0, 1)
+        else:
+            images = None
+        if images is not None:
+            out["images"] = augment_images(images, jax.random.fold_in(key, 1), self.augment)
+        return out
+
+    def _key(self, step: int):
+        return jax.random.fold_in(jax.random.PRNGKey(self.seed), int(step))
+
+    def batch(self, step: int) -> dict[str, jnp.ndarray]:
+        """The batch of `step` (device arrays); see the module docstring for the keys."""
+        return self._device_fn(self.host_batch(step), self._key(step))
+
+    def iterate(self, start: int = 0, stop: int | None = None, prefetch: int = 2) -> Iterator:
+        """Yield (step, batch) from `start`, gathering up to `prefetch` host batches ahead."""
+        pool = concurrent.futures.ThreadPoolExecutor(1)
+        pending: list = []
+        step = start
+        try:
+            while stop is None or step < stop:
+                while len(pending) <= prefetch and (stop is None or step + len(pending) < stop):
+                    pending.append(pool.submit(self.host_batch, step + len(pending)))
+                host = pending.pop(0).result()
+                yield step, self._device_fn(host, self._key(step))
+                step += 1
+        finally:
+            for f in pending:
+                f.cancel()
+            pool.shutdown(wait=False)
+
+    # ------------------------------------------------------------------------------------
+    # statistics
+
+    def _compute_stats(self, max_samples: int) -> dict[str, normalize.Stats]:
+        enc = self.encoding
+        # Every frame of the split: state and F/T statistics are exact.
+        ep = np.repeat(self.episodes, self._lengths)
+        t = np.arange(self.num_frames) - np.repeat(self._cum - self._lengths, self._lengths)
+        low = self._lowdim(ep, t, with_actions=False)
+        stats = {"state": normalize.compute(np.asarray(enc.encode_state(low["state"], low["state0"])))}
+        if self.spec.has_ft:
+            stats["ft"] = normalize.compute(np.asarray(encodings.zero_ft(low["ft"], low["ft0"])))
+        # Action chunks of every (episode, t) sample (a seeded subset past max_samples).
+        if self.num_frames > max_samples:
+            rng = np.random.default_rng([self.seed, 0x57A7])
+            u = np.sort(rng.choice(self.num_frames, size=max_samples, replace=False))
+            ep, t = self._locate(u)
+        encoded, masks = [], []
+        for i in range(0, len(ep), 4096):
+            b = self._lowdim(ep[i : i + 4096], t[i : i + 4096])
+            encoded.append(np.asarray(enc.encode_actions(b["actions"], b["state"], b["state0"])))
+            masks.append(b["action_mask"])
+        stats["action"] = normalize.compute(np.concatenate(encoded), np.concatenate(masks))
+        self.stats_sample_count = int(len(ep))
+        return stats
+
+    # ------------------------------------------------------------------------------------
+
+    def meta(self) -> dict[str, Any]:
+        """What a checkpoint must carry to rebuild the policy's pre/post-processing (JSON-able)."""
+        return {
+            "spec": self.spec.to_dict(),
+            "encoding": self.encoding.name,
+            "rail_dims": list(self.encoding.rail_dims),
+            "chunk": self.chunk,
+            "norm_mode": self.norm_mode,
+            "stats": normalize.to_json(self.stats),
+            "image_shape": None if self.image_shape is None else list(self.image_shape),
+            "cameras": list(self.spec.cameras),
+            "fps": self.spec.fps,
+            "augment": None if self.augment is None else self.augment.to_dict(),
+            "dataset": {
+                "path": str(self.ds.root),
+                "version": self.ds.version,
+                "source": self.ds.meta.get("source", ""),
+                "num_episodes": int(self.episodes.size),
+                "episodes": self.episodes.tolist(),
+            },
+        }
+
+
+def stats_from_meta(meta: Mapping[str, Any]) -> dict[str, normalize.Stats]:
+    """The {state, ft, action} Stats stored by BatchPipeline.meta()."""
+    s = meta["stats"]
+    return normalize.from_json(s if isinstance(s, str) else json.dumps(s))

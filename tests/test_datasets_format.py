@@ -1,0 +1,150 @@
+"""Native dataset format: write/read round trip, versioned appends, atomicity, multi-part reads."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import jaxact.datasets as jd
+from jaxact.datasets import format as F
+from jaxact.datasets.synthetic import make_episodes
+from jaxact.spec import GHOST, RobotSpec
+
+
+def _siblings(path):
+    return sorted(p.name for p in path.parent.iterdir())
+
+
+def _assert_episode_equal(got, want):
+    for k in ("state", "action", "ft"):
+        np.testing.assert_array_equal(got[k], want[k].astype(np.float32))
+    if "images" in want:
+        assert sorted(got["images"]) == sorted(want["images"])
+        for c in want["images"]:
+            np.testing.assert_array_equal(got["images"][c], want["images"][c])
+    assert got["meta"] == want["meta"]
+
+
+def test_round_trip_arrays_meta_and_spec(tmp_path):
+    eps = make_episodes(4, length=(5, 12), image_shape=(6, 8), seed=1)
+    eps[0]["sim"] = None  # optional groups may be None
+    ds = jd.write_dataset(tmp_path / "d", eps, GHOST, source="unit-test", extra_meta={"k": 1})
+    ds = jd.open_dataset(tmp_path / "d")
+    assert ds.spec == GHOST
+    assert ds.num_episodes == 4 and ds.image_shape == (6, 8) and ds.stores_images
+    np.testing.assert_array_equal(ds.episode_lengths, [len(e["state"]) for e in eps])
+    assert ds.num_frames == sum(len(e["state"]) for e in eps)
+    for i, e in enumerate(eps):
+        _assert_episode_equal(ds.episode(i), e)
+    meta = json.loads((tmp_path / "d" / "v000001" / "meta.json").read_text())
+    assert meta["format_version"] == jd.FORMAT_VERSION and meta["source"] == "unit-test"
+    assert meta["extra"] == {"k": 1} and meta["fps"] == GHOST.fps
+    assert [c["name"] for c in meta["cameras"]] == list(GHOST.cameras)
+    assert (tmp_path / "d" / "CURRENT").read_text().strip() == "v000001"
+    # Arrays are plain .npy files, memory-mapped on read; index arrays agree with the layout.
+    part = tmp_path / "d" / "parts" / "p000001"
+    assert isinstance(ds.columns["state"].arrays[0], np.memmap)
+    epi, fri = np.load(part / "episode_index.npy"), np.load(part / "frame_index.npy")
+    np.testing.assert_array_equal(epi, np.repeat(np.arange(4), ds.episode_lengths))
+    np.testing.assert_array_equal(fri, np.concatenate([np.arange(n) for n in ds.episode_lengths]))
+    jd.validate_dataset(tmp_path / "d")
+    # Nothing temporary is left beside the dataset.
+    assert _siblings(tmp_path / "d") == ["d"]
+
+
+def test_fps_override_and_no_ft_spec(tmp_path):
+    spec = RobotSpec(("x", "z", "j"), (0, 1), ("cam",), fps=10.0, has_ft=False)
+    eps = make_episodes(2, length=4, spec=spec, image_shape=(4, 4))
+    ds = jd.write_dataset(tmp_path / "d", eps, spec, fps=30)
+    assert ds.spec.fps == 30.0 and ds.fps == 30.0 and not ds.spec.has_ft
+    assert "ft" not in ds.episode(0) and "ft" not in ds.columns
+
+
+def test_append_makes_a_new_version_and_keeps_the_old(tmp_path):
+    eps = make_episodes(5, length=(4, 9), image_shape=(4, 4), seed=2)
+    path = tmp_path / "d"
+    jd.write_dataset(path, eps[:3], GHOST, source="s")
+    ds2 = jd.append_episodes(path, eps[3:])
+    assert ds2.version == 2 and ds2.num_episodes == 5
+    assert len(ds2.meta["parts"]) == 2
+    for i, e in enumerate(eps):
+        _assert_episode_equal(ds2.episode(i), e)
+    # Old version is still complete and readable.
+    ds1 = jd.open_dataset(path, version=1)
+    assert ds1.num_episodes == 3
+    _assert_episode_equal(ds1.episode(2), eps[2])
+    # Global episode indices continue across parts; multi-part gathers equal the concatenation.
+    jd.validate_dataset(path)
+    col = ds2.columns["state"]
+    whole = np.concatenate([e["state"] for e in eps])
+    rows = np.random.default_rng(0).integers(0, len(whole), (7, 3))
+    np.testing.assert_array_equal(col.take(rows), whole[rows])
+    img = ds2.columns["images/wrist"]
+    allimg = np.concatenate([e["images"]["wrist"] for e in eps])
+    out = np.empty((7, 4, 4, 3), np.uint8)
+    img.take(rows[:, 0], out=out)
+    np.testing.assert_array_equal(out, allimg[rows[:, 0]])
+
+
+def test_failed_append_leaves_the_dataset_untouched(tmp_path):
+    eps = make_episodes(3, length=5, image_shape=(4, 4))
+    path = tmp_path / "d"
+    jd.write_dataset(path, eps[:2], GHOST)
+    before = sorted(str(p.relative_to(path)) for p in path.rglob("*"))
+    bad = dict(eps[2])
+    bad["images"] = {c: im[:, :2] for c, im in eps[2]["images"].items()}  # wrong image size
+    with pytest.raises(ValueError, match=r"episode 3, key 'images/head_left': image size 2x4, expected 4x4"):
+        jd.append_episodes(path, [eps[2], bad])
+    assert sorted(str(p.relative_to(path)) for p in path.rglob("*")) == before
+    assert jd.open_dataset(path).version == 1
+
+
+def test_append_checks_layout_against_the_dataset(tmp_path):
+    path = tmp_path / "d"
+    jd.write_dataset(path, make_episodes(2, length=5, image_shape=(4, 4)), GHOST)
+    with pytest.raises(ValueError, match=r"episode 2, key 'images': missing, but the other"):
+        jd.append_episodes(path, make_episodes(1, length=5, image_shape=None))
+
+
+def test_failed_write_leaves_nothing(tmp_path):
+    eps = make_episodes(2, length=5)
+    eps[1]["action"] = eps[1]["action"][:, :9]
+    with pytest.raises(ValueError, match=r"episode 1, key 'action': shape \(5, 9\), expected \(5, 10\)"):
+        jd.write_dataset(tmp_path / "d", eps, GHOST)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_path_needs_overwrite(tmp_path):
+    path = tmp_path / "d"
+    jd.write_dataset(path, make_episodes(1, length=3), GHOST)
+    with pytest.raises(ValueError, match="already exists"):
+        jd.write_dataset(path, make_episodes(1, length=3), GHOST)
+    ds = jd.write_dataset(path, make_episodes(2, length=4), GHOST, overwrite=True)
+    assert ds.num_episodes == 2 and _siblings(path) == ["d"]
+
+
+def test_concurrent_append_is_refused(tmp_path):
+    path = tmp_path / "d"
+    jd.write_dataset(path, make_episodes(1, length=3), GHOST)
+    (path / F.LOCK_FILE).write_text("123")
+    with pytest.raises(ValueError, match="another writer"):
+        jd.append_episodes(path, make_episodes(1, length=3))
+    os.unlink(path / F.LOCK_FILE)
+    assert jd.append_episodes(path, make_episodes(1, length=3)).num_episodes == 2
+
+
+def test_sim_groups_round_trip(tmp_path):
+    eps = make_episodes(3, length=(3, 6))
+    for i, e in enumerate(eps):
+        T = len(e["state"])
+        e["sim"] = {"qpos": np.arange(T * 4, dtype=np.float64).reshape(T, 4) + i}
+        e["sim_episode"] = {"layout": np.array([i, 2 * i], np.int32)}
+    ds = jd.write_dataset(tmp_path / "d", eps, GHOST)
+    assert ds.sim_keys == ("qpos",) and ds.sim_episode_keys == ("layout",) and ds.image_shape is None
+    for i, e in enumerate(eps):
+        got = ds.episode(i)
+        np.testing.assert_array_equal(got["sim"]["qpos"], e["sim"]["qpos"])
+        np.testing.assert_array_equal(got["sim_episode"]["layout"], e["sim_episode"]["layout"])
+    ds = jd.append_episodes(tmp_path / "d", eps[:1])
+    np.testing.assert_array_equal(ds.sim_episode["layout"].take(np.array([3, 1])), [[0, 0], [1, 2]])
