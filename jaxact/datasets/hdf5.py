@@ -1,0 +1,142 @@
+"""ALOHA-style HDF5 import: one `episode_N.hdf5` per episode.
+
+    /observations/qpos            (T, D) joint positions          -> state
+    /action                       (T, D) target joint positions   -> action
+    /observations/images/{cam}    (T, H, W, 3) uint8              -> images/{cam}
+    /observations/ft or /observations/force_torque  (T, 6), optional -> ft
+
+ALOHA records no rate; pass `fps` (default 50, the ALOHA control rate). Files stored with
+ALOHA's JPEG compression (`compress` attribute, 1-D encoded rows) are refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import uuid
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from jaxact.datasets import format as F
+from jaxact.datasets import validate as V
+from jaxact.datasets.lerobot import _replace
+from jaxact.spec import RobotSpec
+
+FT_PATHS = ("/observations/ft", "/observations/force_torque", "/observations/wrench")
+
+
+def _episode_files(src: Path) -> list[Path]:
+    if not src.is_dir():
+        raise ValueError(f"{src}: not a directory of episode_N.hdf5 files")
+    files = []
+    for f in src.glob("episode_*.hdf5"):
+        m = re.fullmatch(r"episode_(\d+)\.hdf5", f.name)
+        if m:
+            files.append((int(m.group(1)), f))
+    if not files:
+        raise ValueError(f"{src}: no episode_N.hdf5 files (empty dataset)")
+    return [f for _, f in sorted(files)]
+
+
+def _resize(images: np.ndarray, hw) -> np.ndarray:
+    """(T, H, W, 3) uint8 -> (T, h, w, 3) uint8, area-averaged (antialiased) bilinear."""
+    if hw is None or tuple(images.shape[1:3]) == tuple(hw):
+        return images
+    import jaxact  # noqa: F401
+    import jax
+
+    out = jax.image.resize(images.astype(np.float32), (images.shape[0], *hw, 3), "linear",
+                           antialias=True)
+    return np.clip(np.round(np.asarray(out)), 0, 255).astype(np.uint8)
+
+
+def _read(f, path: str, file: Path) -> np.ndarray:
+    if path not in f:
+        raise ValueError(f"{file}: missing key {path!r} (expected ALOHA layout: /observations/qpos, "
+                         f"/action, /observations/images/<cam>)")
+    return f[path][()]
+
+
+def import_hdf5(
+    src,
+    dst,
+    rail_dims: Sequence[int],
+    fps: float = 50.0,
+    joint_names: Sequence[str] | None = None,
+    cameras: Sequence[str] | None = None,
+    image_size: tuple[int, int] | None = None,
+    episodes_per_part: int = 64,
+    overwrite: bool = False,
+) -> F.Dataset:
+    """Import a folder of ALOHA episode_N.hdf5 files into a native dataset at `dst`."""
+    import h5py
+
+    src, dst = Path(src), Path(dst)
+    files = _episode_files(src)
+    if dst.exists() and not overwrite:
+        raise ValueError(f"import: {dst} already exists (pass --overwrite)")
+    with h5py.File(files[0], "r") as f:
+        qpos = _read(f, "/observations/qpos", files[0])
+        if qpos.ndim != 2:
+            raise ValueError(f"{files[0]}, key '/observations/qpos': shape {qpos.shape}, expected (T, D)")
+        dim = qpos.shape[1]
+        cams_here = sorted(f["/observations/images"].keys()) if "/observations/images" in f else []
+        ft_path = next((p for p in FT_PATHS if p in f), None)
+    rails = V.check_rail_dims(rail_dims, dim, where="--rail-dims")
+    if cameras is None:
+        cameras = cams_here
+    missing = [c for c in cameras if c not in cams_here]
+    if missing:
+        raise ValueError(f"{files[0]}: cameras {missing} not under /observations/images (have {cams_here})")
+    if joint_names is None:
+        joint_names = [f"joint_{i}" for i in range(dim)]
+    if len(joint_names) != dim:
+        raise ValueError(f"--joint-names: {len(joint_names)} names for a {dim}-D qpos")
+    spec = RobotSpec(tuple(joint_names), rails, tuple(cameras), float(fps), has_ft=ft_path is not None)
+    tmp = dst.parent / f".{dst.name}.import-{uuid.uuid4().hex[:8]}"
+    try:
+        batch, written = [], False
+        for i, file in enumerate(files):
+            with h5py.File(file, "r") as f:
+                ep = {"state": _read(f, "/observations/qpos", file),
+                      "action": _read(f, "/action", file)}
+                if ft_path is not None:
+                    ep["ft"] = _read(f, ft_path, file)
+                if cameras:
+                    ep["images"] = {}
+                    for cam in cameras:
+                        key = f"/observations/images/{cam}"
+                        img = _read(f, key, file)
+                        if f.attrs.get("compress", False) or img.ndim == 2:
+                            raise ValueError(
+                                f"{file}, key {key!r}: JPEG-compressed frames (shape {img.shape}); "
+                                f"decompress to (T, H, W, 3) uint8 first"
+                            )
+                        if img.ndim == 4 and img.dtype == np.uint8:
+                            img = _resize(img, image_size)
+                        ep["images"][cam] = img
+                ep["meta"] = {"source_file": file.name, "sim": bool(f.attrs.get("sim", False))}
+            try:
+                V.check_episode(ep, spec, i, where=f"{file}: episode {i}")
+            except ValueError as err:
+                raise ValueError(str(err)) from None
+            batch.append(ep)
+            if len(batch) == episodes_per_part:
+                if not written:
+                    F.write_dataset(tmp, batch, spec, source=f"hdf5:{src}")
+                    written = True
+                else:
+                    F.append_episodes(tmp, batch)
+                batch = []
+        if batch:
+            if not written:
+                F.write_dataset(tmp, batch, spec, source=f"hdf5:{src}")
+            else:
+                F.append_episodes(tmp, batch)
+        _replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return F.open_dataset(dst)

@@ -1,0 +1,517 @@
+"""LeRobot dataset v3.0 import and export (pyarrow for the tables, PyAV for the videos).
+
+v3.0 layout (several episodes share one parquet file and one mp4 per camera):
+
+    meta/info.json                         codebase_version, fps, features, path templates
+    meta/stats.json                        per-feature statistics
+    meta/tasks.parquet                     task strings -> task_index
+    meta/episodes/chunk-XXX/file-YYY.parquet   one row per episode: episode_index, length, tasks,
+                                           data/{chunk,file}_index, dataset_{from,to}_index,
+                                           videos/{key}/{chunk_index,file_index,from_timestamp,
+                                           to_timestamp}
+    data/chunk-XXX/file-YYY.parquet        one row per frame: observation.state, action, ...,
+                                           timestamp, frame_index, episode_index, index, task_index
+    videos/{key}/chunk-XXX/file-YYY.mp4    the frames of consecutive episodes, back to back
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from jaxact.datasets import format as F
+from jaxact.datasets import validate as V
+from jaxact.spec import FT_DIM, RobotSpec
+
+CODEBASE_VERSION = "v3.0"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+FT_KEYS = ("observation.force_torque", "observation.ft", "observation.wrench",
+           "observation.wrist_ft")
+IMAGE_PREFIX = "observation.images."
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+JAXACT_META_COLUMN = "jaxact/meta"  # per-episode meta of a jaxact export, as JSON text
+
+
+def _pa():
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    return pa, pq
+
+
+# ---------------------------------------------------------------------------------------------
+# import
+
+
+def _read_info(src: Path) -> dict:
+    f = src / "meta" / "info.json"
+    if not f.exists():
+        raise ValueError(f"{f}: missing (not a LeRobot dataset: expected meta/info.json)")
+    info = json.loads(f.read_text())
+    for k in ("codebase_version", "fps", "features"):
+        if k not in info:
+            raise ValueError(f"{f}: missing key {k!r} (expected a LeRobot v3.0 info.json)")
+    if not str(info["codebase_version"]).startswith("v3"):
+        raise ValueError(
+            f"{f}: codebase_version {info['codebase_version']!r}, expected v3.x (convert older "
+            f"datasets with lerobot's convert_dataset_v21_to_v30 first)"
+        )
+    return info
+
+
+def _feature_names(feat: dict, dim: int, prefix: str) -> list[str]:
+    names = feat.get("names")
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and len(names) == dim and all(isinstance(n, str) for n in names):
+        if len(set(names)) == dim:
+            return names
+    return [f"{prefix}{i}" for i in range(dim)]
+
+
+def _read_table(files: Sequence[Path], columns=None):
+    pa, pq = _pa()
+    if not files:
+        return None
+    return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
+
+
+def _column_2d(table, key: str, where: str) -> np.ndarray:
+    pa, _ = _pa()
+    col = table.column(key).combine_chunks()
+    t = col.type
+    if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        if len(col) and flat.size % len(col):
+            raise ValueError(f"{where}, key {key!r}: rows have different lengths")
+        return flat.reshape(len(col), -1)
+    values = col.to_numpy(zero_copy_only=False)
+    if values.dtype == object or values.dtype.kind not in "fiub":
+        raise ValueError(f"{where}, key {key!r}: arrow type {t} is not numeric")
+    return values[:, None]
+
+
+class _VideoReader:
+    """Decodes episode segments of shared mp4 files, keeping each file open once."""
+
+    def __init__(self, image_size):
+        self.image_size = image_size
+        self._open: dict[Path, Any] = {}
+
+    def frames(self, path: Path, from_ts: float, to_ts: float, length: int, fps: float,
+               where: str) -> np.ndarray:
+        import av
+
+        if not path.exists():
+            raise ValueError(f"{path}: missing video file ({where})")
+        if path not in self._open:
+            self._open[path] = av.open(str(path))
+        container = self._open[path]
+        stream = container.streams.video[0]
+        tb = float(stream.time_base)
+        half = 0.5 / fps
+        container.seek(int(max(from_ts - half, 0.0) / tb), stream=stream, backward=True,
+                       any_frame=False)
+        out = []
+        for frame in container.decode(stream):
+            t = float(frame.pts * tb) if frame.pts is not None else float(frame.time)
+            if t < from_ts - half:
+                continue
+            if t >= to_ts - half or len(out) == length:
+                break
+            if self.image_size is None:
+                out.append(frame.to_ndarray(format="rgb24"))
+            else:
+                h, w = self.image_size
+                out.append(frame.to_ndarray(format="rgb24", width=w, height=h))
+        if len(out) < length:
+            raise ValueError(
+                f"{path}: {where}: the video has {len(out)} frames between {from_ts:.3f} s and "
+                f"{to_ts:.3f} s but the table has {length} rows (expected one frame per row)"
+            )
+        return np.stack(out).astype(np.uint8)
+
+    def close(self):
+        for c in self._open.values():
+            c.close()
+        self._open.clear()
+
+
+def import_lerobot(
+    src,
+    dst,
+    rail_dims: Sequence[int] | None,
+    cameras: Sequence[str] | None = None,
+    ft_key: str | None = None,
+    image_size: tuple[int, int] | None = None,
+    episodes_per_part: int = 64,
+    overwrite: bool = False,
+) -> F.Dataset:
+    """Import a LeRobot v3.0 dataset directory into a native dataset at `dst`.
+
+    observation.state -> state, action -> action, the first of FT_KEYS present (or `ft_key`) ->
+    ft, every `observation.images.<cam>` video feature (or only `cameras`) -> images/<cam>.
+    `rail_dims` names the rail components of the state. The import is built in a temporary
+    directory (episodes_per_part episodes per part, so memory stays bounded) and renamed into
+    place when complete.
+    """
+    src, dst = Path(src), Path(dst)
+    info = _read_info(src)
+    info_file = src / "meta" / "info.json"
+    feats = info["features"]
+    fps = float(info["fps"])
+    for key in (STATE_KEY, ACTION_KEY):
+        if key not in feats:
+            raise ValueError(f"{info_file}: features lack {key!r} (found {sorted(feats)})")
+    dim = int(np.prod(feats[STATE_KEY]["shape"]))
+    adim = int(np.prod(feats[ACTION_KEY]["shape"]))
+    if adim != dim:
+        raise ValueError(
+            f"{info_file}, key 'action': {adim}-D, expected {dim}-D like observation.state "
+            f"(jaxact actions are target joint positions)"
+        )
+    if rail_dims is None:
+        if "jaxact_spec" not in info:
+            raise ValueError(
+                f"{info_file}: which state dims are rails? Name them (--rail-dims 0,1); only "
+                f"datasets exported by jaxact record them"
+            )
+        rail_dims = info["jaxact_spec"]["rail_dims"]
+    rails = V.check_rail_dims(rail_dims, dim, where="--rail-dims")
+    if ft_key is None:
+        ft_key = next((k for k in FT_KEYS if k in feats), None)
+    elif ft_key not in feats:
+        raise ValueError(f"{info_file}: features lack the F/T key {ft_key!r} (found {sorted(feats)})")
+    if ft_key is not None and int(np.prod(feats[ft_key]["shape"])) != FT_DIM:
+        raise ValueError(f"{info_file}, key {ft_key!r}: shape {feats[ft_key]['shape']}, expected [6]")
+    video_keys = [k for k, f in feats.items() if f.get("dtype") == "video"]
+    image_keys = [k for k, f in feats.items() if f.get("dtype") == "image"]
+    if cameras is not None:
+        wanted = [IMAGE_PREFIX + c if not c.startswith(IMAGE_PREFIX) else c for c in cameras]
+        missing = [k for k in wanted if k not in video_keys]
+        if missing:
+            raise ValueError(f"{info_file}: video features {missing} not found (have {video_keys})")
+        video_keys = wanted
+    elif image_keys and not video_keys:
+        raise ValueError(
+            f"{info_file}: cameras {image_keys} are stored as 'image' (PNG in parquet); only "
+            f"'video' features are supported"
+        )
+    cam_names = [k[len(IMAGE_PREFIX):] if k.startswith(IMAGE_PREFIX) else k for k in video_keys]
+    sizes = {tuple(_video_hw(feats[k])) for k in video_keys}
+    if image_size is None and len(sizes) > 1:
+        raise ValueError(
+            f"{info_file}: cameras have different sizes {sorted(sizes)}; pass --image-size H,W "
+            f"(a dataset shares one image size)"
+        )
+    spec = RobotSpec(
+        joint_names=tuple(_feature_names(feats[STATE_KEY], dim, "joint_")),
+        rail_dims=rails,
+        cameras=tuple(cam_names),
+        fps=fps,
+        has_ft=ft_key is not None,
+    )
+
+    ep_files = sorted((src / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    data_files = sorted((src / "data").glob("chunk-*/file-*.parquet"))
+    if not ep_files:
+        raise ValueError(f"{src / 'meta' / 'episodes'}: no chunk-*/file-*.parquet (empty dataset)")
+    episodes_tbl = _read_table(ep_files).to_pylist()
+    episodes_tbl.sort(key=lambda r: int(r["episode_index"]))
+    if not episodes_tbl:
+        raise ValueError(f"{src / 'meta' / 'episodes'}: no episodes (empty dataset)")
+    if not data_files:
+        raise ValueError(f"{src / 'data'}: no chunk-*/file-*.parquet (expected the frame tables)")
+    cols = [STATE_KEY, ACTION_KEY, "episode_index", "frame_index"] + ([ft_key] if ft_key else [])
+    for f in data_files:
+        names = set(_pa()[1].read_schema(f).names)
+        missing = [c for c in cols if c not in names]
+        if missing:
+            raise ValueError(f"{f}: missing columns {missing} (info.json lists them as features)")
+    table = _read_table(data_files, columns=cols)
+    where_data = f"{src / 'data'}"
+    ep_col = table.column("episode_index").to_numpy()
+    fr_col = table.column("frame_index").to_numpy()
+    order = np.lexsort((fr_col, ep_col))
+    arrays = {k: _column_2d(table, k, where_data)[order] for k in cols[:2] + cols[4:]}
+    ep_col, fr_col = ep_col[order], fr_col[order]
+    bounds = {int(e): (int(a), int(b)) for e, a, b in _runs(ep_col)}
+
+    reader = _VideoReader(image_size)
+    tmp = dst.parent / f".{dst.name}.import-{uuid.uuid4().hex[:8]}"
+    if dst.exists() and not overwrite:
+        raise ValueError(f"import: {dst} already exists (pass --overwrite)")
+    try:
+        batch: list[dict] = []
+        written = False
+        for row in episodes_tbl:
+            e = int(row["episode_index"])
+            where = f"episode {e}"
+            if e not in bounds:
+                raise ValueError(f"{where_data}: episode {e} (listed in meta/episodes) has no rows")
+            a, b = bounds[e]
+            length = int(row.get("length", b - a))
+            if length != b - a:
+                raise ValueError(
+                    f"{where_data}: episode {e} has {b - a} rows but meta/episodes says length "
+                    f"{length}"
+                )
+            if not np.array_equal(fr_col[a:b], np.arange(b - a)):
+                raise ValueError(f"{where_data}: episode {e}, key 'frame_index' is not 0..{b - a - 1}")
+            ep = {"state": arrays[STATE_KEY][a:b].astype(np.float32),
+                  "action": arrays[ACTION_KEY][a:b].astype(np.float32)}
+            if ft_key:
+                ep["ft"] = arrays[ft_key][a:b].astype(np.float32)
+            if video_keys:
+                ep["images"] = {}
+                for key, cam in zip(video_keys, cam_names):
+                    vpath = src / info.get("video_path", VIDEO_PATH).format(
+                        video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
+                        file_index=int(row[f"videos/{key}/file_index"]))
+                    ep["images"][cam] = reader.frames(
+                        vpath, float(row[f"videos/{key}/from_timestamp"]),
+                        float(row[f"videos/{key}/to_timestamp"]), length, fps,
+                        f"episode {e}, key {key!r}")
+            meta = {"source_episode_index": e}
+            if row.get("tasks") is not None:
+                meta["tasks"] = list(row["tasks"])
+            if row.get(JAXACT_META_COLUMN):
+                meta.update(json.loads(row[JAXACT_META_COLUMN]))
+            ep["meta"] = meta
+            try:
+                V.check_episode(ep, spec, e, where=f"{src}: episode {e}")
+            except ValueError as err:
+                raise ValueError(str(err)) from None
+            batch.append(ep)
+            if len(batch) == episodes_per_part:
+                written = _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
+                batch = []
+        if batch:
+            _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
+        _replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    finally:
+        reader.close()
+    return F.open_dataset(dst)
+
+
+def _video_hw(feat: dict) -> tuple[int, int]:
+    info = feat.get("info") or {}
+    if "video.height" in info and "video.width" in info:
+        return int(info["video.height"]), int(info["video.width"])
+    shape, names = list(feat["shape"]), feat.get("names") or []
+    if names and names[0] in ("channel", "channels"):
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+def _runs(x: np.ndarray):
+    if len(x) == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(x)) + 1
+    starts = np.concatenate([[0], cuts])
+    ends = np.concatenate([cuts, [len(x)]])
+    return [(x[s], s, e) for s, e in zip(starts, ends)]
+
+
+def _flush(tmp: Path, batch, spec, written: bool, source: str, extra) -> bool:
+    if not written:
+        F.write_dataset(tmp, batch, spec, source=source,
+                        extra_meta={"lerobot_info": {k: extra.get(k) for k in
+                                                     ("codebase_version", "robot_type", "fps")}})
+    else:
+        F.append_episodes(tmp, batch)
+    return True
+
+
+def _replace(tmp: Path, dst: Path) -> None:
+    if dst.exists():
+        trash = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(dst, trash)
+        os.rename(tmp, dst)
+        shutil.rmtree(trash)
+    else:
+        os.rename(tmp, dst)
+
+
+# ---------------------------------------------------------------------------------------------
+# export
+
+
+def _encode_video(path: Path, frames_iter, fps: float, hw, codec: str, crf: int) -> int:
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = 0
+    with av.open(str(path), "w") as out:
+        stream = out.add_stream(codec, rate=int(round(fps)) if float(fps).is_integer() else fps)
+        stream.height, stream.width = hw
+        stream.pix_fmt = "yuv420p"
+        # Short GOPs keep per-episode seeks cheap, as lerobot's encoder does (g=2).
+        stream.options = {"crf": str(crf), "g": "2"} if codec in ("libx264", "h264") else {"g": "2"}
+        for img in frames_iter:
+            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+            frame.pts = n
+            for pkt in stream.encode(frame):
+                out.mux(pkt)
+            n += 1
+        for pkt in stream.encode():
+            out.mux(pkt)
+    return n
+
+
+def _stats(x: np.ndarray) -> dict:
+    x = np.asarray(x, np.float64)
+    return {
+        "mean": x.mean(0).tolist(), "std": x.std(0).tolist(), "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(), "q01": np.quantile(x, 0.01, 0).tolist(),
+        "q99": np.quantile(x, 0.99, 0).tolist(), "count": [int(len(x))],
+    }
+
+
+def export_lerobot(
+    src,
+    dst,
+    task: str = "",
+    frames_per_file: int = 50_000,
+    codec: str = "libx264",
+    crf: int = 18,
+    overwrite: bool = False,
+) -> Path:
+    """Export a native dataset to LeRobot v3.0 at `dst` (built in a temp dir, then renamed).
+
+    Consecutive episodes share one data parquet and one mp4 per camera until a file holds
+    `frames_per_file` frames. Videos are H.264 (yuv420p, crf `crf`): lossy, so images come back
+    close but not bit-exact. Per-episode meta travels in the episodes table (column
+    'jaxact/meta'), the spec in info.json ('jaxact_spec').
+    """
+    _pa()  # fail early if pyarrow is missing
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    ds = F.open_dataset(src)
+    dst = Path(dst)
+    if dst.exists() and not overwrite:
+        raise ValueError(f"export: {dst} already exists (pass --overwrite)")
+    spec = ds.spec
+    cam_keys = [IMAGE_PREFIX + c for c in spec.cameras] if ds.stores_images else []
+    tmp = dst.parent / f".{dst.name}.export-{uuid.uuid4().hex[:8]}"
+    try:
+        # Group consecutive episodes into files.
+        groups, cur, n = [], [], 0
+        for e in range(ds.num_episodes):
+            L = int(ds.episode_lengths[e])
+            if cur and n + L > frames_per_file:
+                groups.append(cur)
+                cur, n = [], 0
+            cur.append(e)
+            n += L
+        groups.append(cur)
+        chunks_size = 1000
+        ep_rows, index0 = [], 0
+        lowdim = {STATE_KEY: [], ACTION_KEY: []}
+        if spec.has_ft:
+            lowdim[FT_KEYS[0]] = []
+        for gi, group in enumerate(groups):
+            ci, fi = divmod(gi, chunks_size)
+            cols: dict[str, list] = {k: [] for k in lowdim}
+            cols.update({"timestamp": [], "frame_index": [], "episode_index": [], "index": [],
+                         "task_index": []})
+            t0 = 0  # frame offset of each episode inside this group's videos
+            for e in group:
+                ep = ds.episode(e)
+                L = len(ep["state"])
+                cols[STATE_KEY].append(np.asarray(ep["state"]))
+                cols[ACTION_KEY].append(np.asarray(ep["action"]))
+                if spec.has_ft:
+                    cols[FT_KEYS[0]].append(np.asarray(ep["ft"]))
+                cols["timestamp"].append(np.arange(L, dtype=np.float32) / np.float32(ds.fps))
+                cols["frame_index"].append(np.arange(L, dtype=np.int64))
+                cols["episode_index"].append(np.full(L, e, np.int64))
+                cols["index"].append(np.arange(index0, index0 + L, dtype=np.int64))
+                cols["task_index"].append(np.zeros(L, np.int64))
+                row = {
+                    "episode_index": e, "tasks": [task], "length": L,
+                    "data/chunk_index": ci, "data/file_index": fi,
+                    "dataset_from_index": index0, "dataset_to_index": index0 + L,
+                    "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
+                    JAXACT_META_COLUMN: json.dumps(ep["meta"]),
+                }
+                for key in cam_keys:
+                    row.update({
+                        f"videos/{key}/chunk_index": ci, f"videos/{key}/file_index": fi,
+                        f"videos/{key}/from_timestamp": t0 / ds.fps,
+                        f"videos/{key}/to_timestamp": (t0 + L) / ds.fps,
+                    })
+                ep_rows.append(row)
+                index0 += L
+                t0 += L
+            for k in lowdim:
+                lowdim[k].append(np.concatenate(cols[k]))
+            arrays = {}
+            for k, v in cols.items():
+                a = np.concatenate(v)
+                if a.ndim == 2:
+                    arrays[k] = pa.FixedSizeListArray.from_arrays(
+                        pa.array(a.astype(np.float32).reshape(-1)), a.shape[1])
+                else:
+                    arrays[k] = pa.array(a)
+            f = tmp / DATA_PATH.format(chunk_index=ci, file_index=fi)
+            f.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(pa.table(arrays), f)
+            for cam, key in zip(spec.cameras, cam_keys):
+                frames = (img for e in group for img in ds.episode(e)["images"][cam])
+                _encode_video(tmp / VIDEO_PATH.format(video_key=key, chunk_index=ci, file_index=fi),
+                              frames, ds.fps, ds.image_shape, codec, crf)
+        ep_table = pa.Table.from_pylist(ep_rows)
+        f = tmp / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        f.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(ep_table, f)
+        pq.write_table(pa.table({"task": [task], "task_index": pa.array([0], pa.int64())}),
+                       tmp / "meta" / "tasks.parquet")
+        features: dict[str, Any] = {
+            STATE_KEY: {"dtype": "float32", "shape": [spec.state_dim], "names": list(spec.joint_names)},
+            ACTION_KEY: {"dtype": "float32", "shape": [spec.action_dim], "names": list(spec.joint_names)},
+        }
+        if spec.has_ft:
+            features[FT_KEYS[0]] = {"dtype": "float32", "shape": [FT_DIM],
+                                    "names": ["fx", "fy", "fz", "tx", "ty", "tz"]}
+        for key in cam_keys:
+            h, w = ds.image_shape
+            features[key] = {
+                "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
+                "info": {"video.height": h, "video.width": w, "video.codec": codec,
+                         "video.pix_fmt": "yuv420p", "video.is_depth_map": False,
+                         "video.fps": ds.fps, "video.channels": 3, "has_audio": False},
+            }
+        for k, shape in (("timestamp", "float32"), ("frame_index", "int64"),
+                         ("episode_index", "int64"), ("index", "int64"), ("task_index", "int64")):
+            features[k] = {"dtype": shape, "shape": [1], "names": None}
+        info = {
+            "codebase_version": CODEBASE_VERSION, "robot_type": "jaxact",
+            "total_episodes": ds.num_episodes, "total_frames": ds.num_frames, "total_tasks": 1,
+            "chunks_size": chunks_size, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500, "fps": ds.fps,
+            "splits": {"train": f"0:{ds.num_episodes}"},
+            "data_path": DATA_PATH, "video_path": VIDEO_PATH if cam_keys else None,
+            "features": features, "jaxact_spec": spec.to_dict(),
+        }
+        stats = {k: _stats(np.concatenate(v)) for k, v in lowdim.items()}
+        (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+        (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
+        _replace(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dst
