@@ -85,6 +85,10 @@ def test_append_makes_a_new_version_and_keeps_the_old(tmp_path):
     out = np.empty((7, 4, 4, 3), np.uint8)
     img.take(rows[:, 0], out=out)
     np.testing.assert_array_equal(out, allimg[rows[:, 0]])
+    strided = np.zeros((7, 2, 4, 4, 3), np.uint8)  # the pipeline's (B, n_cam, ...) buffer
+    img.copy_rows(rows[:, 0], strided[:, 1])
+    np.testing.assert_array_equal(strided[:, 1], allimg[rows[:, 0]])
+    assert not strided[:, 0].any()
 
 
 def test_failed_append_leaves_the_dataset_untouched(tmp_path):

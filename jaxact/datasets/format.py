@@ -320,6 +320,20 @@ class Column:
             dst[sel] = self.arrays[p][flat[sel] - self.offsets[p]]
         return out
 
+    def copy_rows(self, rows: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """out[i] = row rows[i], one copy per row straight into `out` (which may be strided).
+
+        For large rows (images) this beats fancy indexing, which gathers into a temporary
+        first; it is how the pipeline fills its (B, n_cam, H, W, 3) buffer without a transpose.
+        """
+        rows = np.asarray(rows).reshape(-1)
+        part = np.searchsorted(self.offsets, rows, side="right") - 1
+        local = rows - self.offsets[part]
+        arrays = self.arrays
+        for i in range(rows.size):
+            out[i] = arrays[part[i]][local[i]]
+        return out
+
     def slice(self, start: int, stop: int) -> np.ndarray:
         p = int(np.searchsorted(self.offsets, start, side="right") - 1)
         return self.arrays[p][start - self.offsets[p] : stop - self.offsets[p]]

@@ -215,15 +215,18 @@ class BatchPipeline:
         elif self.image_shape is not None:
             cams = self.spec.cameras
             h, w = self.image_shape
-            # Camera-major so every camera's gather writes one contiguous block.
-            buf = np.empty((len(cams), self.batch_size, h, w, 3), np.uint8)
+            buf = np.empty((self.batch_size, len(cams), h, w, 3), np.uint8)
             cols = [self.ds.columns[f"images/{c}"] for c in cams]
+
+            def fill(i):
+                cols[i].copy_rows(row, buf[:, i])
+
             if self._pool is not None and len(cams) > 1:
-                list(self._pool.map(lambda i: cols[i].take(row, out=buf[i]), range(len(cams))))
+                list(self._pool.map(fill, range(len(cams))))
             else:
-                for i, col in enumerate(cols):
-                    col.take(row, out=buf[i])
-            out["images_cam_major"] = buf
+                for i in range(len(cams)):
+                    fill(i)
+            out["images"] = buf
         return out
 
     # ------------------------------------------------------------------------------------
@@ -248,8 +251,8 @@ class BatchPipeline:
             out["ft"] = jnp.zeros((s.shape[0], 0), jnp.float32)
         if "sim" in h:
             images = self.render_fn(h["sim"])
-        elif "images_cam_major" in h:
-            images = jnp.swapaxes(h["images_cam_major"], 0, 1)
+        elif "images" in h:
+            images = h["images"]
         else:
             images = None
         if images is not None:
