@@ -1,0 +1,106 @@
+"""Arm kinematics on MJX: the grasp point's pose and damped-least-squares IK (jit/vmap-able).
+
+The scripted expert and the tests use these to turn Cartesian grasp-point targets into joint
+targets. Only MJX kinematics run (no collision, no dynamics), so an IK solve is cheap; the rail
+joints stay where they are unless `use_rails=True` (the paper's episodes barely move X).
+
+```python
+from sims import kinematics as kin
+pos, mat = kin.tcp_pose(env, model, qpos)
+q = kin.solve_ik(env, model, qpos, target_pos, target_mat)   # full qpos with new arm joints
+R = kin.grasp_frame(down=(0, 0, -1), fingers=(0, 1, 0))         # hand orientation helper
+```
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+
+def _kinematics(model: mjx.Model, qpos: jax.Array) -> mjx.Data:
+    data = mjx.make_data(model).replace(qpos=qpos)
+    return mjx.com_pos(model, mjx.kinematics(model, data))
+
+
+def tcp_pose(env, model: mjx.Model, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """World position (3,) and rotation matrix (3, 3) of the grasp point between the pads."""
+    d = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
+    return d.site_xpos[env.tcp_site_id], d.site_xmat[env.tcp_site_id]
+
+
+def grasp_frame(approach, fingers) -> jax.Array:
+    """Hand rotation whose z (approach direction) is `approach` and whose y (the fingers' closing
+    axis) is `fingers` made orthogonal to it. Columns are the hand's axes in world frame."""
+    z = jnp.asarray(approach, jnp.float32)
+    z = z / jnp.linalg.norm(z)
+    y = jnp.asarray(fingers, jnp.float32)
+    y = y - (y @ z) * z
+    y = y / jnp.linalg.norm(y)
+    return jnp.stack([jnp.cross(y, z), y, z], axis=1)
+
+
+def rotation_error(mat: jax.Array, target: jax.Array) -> jax.Array:
+    """Axis-angle-like error (3,) that rotates `mat` towards `target` (small-angle exact)."""
+    return 0.5 * (jnp.cross(mat[:, 0], target[:, 0]) + jnp.cross(mat[:, 1], target[:, 1])
+                  + jnp.cross(mat[:, 2], target[:, 2]))
+
+
+def solve_ik(env, model: mjx.Model, qpos: jax.Array, target_pos: jax.Array,
+             target_mat: jax.Array | None = None, iters: int = 40, damping: float = 0.05,
+             rot_weight: float = 0.3, max_step: float = 0.2, use_rails: bool = False) -> jax.Array:
+    """Damped least squares on the MJX Jacobian of the grasp point.
+
+    Returns the full qpos with the arm joints (and the rails if `use_rails`) moved so the grasp
+    point reaches `target_pos` (and orientation `target_mat`, if given). Joint limits are
+    respected by clipping after every iteration; `max_step` bounds each iteration's joint change
+    (rad or m) so far targets are approached along a well-conditioned path.
+    """
+    dofs = env.dof_ids[:9] if use_rails else env.arm_dof_ids
+    qids = env.qpos_ids[:9] if use_rails else env.qpos_ids[2:9]
+    lo = jnp.asarray(env.mj_model.jnt_range[env.joint_ids[:9] if use_rails else env.joint_ids[2:9], 0])
+    hi = jnp.asarray(env.mj_model.jnt_range[env.joint_ids[:9] if use_rails else env.joint_ids[2:9], 1])
+    body = env.hand_body_id
+
+    def body_fn(_, q):
+        d = _kinematics(model, q)
+        pos, mat = d.site_xpos[env.tcp_site_id], d.site_xmat[env.tcp_site_id]
+        jacp, jacr = mjx.jac(model, d, pos, body)
+        err = target_pos - pos
+        jac = jacp[dofs].T
+        if target_mat is not None:
+            err = jnp.concatenate([err, rot_weight * rotation_error(mat, target_mat)])
+            jac = jnp.concatenate([jac, rot_weight * jacr[dofs].T], axis=0)
+        jjt = jac @ jac.T + damping**2 * jnp.eye(jac.shape[0])
+        dq = jac.T @ jnp.linalg.solve(jjt, err)
+        dq = dq * jnp.minimum(1.0, max_step / (jnp.max(jnp.abs(dq)) + 1e-9))
+        return q.at[qids].set(jnp.clip(q[qids] + dq, lo, hi))
+
+    return jax.lax.fori_loop(0, iters, body_fn, qpos)
+
+
+def solve_ik_numpy(mj_model, qpos, site_id: int, qpos_ids, dof_ids, target_pos, target_mat,
+                   iters: int = 200, damping: float = 0.05, rot_weight: float = 0.3):
+    """The same damped least squares with MuJoCo C (host side, for constants such as the home
+    pose, computed once without compiling anything)."""
+    import mujoco
+    import numpy as np
+
+    data = mujoco.MjData(mj_model)
+    q = np.array(qpos, np.float64)
+    jnt = mj_model.dof_jntid[np.asarray(dof_ids)]
+    lo, hi = mj_model.jnt_range[jnt, 0], mj_model.jnt_range[jnt, 1]
+    jacp, jacr = np.zeros((3, mj_model.nv)), np.zeros((3, mj_model.nv))
+    for _ in range(iters):
+        data.qpos[:] = q
+        mujoco.mj_kinematics(mj_model, data)
+        mujoco.mj_comPos(mj_model, data)
+        pos, mat = data.site_xpos[site_id], data.site_xmat[site_id].reshape(3, 3)
+        mujoco.mj_jacSite(mj_model, data, jacp, jacr, site_id)
+        err = np.concatenate([target_pos - pos, rot_weight * np.asarray(rotation_error(mat, target_mat))])
+        jac = np.concatenate([jacp[:, dof_ids], rot_weight * jacr[:, dof_ids]])
+        dq = jac.T @ np.linalg.solve(jac @ jac.T + damping**2 * np.eye(6), err)
+        dq *= min(1.0, 0.2 / (np.abs(dq).max() + 1e-12))
+        q[qpos_ids] = np.clip(q[qpos_ids] + dq, lo, hi)
+    return q
