@@ -158,6 +158,11 @@ def test_native_to_lerobot_to_native_round_trip(tmp_path):
     info = json.loads((tmp_path / "lr/meta/info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["total_frames"] == src.num_frames
     assert len(list((tmp_path / "lr/data").glob("chunk-*/file-*.parquet"))) >= 2
+    stats = json.loads((tmp_path / "lr/meta/stats.json").read_text())
+    np.testing.assert_allclose(stats["observation.state"]["mean"],
+                               np.concatenate([e["state"] for e in eps]).mean(0), rtol=1e-5)
+    cam = stats["observation.images.wrist"]
+    assert np.shape(cam["mean"]) == (3, 1, 1) and 0 <= np.min(cam["min"]) <= np.max(cam["max"]) <= 1
     assert cli(["import-lerobot", str(tmp_path / "lr"), str(tmp_path / "n2")]) == 0
     back = jd.open_dataset(tmp_path / "n2")
     assert back.spec == GHOST  # names from the features, rails from the jaxact export

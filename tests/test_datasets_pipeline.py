@@ -141,10 +141,18 @@ def test_batch_is_a_pure_function_of_seed_and_step(eps_pipe, dataset, split):
         want = eps_pipe.batch(step)
         for k in want:
             np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)
-    other = jd.BatchPipeline(dataset, episodes=split[0], chunk=CHUNK, batch_size=BATCH, seed=1,
-                             stats=eps_pipe.stats)
+    other = _pipe(dataset, split[0], "eps", seed=1, stats=eps_pipe.stats)
     rows = lambda p: dataset.episode_starts[p.sample_indices(3)[0]] + p.sample_indices(3)[1]  # noqa
     assert not np.array_equal(rows(eps_pipe), rows(other))  # another seed, another data order
+
+
+def test_batch_without_images(eps_pipe, dataset, split):
+    lean = _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, load_images=False)
+    assert "images" not in lean.host_batch(2)
+    a, b = jax.device_get(lean.batch(2)), jax.device_get(eps_pipe.batch(2))
+    assert "images" not in a
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_sampling_is_uniform_over_frames(eps_pipe, dataset, split):

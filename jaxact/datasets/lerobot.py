@@ -274,6 +274,14 @@ def import_lerobot(
             if video_keys:
                 ep["images"] = {}
                 for key, cam in zip(video_keys, cam_names):
+                    need = [f"videos/{key}/{c}" for c in
+                            ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
+                    lacking = [c for c in need if row.get(c) is None]
+                    if lacking:
+                        raise ValueError(
+                            f"{src / 'meta' / 'episodes'}: episode {e} lacks {lacking} (expected "
+                            f"the v3.0 video index of every camera)"
+                        )
                     vpath = src / info.get("video_path", VIDEO_PATH).format(
                         video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
                         file_index=int(row[f"videos/{key}/file_index"]))
@@ -378,6 +386,19 @@ def _stats(x: np.ndarray) -> dict:
         "max": x.max(0).tolist(), "q01": np.quantile(x, 0.01, 0).tolist(),
         "q99": np.quantile(x, 0.99, 0).tolist(), "count": [int(len(x))],
     }
+
+
+def _image_stats(ds, cam_keys, max_frames: int = 2000) -> dict:
+    """LeRobot's per-camera stats: channel-wise over [0, 1] pixels, shaped (3, 1, 1)."""
+    out = {}
+    rows = np.linspace(0, ds.num_frames - 1, min(max_frames, ds.num_frames)).astype(np.int64)
+    for key in cam_keys:
+        cam = key[len(IMAGE_PREFIX):]
+        px = ds.columns[f"images/{cam}"].take(rows).reshape(-1, 3).astype(np.float64) / 255.0
+        out[key] = {k: np.asarray(v).reshape(3, 1, 1).tolist() for k, v in (
+            ("mean", px.mean(0)), ("std", px.std(0)), ("min", px.min(0)), ("max", px.max(0)))}
+        out[key]["count"] = [int(len(rows))]
+    return out
 
 
 def export_lerobot(
@@ -508,6 +529,7 @@ def export_lerobot(
             "features": features, "jaxact_spec": spec.to_dict(),
         }
         stats = {k: _stats(np.concatenate(v)) for k, v in lowdim.items()}
+        stats.update(_image_stats(ds, cam_keys))
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
         (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
         _replace(tmp, dst)

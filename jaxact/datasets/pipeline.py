@@ -65,6 +65,9 @@ class BatchPipeline:
     split's, for a validation pipeline, or a checkpoint's `meta()["stats"]` JSON);
     `stats_samples` caps how many (episode, t) samples the action statistics use (a seeded
     uniform subset beyond it; state and F/T statistics always use every frame of the split).
+    `load_images=False` leaves "images" out of the batch (e.g. when backbone features come
+    from a cache keyed by the batch's episode_index/frame_index), saving the gather and copy;
+    `threads` gather the cameras of a batch in parallel.
     """
 
     def __init__(
@@ -82,6 +85,7 @@ class BatchPipeline:
         stats: Mapping[str, normalize.Stats] | str | None = None,
         stats_samples: int = 20000,
         threads: int = 4,
+        load_images: bool = True,
     ):
         self.ds = ds
         self.spec = ds.spec
@@ -107,22 +111,21 @@ class BatchPipeline:
         self.seed = int(seed)
         self.augment = AugmentConfig.make(augment)
         self.render_fn = render_fn
+        self.load_images = bool(load_images)
         self._lengths = ds.episode_lengths[self.episodes]
         self._cum = np.cumsum(self._lengths)
         self.num_frames = int(self._cum[-1])
         self._pool = concurrent.futures.ThreadPoolExecutor(max(1, threads)) if threads else None
 
-        with warnings.catch_warnings():
-            warnings.simplefilter("always")
-            short = self.episodes[self._lengths < self.chunk]
-            if short.size:
-                warnings.warn(
-                    f"{where}: {short.size} episode(s) shorter than the action chunk "
-                    f"({self.chunk} steps), e.g. episode {int(short[0])} with "
-                    f"{int(ds.episode_lengths[short[0]])} frames; their chunks are padded "
-                    f"(action_mask False past the end)",
-                    stacklevel=2,
-                )
+        short = self.episodes[self._lengths < self.chunk]
+        if short.size:
+            warnings.warn(
+                f"{where}: {short.size} episode(s) shorter than the action chunk "
+                f"({self.chunk} steps), e.g. episode {int(short[0])} with "
+                f"{int(ds.episode_lengths[short[0]])} frames; their chunks are padded "
+                f"(action_mask False past the end)",
+                stacklevel=2,
+            )
 
         self.image_shape = self._image_shape(where)
         V.check_image_size(self.image_shape, image_size, where)
@@ -208,7 +211,9 @@ class BatchPipeline:
         out["episode_index"] = ep.astype(np.int32)
         out["frame_index"] = t.astype(np.int32)
         row = self.ds.episode_starts[ep] + t
-        if self.render_fn is not None:
+        if not self.load_images:
+            pass
+        elif self.render_fn is not None:
             sim = {k: self.ds.columns[f"sim/{k}"].take(row) for k in self.ds.sim_keys}
             sim.update({k: col.take(ep) for k, col in self.ds.sim_episode.items()})
             out["sim"] = sim
