@@ -155,6 +155,18 @@ def test_batch_without_images(eps_pipe, dataset, split):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+def test_sharded_batch_equals_unsharded(eps_pipe, dataset, split):
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+    mesh = Mesh(np.array(jax.devices()), ("data",))
+    sharding = NamedSharding(mesh, P("data"))
+    sharded = _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, sharding=sharding)
+    got, want = sharded.batch(1), eps_pipe.batch(1)
+    for k in want:
+        assert got[k].sharding.is_equivalent_to(sharding, got[k].ndim), k
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(want[k]), err_msg=k)
+
+
 def test_sampling_is_uniform_over_frames(eps_pipe, dataset, split):
     counts = np.zeros(dataset.num_episodes)
     steps = 300

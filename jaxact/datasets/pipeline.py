@@ -67,7 +67,10 @@ class BatchPipeline:
     uniform subset beyond it; state and F/T statistics always use every frame of the split).
     `load_images=False` leaves "images" out of the batch (e.g. when backbone features come
     from a cache keyed by the batch's episode_index/frame_index), saving the gather and copy;
-    `threads` gather the cameras of a batch in parallel.
+    `threads` gather the cameras of a batch in parallel. `sharding` (e.g.
+    `NamedSharding(mesh, P("data"))` over this host's devices) places every batch array split
+    along its leading (batch) axis: host arrays go straight to their devices, and the outputs
+    come out sharded the same way (batch_size must divide evenly).
     """
 
     def __init__(
@@ -86,6 +89,7 @@ class BatchPipeline:
         stats_samples: int = 20000,
         threads: int = 4,
         load_images: bool = True,
+        sharding: "jax.sharding.Sharding | None" = None,
     ):
         self.ds = ds
         self.spec = ds.spec
@@ -109,6 +113,8 @@ class BatchPipeline:
         self.encoding = encodings.get(encoding, self.spec.rail_dims)
         self.chunk, self.batch_size, self.norm_mode = int(chunk), int(batch_size), norm_mode
         self.seed = int(seed)
+        if self.seed < 0:
+            raise ValueError(f"{where}: seed must be >= 0, got {seed}")
         self.augment = AugmentConfig.make(augment)
         self.render_fn = render_fn
         self.load_images = bool(load_images)
@@ -143,7 +149,11 @@ class BatchPipeline:
                          ("ft", self.spec.ft_dim)):
                 if k in self.stats and self.stats[k].dim != d:
                     raise ValueError(f"{where}: stats[{k!r}] is {self.stats[k].dim}-D, expected {d}")
-        self._device_fn = jax.jit(self._device_batch)
+        self.sharding = sharding
+        if sharding is None:
+            self._device_fn = jax.jit(self._device_batch)
+        else:
+            self._device_fn = jax.jit(self._device_batch, out_shardings=sharding)
 
     # ------------------------------------------------------------------------------------
     # images
@@ -267,9 +277,14 @@ class BatchPipeline:
     def _key(self, step: int):
         return jax.random.fold_in(jax.random.PRNGKey(self.seed), int(step))
 
+    def _to_device(self, host: dict, step: int) -> dict:
+        if self.sharding is not None:
+            host = jax.device_put(host, self.sharding)
+        return self._device_fn(host, self._key(step))
+
     def batch(self, step: int) -> dict[str, jnp.ndarray]:
         """The batch of `step` (device arrays); see the module docstring for the keys."""
-        return self._device_fn(self.host_batch(step), self._key(step))
+        return self._to_device(self.host_batch(step), step)
 
     def iterate(self, start: int = 0, stop: int | None = None, prefetch: int = 2) -> Iterator:
         """Yield (step, batch) from `start`, gathering up to `prefetch` host batches ahead."""
@@ -281,7 +296,7 @@ class BatchPipeline:
                 while len(pending) <= prefetch and (stop is None or step + len(pending) < stop):
                     pending.append(pool.submit(self.host_batch, step + len(pending)))
                 host = pending.pop(0).result()
-                yield step, self._device_fn(host, self._key(step))
+                yield step, self._to_device(host, step)
                 step += 1
         finally:
             for f in pending:
