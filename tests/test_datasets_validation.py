@@ -166,6 +166,8 @@ def test_array_file_with_wrong_shape(tmp_path):
 def test_empty_dataset(tmp_path):
     _write_fails(tmp_path, [], r"write_dataset: empty dataset \(expected at least one episode\)")
     ds = jd.write_dataset(tmp_path / "d", _eps(), GHOST)
+    with pytest.raises(ValueError, match=r"append_episodes: no episodes given"):
+        jd.append_episodes(tmp_path / "d", [])
     f = tmp_path / "d" / "v000001" / "meta.json"
     meta = json.loads(f.read_text())
     meta["episodes"] = []
@@ -174,6 +176,7 @@ def test_empty_dataset(tmp_path):
         jd.open_dataset(tmp_path / "d")
     with pytest.raises(ValueError, match=r"empty episode list"):
         jd.BatchPipeline(ds, episodes=[], chunk=2, batch_size=2)
+
 
 
 def test_not_a_dataset(tmp_path):

@@ -53,7 +53,10 @@ def _check_episodes(episodes, spec: RobotSpec, layout: Mapping[str, Any] | None)
     """Validate every episode before anything is written; returns the normalised episodes."""
     episodes = list(episodes)
     if not episodes:
-        raise ValueError("write_dataset: empty dataset (expected at least one episode)")
+        raise ValueError(
+            "write_dataset: empty dataset (expected at least one episode)" if layout is None
+            else "append_episodes: no episodes given (expected at least one)"
+        )
     image_shape = layout["image_shape"] if layout else None
     sim = layout["sim"] if layout else None
     sim_ep = layout["sim_episode"] if layout else None
