@@ -152,3 +152,22 @@ def test_sim_groups_round_trip(tmp_path):
         np.testing.assert_array_equal(got["sim_episode"]["layout"], e["sim_episode"]["layout"])
     ds = jd.append_episodes(tmp_path / "d", eps[:1])
     np.testing.assert_array_equal(ds.sim_episode["layout"].take(np.array([3, 1])), [[0, 0], [1, 2]])
+
+
+def test_validate_and_info_commands(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    from jaxact.datasets.__main__ import main as cli
+
+    jd.write_dataset(tmp_path / "d", make_episodes(3, length=(4, 6), image_shape=(4, 4)), GHOST,
+                     source="cli-test")
+    assert cli(["validate", str(tmp_path / "d")]) == 0
+    assert "ok: Dataset(" in capsys.readouterr().out
+    out = subprocess.run([sys.executable, "-m", "jaxact.datasets", "info", str(tmp_path / "d")],
+                         capture_output=True, text=True, check=True).stdout
+    info = json.loads(out)
+    assert info["episodes"] == 3 and info["source"] == "cli-test" and info["image_shape"] == [4, 4]
+    assert info["spec"] == GHOST.to_dict()
+    assert cli(["validate", str(tmp_path / "nope")]) == 2
+    assert "not a dataset directory" in capsys.readouterr().err
