@@ -192,6 +192,9 @@ def test_import_errors_name_the_file_and_key(tmp_path, capsys):
     # A dataset not exported by jaxact must name its rails.
     with pytest.raises(ValueError, match=r"info.json: which state dims are rails"):
         L.import_lerobot(tmp_path / "lr", tmp_path / "n", rail_dims=None)
+    with pytest.raises(ValueError, match=r"info.json: features lack 'observation.joints'"):
+        L.import_lerobot(tmp_path / "lr", tmp_path / "n", rail_dims=[0],
+                         state_key="observation.joints")
     ds = L.import_lerobot(tmp_path / "lr", tmp_path / "n", rail_dims=[0])
     assert not ds.spec.has_ft and ds.spec.cameras == ("front",)
     # Unknown codebase version and a missing feature.

@@ -1,6 +1,7 @@
 """`python -m jaxact.datasets COMMAND ...`: import, export, validate and describe datasets.
 
     import-lerobot SRC DST [--rail-dims 0,1] [--cameras a,b] [--ft-key K] [--image-size H,W]
+                   [--state-key observation.state] [--action-key action]
     import-hdf5    SRC DST --rail-dims 0,1 [--fps 50] [--joint-names ...] [--image-size H,W]
     export-lerobot SRC DST [--task TEXT] [--crf 18]
     validate       DIR
@@ -44,6 +45,8 @@ def main(argv=None) -> int:
                     help="state dims that are rails, e.g. 0,1 (read from a jaxact export if absent)")
     lr.add_argument("--cameras", type=_names, default=None, help="camera names to keep")
     lr.add_argument("--ft-key", default=None, help="feature holding the 6-D wrist F/T")
+    lr.add_argument("--state-key", default="observation.state")
+    lr.add_argument("--action-key", default="action")
     lr.add_argument("--image-size", type=_size, default=None, help="resize frames to H,W")
     lr.add_argument("--overwrite", action="store_true")
 
@@ -75,7 +78,8 @@ def main(argv=None) -> int:
             from jaxact.datasets.lerobot import import_lerobot
 
             ds = import_lerobot(a.src, a.dst, a.rail_dims, cameras=a.cameras, ft_key=a.ft_key,
-                                image_size=a.image_size, overwrite=a.overwrite)
+                                image_size=a.image_size, overwrite=a.overwrite,
+                                state_key=a.state_key, action_key=a.action_key)
             print(ds)
         elif a.cmd == "import-hdf5":
             from jaxact.datasets.hdf5 import import_hdf5

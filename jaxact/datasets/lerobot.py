@@ -155,12 +155,14 @@ def import_lerobot(
     image_size: tuple[int, int] | None = None,
     episodes_per_part: int = 64,
     overwrite: bool = False,
+    state_key: str = STATE_KEY,
+    action_key: str = ACTION_KEY,
 ) -> F.Dataset:
     """Import a LeRobot v3.0 dataset directory into a native dataset at `dst`.
 
-    observation.state -> state, action -> action, the first of FT_KEYS present (or `ft_key`) ->
-    ft, every `observation.images.<cam>` video feature (or only `cameras`) -> images/<cam>.
-    `rail_dims` names the rail components of the state. The import is built in a temporary
+    `state_key` (observation.state) -> state, `action_key` (action) -> action, the first of
+    FT_KEYS present (or `ft_key`) -> ft, every `observation.images.<cam>` video feature (or
+    only `cameras`) -> images/<cam>. `rail_dims` names the rail components of the state. The import is built in a temporary
     directory (episodes_per_part episodes per part, so memory stays bounded) and renamed into
     place when complete.
     """
@@ -169,14 +171,14 @@ def import_lerobot(
     info_file = src / "meta" / "info.json"
     feats = info["features"]
     fps = float(info["fps"])
-    for key in (STATE_KEY, ACTION_KEY):
+    for key in (state_key, action_key):
         if key not in feats:
             raise ValueError(f"{info_file}: features lack {key!r} (found {sorted(feats)})")
-    dim = int(np.prod(feats[STATE_KEY]["shape"]))
-    adim = int(np.prod(feats[ACTION_KEY]["shape"]))
+    dim = int(np.prod(feats[state_key]["shape"]))
+    adim = int(np.prod(feats[action_key]["shape"]))
     if adim != dim:
         raise ValueError(
-            f"{info_file}, key 'action': {adim}-D, expected {dim}-D like observation.state "
+            f"{info_file}, key {action_key!r}: {adim}-D, expected {dim}-D like {state_key!r} "
             f"(jaxact actions are target joint positions)"
         )
     if rail_dims is None:
@@ -214,7 +216,7 @@ def import_lerobot(
             f"(a dataset shares one image size)"
         )
     spec = RobotSpec(
-        joint_names=tuple(_feature_names(feats[STATE_KEY], dim, "joint_")),
+        joint_names=tuple(_feature_names(feats[state_key], dim, "joint_")),
         rail_dims=rails,
         cameras=tuple(cam_names),
         fps=fps,
@@ -231,7 +233,7 @@ def import_lerobot(
         raise ValueError(f"{src / 'meta' / 'episodes'}: no episodes (empty dataset)")
     if not data_files:
         raise ValueError(f"{src / 'data'}: no chunk-*/file-*.parquet (expected the frame tables)")
-    cols = [STATE_KEY, ACTION_KEY, "episode_index", "frame_index"] + ([ft_key] if ft_key else [])
+    cols = [state_key, action_key, "episode_index", "frame_index"] + ([ft_key] if ft_key else [])
     for f in data_files:
         names = set(_pa()[1].read_schema(f).names)
         missing = [c for c in cols if c not in names]
@@ -267,8 +269,8 @@ def import_lerobot(
                 )
             if not np.array_equal(fr_col[a:b], np.arange(b - a)):
                 raise ValueError(f"{where_data}: episode {e}, key 'frame_index' is not 0..{b - a - 1}")
-            ep = {"state": arrays[STATE_KEY][a:b].astype(np.float32),
-                  "action": arrays[ACTION_KEY][a:b].astype(np.float32)}
+            ep = {"state": arrays[state_key][a:b].astype(np.float32),
+                  "action": arrays[action_key][a:b].astype(np.float32)}
             if ft_key:
                 ep["ft"] = arrays[ft_key][a:b].astype(np.float32)
             if video_keys:
