@@ -1,0 +1,168 @@
+"""Vision backbones: output shapes, DINOv2 safetensors loading, position interpolation."""
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxact.models import backbones as B
+
+
+def _shape(module, hw, n=2):
+    x = jax.ShapeDtypeStruct((n, hw, hw, 3), jnp.float32)
+    variables = jax.eval_shape(module.init, jax.random.PRNGKey(0), x)
+    return jax.eval_shape(module.apply, variables, x).shape
+
+
+@pytest.mark.parametrize("hw", [32, 64, 224])
+def test_resnet18_and_small_cnn_shapes(hw):
+    assert _shape(B.ResNet18(), hw) == (2, hw // 32, hw // 32, 512)
+    assert _shape(B.SmallCNN(), hw) == (2, hw // 8, hw // 8, 128)
+
+
+@pytest.mark.parametrize("hw", [28, 224])
+def test_vit_s14_shape(hw):
+    assert _shape(B.DinoV2(), hw) == (2, hw // 14, hw // 14, 384)
+
+
+def test_vit_rejects_sizes_not_divisible_by_the_patch():
+    with pytest.raises(ValueError, match="divisible by 14"):
+        _shape(B.DinoV2(), 32)
+
+
+def test_resnet18_forward_is_finite_and_param_count_matches_torchvision():
+    model = B.ResNet18()
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 32, 3))
+    # rbg init: threefry init of ~60 parameter shapes takes ~10x longer to compile on CPU.
+    variables = jax.jit(model.init)(jax.random.key(0, impl="rbg"), x)
+    y = jax.jit(model.apply)(variables, x)
+    assert y.shape == (2, 1, 1, 512) and bool(jnp.isfinite(y).all())
+    # torchvision resnet18 without its fc head: 11,176,512 params; GroupNorm has the same
+    # (scale, bias) count as BatchNorm's affine params.
+    n = sum(v.size for v in jax.tree_util.tree_leaves(variables))
+    assert n == 11_176_512
+
+
+# HF facebook/dinov2-small tensor shapes (PyTorch layouts), written by the test itself.
+def _hf_shapes(depth=12, d=384, grid=37):
+    shapes = {
+        "embeddings.cls_token": (1, 1, d),
+        "embeddings.mask_token": (1, d),
+        "embeddings.position_embeddings": (1, 1 + grid * grid, d),
+        "embeddings.patch_embeddings.projection.weight": (d, 3, 14, 14),
+        "embeddings.patch_embeddings.projection.bias": (d,),
+        "layernorm.weight": (d,),
+        "layernorm.bias": (d,),
+    }
+    for i in range(depth):
+        p = f"encoder.layer.{i}"
+        for n in ("norm1", "norm2"):
+            shapes[f"{p}.{n}.weight"] = (d,)
+            shapes[f"{p}.{n}.bias"] = (d,)
+        for n in ("attention.attention.query", "attention.attention.key",
+                  "attention.attention.value", "attention.output.dense"):
+            shapes[f"{p}.{n}.weight"] = (d, d)
+            shapes[f"{p}.{n}.bias"] = (d,)
+        shapes[f"{p}.mlp.fc1.weight"] = (4 * d, d)
+        shapes[f"{p}.mlp.fc1.bias"] = (4 * d,)
+        shapes[f"{p}.mlp.fc2.weight"] = (d, 4 * d)
+        shapes[f"{p}.mlp.fc2.bias"] = (d,)
+        shapes[f"{p}.layer_scale1.lambda1"] = (d,)
+        shapes[f"{p}.layer_scale2.lambda1"] = (d,)
+    return shapes
+
+
+@pytest.fixture(scope="module")
+def dinov2_file(tmp_path_factory):
+    from safetensors.numpy import save_file
+
+    rng = np.random.default_rng(0)
+    tensors = {k: (rng.standard_normal(s) * 0.02).astype(np.float32)
+               for k, s in _hf_shapes().items()}
+    path = tmp_path_factory.mktemp("dinov2") / "model.safetensors"
+    save_file(tensors, str(path))
+    return path, tensors
+
+
+@pytest.fixture(scope="module")
+def vit_reference():
+    x = jax.ShapeDtypeStruct((1, 28, 28, 3), jnp.float32)
+    return jax.eval_shape(B.DinoV2().init, jax.random.PRNGKey(0), x)["params"]
+
+
+def test_dinov2_safetensors_round_trip_and_forward(dinov2_file, vit_reference):
+    path, tensors = dinov2_file
+    params = B.load_dinov2_safetensors(str(path), vit_reference)
+    p = params
+    # Every loaded leaf is the file's tensor, transposed from PyTorch's layout.
+    np.testing.assert_array_equal(p["embeddings"]["cls_token"], tensors["embeddings.cls_token"])
+    np.testing.assert_array_equal(p["embeddings"]["position_embeddings"],
+                                  tensors["embeddings.position_embeddings"])
+    np.testing.assert_array_equal(
+        p["embeddings"]["projection"]["kernel"],
+        tensors["embeddings.patch_embeddings.projection.weight"].transpose(2, 3, 1, 0))
+    for i in (0, 11):
+        layer, hf = p[f"layer_{i}"], f"encoder.layer.{i}"
+        np.testing.assert_array_equal(layer["attention"]["query"]["kernel"],
+                                      tensors[f"{hf}.attention.attention.query.weight"].T)
+        np.testing.assert_array_equal(layer["attention"]["out"]["bias"],
+                                      tensors[f"{hf}.attention.output.dense.bias"])
+        np.testing.assert_array_equal(layer["fc1"]["kernel"], tensors[f"{hf}.mlp.fc1.weight"].T)
+        np.testing.assert_array_equal(layer["layer_scale2"]["lambda1"],
+                                      tensors[f"{hf}.layer_scale2.lambda1"])
+        np.testing.assert_array_equal(layer["norm1"]["scale"], tensors[f"{hf}.norm1.weight"])
+    np.testing.assert_array_equal(p["layernorm"]["bias"], tensors["layernorm.bias"])
+    # Every file tensor but the (unused) mask token went somewhere: counts match.
+    n_file = sum(v.size for k, v in tensors.items() if k != "embeddings.mask_token")
+    assert sum(v.size for v in jax.tree_util.tree_leaves(params)) == n_file
+
+    x = jax.random.uniform(jax.random.PRNGKey(0), (1, 28, 28, 3))
+    y = jax.jit(B.DinoV2().apply)({"params": params}, x)
+    assert y.shape == (1, 2, 2, 384) and bool(jnp.isfinite(y).all())
+
+
+def test_dinov2_loader_names_missing_and_misshapen_keys(tmp_path, dinov2_file, vit_reference):
+    from safetensors.numpy import save_file
+
+    _, tensors = dinov2_file
+    broken = dict(tensors)
+    del broken["encoder.layer.3.mlp.fc2.bias"]
+    save_file(broken, str(tmp_path / "missing.safetensors"))
+    with pytest.raises(ValueError, match=r"missing key 'encoder\.layer\.3\.mlp\.fc2\.bias'"):
+        B.load_dinov2_safetensors(str(tmp_path / "missing.safetensors"), vit_reference)
+    broken = dict(tensors)
+    broken["layernorm.weight"] = np.zeros(100, np.float32)
+    save_file(broken, str(tmp_path / "shape.safetensors"))
+    with pytest.raises(ValueError, match="layernorm.weight"):
+        B.load_dinov2_safetensors(str(tmp_path / "shape.safetensors"), vit_reference)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="junk.safetensors"):
+        B.load_dinov2_safetensors(str(tmp_path / "junk.safetensors"), vit_reference)
+
+
+def test_bicubic_matrix_matches_cubic_convolution_properties():
+    # Same size: identity. Any size: rows are partitions of unity.
+    np.testing.assert_allclose(B.bicubic_matrix(37, 37), np.eye(37), atol=1e-6)
+    for n_in, n_out in [(37, 16), (37, 2), (4, 9)]:
+        np.testing.assert_allclose(B.bicubic_matrix(n_in, n_out).sum(1), 1.0, atol=1e-6)
+    # The kernel is symmetric: the weights at 1 - t are those at t, reversed.
+    for t in (0.1, 0.25, 0.4):
+        np.testing.assert_allclose(B._cubic_weights(1 - t), B._cubic_weights(t)[::-1], atol=1e-12)
+    # Hand-computed PyTorch weights (A = -0.75) at t = 0.25.
+    np.testing.assert_allclose(B._cubic_weights(0.25),
+                               [-0.10546875, 0.87890625, 0.26171875, -0.03515625])
+
+
+def test_position_interpolation_keeps_cls_and_resamples_grid():
+    g, d = 4, 8
+    pos = jax.random.normal(jax.random.PRNGKey(0), (1, 1 + g * g, d))
+    same = B.interpolate_positions(pos, g, g)
+    np.testing.assert_array_equal(same, pos)
+    out = B.interpolate_positions(pos, 2, 3)
+    assert out.shape == (1, 1 + 6, d)
+    np.testing.assert_array_equal(out[:, 0], pos[:, 0])
+    grid = np.asarray(pos[0, 1:]).reshape(g, g, d)
+    expect = np.einsum("ij,jkd->ikd", B.bicubic_matrix(g, 2), grid)
+    expect = np.einsum("kj,ijd->ikd", B.bicubic_matrix(g, 3), expect)
+    np.testing.assert_allclose(out[0, 1:], expect.reshape(6, d), atol=1e-5)
