@@ -171,3 +171,33 @@ def test_validate_and_info_commands(tmp_path, capsys):
     assert info["spec"] == GHOST.to_dict()
     assert cli(["validate", str(tmp_path / "nope")]) == 2
     assert "not a dataset directory" in capsys.readouterr().err
+
+
+def test_compact_and_prune(tmp_path):
+    path = tmp_path / "d"
+    eps = make_episodes(6, length=(3, 7), image_shape=(4, 4), seed=9)
+    for i, e in enumerate(eps):
+        e["sim"] = {"qpos": np.full((len(e["state"]), 2), i, np.float32)}
+        e["sim_episode"] = {"layout": np.array([i], np.int64)}
+    jd.write_dataset(path, eps[:2], GHOST)
+    for k in (2, 4):
+        jd.append_episodes(path, eps[k:k + 2])
+    v3 = jd.open_dataset(path)
+    assert v3.version == 3 and len(v3.meta["parts"]) == 3
+    ds = jd.compact_dataset(path)
+    assert ds.version == 4 and [p["name"] for p in ds.meta["parts"]] == ["p000004"]
+    for i, e in enumerate(eps):
+        _assert_episode_equal(ds.episode(i), e)
+        np.testing.assert_array_equal(ds.episode(i)["sim"]["qpos"], e["sim"]["qpos"])
+        np.testing.assert_array_equal(ds.episode(i)["sim_episode"]["layout"], [i])
+    jd.validate_dataset(path)
+    # An append after compaction gets a fresh part name.
+    ds = jd.append_episodes(path, [eps[0]])
+    assert [p["name"] for p in ds.meta["parts"]] == ["p000004", "p000005"]
+    removed = jd.prune_versions(path, keep=1)
+    assert removed == ["v000001", "v000002", "v000003", "v000004",
+                       "parts/p000001", "parts/p000002", "parts/p000003"]
+    ds = jd.open_dataset(path)
+    assert ds.num_episodes == 7 and jd.validate_dataset(path).version == 5
+    with pytest.raises(ValueError, match="version 'v000003' not found"):
+        jd.open_dataset(path, version=3)

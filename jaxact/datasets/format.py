@@ -229,6 +229,33 @@ def _write_version(root: Path, meta: dict) -> str:
     return name
 
 
+def _add_part(root: Path, checked: list[dict], spec: RobotSpec, first_episode: int) -> dict:
+    """Write `checked` as a new part under a hidden name, then rename it into parts/."""
+    taken = [int(p.name[1:]) for p in (root / PARTS_DIR).iterdir()
+             if len(p.name) == 7 and p.name[0] == "p" and p.name[1:].isdigit()]
+    name = f"p{max(taken, default=0) + 1:06d}"
+    tmp_part = root / PARTS_DIR / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    try:
+        info = _write_part(tmp_part, checked, spec, first_episode)
+        os.rename(tmp_part, root / PARTS_DIR / name)
+    except BaseException:
+        shutil.rmtree(tmp_part, ignore_errors=True)
+        raise
+    return {"name": name, "num_frames": info["num_frames"], "num_episodes": info["num_episodes"],
+            "starts": info["starts"], "lengths": info["lengths"]}
+
+
+def _commit_version(root: Path, new: dict) -> None:
+    """Write meta.json of the next version, then point CURRENT at it (atomic replace)."""
+    new["version"] = int(new["version"]) + 1
+    new["updated"] = _now()
+    new["parts"] = [{k: p[k] for k in ("name", "num_frames", "num_episodes")} for p in new["parts"]]
+    vname = _write_version(root, new)
+    tmp_current = root / f".{CURRENT_FILE}.tmp-{uuid.uuid4().hex[:8]}"
+    _fsync_write(tmp_current, vname + "\n")
+    os.replace(tmp_current, root / CURRENT_FILE)
+
+
 @contextlib.contextmanager
 def _lock(root: Path):
     lock = root / LOCK_FILE
@@ -268,26 +295,62 @@ def append_episodes(path, episodes: Sequence[Mapping[str, Any]]) -> "Dataset":
         }
         checked = _check_episodes(episodes, ds.spec, layout)
         part_index = len(meta["parts"])
-        name = f"p{part_index + 1:06d}"
-        tmp_part = root / PARTS_DIR / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
-        try:
-            info = _write_part(tmp_part, checked, ds.spec, ds.num_episodes)
-            os.rename(tmp_part, root / PARTS_DIR / name)
-        except BaseException:
-            shutil.rmtree(tmp_part, ignore_errors=True)
-            raise
+        part = _add_part(root, checked, ds.spec, ds.num_episodes)
         new = dict(meta)
-        new["version"] = meta["version"] + 1
-        new["updated"] = _now()
-        new["parts"] = meta["parts"] + [
-            {"name": name, "num_frames": info["num_frames"], "num_episodes": info["num_episodes"]}
-        ]
-        new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, info)
-        vname = _write_version(root, new)
-        tmp_current = root / f".{CURRENT_FILE}.tmp-{uuid.uuid4().hex[:8]}"
-        _fsync_write(tmp_current, vname + "\n")
-        os.replace(tmp_current, root / CURRENT_FILE)
+        new["parts"] = meta["parts"] + [part]
+        new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, part)
+        _commit_version(root, new)
     return open_dataset(root)
+
+
+def compact_dataset(path) -> "Dataset":
+    """Rewrite the live version's episodes as one part, in a new version (appends leave many).
+
+    Gathers then cost one array access per key instead of one per part. Older versions and
+    their parts stay on disk until `prune_versions`.
+    """
+    root = Path(path)
+    with _lock(root):
+        ds = open_dataset(root)
+        if len(ds.meta["parts"]) == 1:
+            return ds
+        layout = {"image_shape": ds.image_shape if ds.stores_images else None,
+                  "stores_images": ds.stores_images, "sim": None, "sim_episode": None,
+                  "first_index": 0}
+        checked = _check_episodes(list(ds.episodes()), ds.spec, layout)
+        part = _add_part(root, checked, ds.spec, 0)
+        new = dict(ds.meta)
+        new["parts"] = [part]
+        new["episodes"] = _episode_records(checked, 0, part)
+        _commit_version(root, new)
+    return open_dataset(root)
+
+
+def prune_versions(path, keep: int = 1) -> list[str]:
+    """Delete all but the newest `keep` versions and the parts only they used; returns the
+    removed names. Readers that already opened a removed version keep working (their files stay
+    mapped), but it can no longer be opened."""
+    root = Path(path)
+    if keep < 1:
+        raise ValueError(f"prune_versions: keep must be >= 1, got {keep}")
+    removed = []
+    with _lock(root):
+        current = (root / CURRENT_FILE).read_text().strip()
+        versions = sorted(p.name for p in root.iterdir()
+                          if p.is_dir() and p.name[0] == "v" and p.name[1:].isdigit())
+        kept = versions[-keep:]
+        if current not in kept:
+            kept.append(current)
+        used = {p["name"] for v in kept for p in read_meta(root, v)[1]["parts"]}
+        for v in versions:
+            if v not in kept:
+                shutil.rmtree(root / v)
+                removed.append(v)
+        for p in sorted((root / PARTS_DIR).iterdir()):
+            if p.name not in used:
+                shutil.rmtree(p)
+                removed.append(f"{PARTS_DIR}/{p.name}")
+    return removed
 
 
 # --------------------------------------------------------------------------------------------
