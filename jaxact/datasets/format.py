@@ -16,7 +16,6 @@ import json
 import os
 import shutil
 import uuid
-import warnings
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -625,14 +624,3 @@ def validate_dataset(path, version=None, check_values: bool = True) -> Dataset:
                                 f"value at frame {int(fri[r])} (expected finite numbers)"
                             )
     return ds
-
-
-def warn_short_episodes(ds: Dataset, episodes, chunk: int) -> None:
-    short = [int(e) for e in episodes if ds.episode_lengths[e] < chunk]
-    if short:
-        warnings.warn(
-            f"{ds.root}: {len(short)} episode(s) shorter than the action chunk ({chunk} steps), "
-            f"e.g. episode {short[0]} with {int(ds.episode_lengths[short[0]])} frames; their "
-            f"chunks are padded (action_mask False past the end)",
-            stacklevel=3,
-        )

@@ -13,7 +13,6 @@ import numpy as np
 
 from jaxact.spec import RobotSpec
 
-LOWDIM_KEYS = ("state", "ft", "action")
 EPISODE_KEYS = ("state", "action", "ft", "images", "sim", "sim_episode", "meta")
 
 
