@@ -1,0 +1,174 @@
+"""Orbax checkpoints of a training run, with the metadata needed to rebuild the policy.
+
+Layout: <run>/checkpoints/<step>/{state, meta}. `state` is the train state pytree
+{step, params, opt_state} (Orbax StandardSave); `meta` is a JSON item: the TrainConfig, the ACT
+config, the pipeline's meta() (spec, encoding, chunk, normalization statistics, dataset), the
+model's image size and a checksum of the state.
+
+Robustness:
+- Orbax writes a step to a temporary directory and renames it when complete, so a run killed at
+  any moment (SIGKILL mid-save included) leaves only complete steps visible.
+- A step that fails to restore, or whose restored state does not match the checksum written with
+  it (truncated or bit-rotten files), is reported, moved to <run>/corrupt_checkpoints/, and the
+  previous step is used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def _host_array(x) -> np.ndarray:
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        # Replicated across hosts: every process holds the full value in its first shard.
+        x = x.addressable_data(0)
+    return np.asarray(x)
+
+
+def _path_name(entry) -> str:
+    for attr in ("key", "name", "idx"):
+        if hasattr(entry, attr):
+            return str(getattr(entry, attr))
+    return str(entry)
+
+
+def state_checksum(state) -> str:
+    """sha256 over every leaf's bytes, dtype and shape, keyed by its path.
+
+    Paths are canonicalised (dict key / attribute / index -> its name) and sorted, so a state
+    restored without a target (dicts and lists instead of optax's namedtuples) hashes the same
+    as the one that was saved.
+    """
+    leaves = {
+        "/".join(_path_name(e) for e in path): leaf
+        for path, leaf in jax.tree_util.tree_flatten_with_path(state)[0]
+    }
+    h = hashlib.sha256()
+    for name in sorted(leaves):
+        a = np.ascontiguousarray(_host_array(leaves[name]))
+        h.update(name.encode())
+        h.update(f"{a.dtype}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+class CorruptCheckpoint(ValueError):
+    pass
+
+
+def _first_line(err: Exception) -> str:
+    text = str(err)
+    return text.splitlines()[0][:300] if text else ""
+
+
+class Checkpointer:
+    def __init__(self, run_dir: str | Path, keep: int = 3):
+        self.run_dir = Path(run_dir).absolute()
+        self.directory = self.run_dir / "checkpoints"
+        self.keep = keep
+        self._mgr = self._manager()
+
+    def _manager(self) -> ocp.CheckpointManager:
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=self.keep, create=True, enable_async_checkpointing=False
+        )
+        return ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
+
+    def steps(self) -> list[int]:
+        return sorted(self._mgr.all_steps())
+
+    def step_dir(self, step: int) -> Path:
+        return self.directory / str(step)
+
+    def save(self, step: int, state, meta: dict[str, Any]) -> Path:
+        meta = {**meta, "step": int(step), "state_checksum": state_checksum(state),
+                "saved_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+        self._mgr.save(
+            int(step),
+            args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                    meta=ocp.args.JsonSave(meta)),
+            force=True,
+        )
+        self._mgr.wait_until_finished()
+        return self.step_dir(step)
+
+    def read_meta(self, step: int) -> dict[str, Any]:
+        out = self._mgr.restore(int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+        return dict(out["meta"])
+
+    def _restore_step(self, step: int, target):
+        restore = ocp.args.StandardRestore(target) if target is not None else ocp.args.StandardRestore()
+        out = self._mgr.restore(int(step), args=ocp.args.Composite(
+            state=restore, meta=ocp.args.JsonRestore()))
+        state, meta = out["state"], dict(out["meta"])
+        want = meta.get("state_checksum")
+        got = state_checksum(state)
+        if want != got:
+            raise CorruptCheckpoint(f"state checksum {got[:12]}... does not match the saved "
+                                    f"{str(want)[:12]}...")
+        return state, meta
+
+    def restore_latest(self, target=None, log=print, quarantine: bool = True):
+        """(step, state, meta) of the newest step that restores intact, or None if none does.
+
+        `target` (a state pytree or its jax.ShapeDtypeStruct tree, with shardings) fixes the
+        structure and placement; without it the arrays come back as saved. With `quarantine`,
+        unusable steps are moved aside (training, which will write new steps); without it they
+        are only reported (read-only loading).
+        """
+        for step in reversed(self.steps()):
+            try:
+                state, meta = self._restore_step(step, target)
+                return step, state, meta
+            except Exception as e:  # noqa: BLE001 — any failure to read means "not usable"
+                if quarantine:
+                    self._quarantine(step, e, log)
+                else:
+                    log(f"checkpoint {self.step_dir(step)} is truncated or corrupt "
+                        f"({type(e).__name__}: {_first_line(e)}); trying the previous one")
+        return None
+
+    def _quarantine(self, step: int, err: Exception, log) -> None:
+        src = self.step_dir(step)
+        dest = self.run_dir / "corrupt_checkpoints" / f"{step}-{int(time.time())}"
+        log(f"checkpoint {src} is truncated or corrupt ({type(err).__name__}: "
+            f"{_first_line(err)}); moved to {dest}, using the previous checkpoint")
+        if jax.process_index() == 0 and src.exists():
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            shutil.move(str(src), str(dest))
+        self._mgr = self._manager()  # forget the step
+
+    def close(self) -> None:
+        self._mgr.close()
+
+
+def load(run_or_checkpoints_dir: str | Path, step: int | None = None):
+    """Load a trained policy for inference: (params, meta) of `step` (default: newest intact).
+
+    Accepts the run directory or its checkpoints/ subdirectory.
+    """
+    p = Path(run_or_checkpoints_dir).absolute()
+    run = p.parent if p.name == "checkpoints" else p
+    ck = Checkpointer(run)
+    try:
+        if step is None:
+            got = ck.restore_latest(log=lambda m: print(m, file=sys.stderr), quarantine=False)
+            if got is None:
+                raise ValueError(f"{ck.directory}: no intact checkpoint")
+            _, state, meta = got
+        else:
+            if step not in ck.steps():
+                raise ValueError(f"{ck.directory}: no step {step} (have {ck.steps()})")
+            state, meta = ck._restore_step(step, None)
+    finally:
+        ck.close()
+    return state["params"], meta

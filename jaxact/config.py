@@ -1,0 +1,170 @@
+"""Training configuration: one dataclass, three presets, an argparse CLI generated from it.
+
+A preset fills every field; flags given on the command line override it. The resolved config
+travels with every checkpoint (as JSON) so a policy can be rebuilt from the checkpoint alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from typing import Any, Sequence
+
+from jaxact.models.act import ACTConfig
+
+
+def _f(default, help: str, **kw):
+    return dataclasses.field(default=default, metadata={"help": help, **kw})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    preset: str = _f("quickstart", "preset filling every field: quickstart | sim | paper",
+                     choices=("quickstart", "sim", "paper"))
+    encoding: str = _f("eps", "state/action encoding of the rail joints",
+                       choices=("abs", "eps", "chunk", "statefree"))
+    dataset: str = _f("data/quickstart", "dataset directory (the native format)")
+    out: str = _f("runs/quickstart", "run directory: checkpoints/, tb/, metrics.jsonl")
+    steps: int = _f(3000, "total optimizer steps")
+    batch_size: int = _f(16, "GLOBAL batch size, split over every device of every process")
+    resume: bool = _f(False, "continue from the latest complete checkpoint in --out")
+    precision: str = _f("fp32", "fp32, or bf16 compute with fp32 params/optimizer",
+                        choices=("fp32", "bf16"))
+    seed: int = _f(0, "seed of the init, the data order and the per-step rngs")
+    # model
+    backbone: str = _f("small_cnn", "vision backbone", choices=("small_cnn", "resnet18", "vit_s14"))
+    freeze_backbone: bool = _f(False, "keep the backbone's weights fixed (stop_gradient + no update)")
+    vit_weights: str = _f("", "DINOv2-small model.safetensors (HF layout) for --backbone vit_s14")
+    image_size: int = _f(0, "resize camera images to SxS on device (0 = the dataset's size)")
+    hidden: int = _f(64, "transformer width")
+    ff: int = _f(256, "feed-forward width")
+    heads: int = _f(4, "attention heads")
+    enc_layers: int = _f(2, "policy encoder layers")
+    dec_layers: int = _f(2, "decoder layers (all of them shape the output)")
+    cvae_layers: int = _f(2, "CVAE encoder layers")
+    latent: int = _f(32, "CVAE latent size")
+    chunk: int = _f(20, "actions per chunk")
+    dropout: float = _f(0.1, "dropout in the transformer layers")
+    # optimisation
+    lr: float = _f(1e-4, "peak learning rate (after warm-up)")
+    lr_end: float = _f(1e-5, "learning rate at the end of the cosine decay")
+    warmup: int = _f(1000, "linear warm-up steps (0 -> lr)")
+    decay_steps: int = _f(150000, "cosine decay steps after the warm-up (then constant lr_end)")
+    weight_decay: float = _f(1e-4, "AdamW weight decay")
+    grad_clip: float = _f(1.0, "clip the global gradient norm to this (0 = off)")
+    kl_weight: float = _f(10.0, "weight of the CVAE KL term")
+    # data
+    norm_mode: str = _f("mean_std", "normalization of state/F-T/actions",
+                        choices=("mean_std", "min_max", "quantile"))
+    val_fraction: float = _f(0.1, "episodes held out for validation")
+    augment_shift: int = _f(0, "random image shift augmentation, pixels (0 = off)")
+    cache_backbone_features: bool = _f(
+        False, "with a frozen backbone and no image augmentation: compute backbone features once "
+        "per dataset frame and train the rest on the cached features")
+    # bookkeeping
+    ckpt_every: int = _f(500, "save a checkpoint every N steps (and at the end)")
+    ckpt_keep: int = _f(3, "keep the last K checkpoints")
+    log_every: int = _f(50, "TensorBoard / metrics.jsonl every N steps")
+    val_every: int = _f(0, "validation L1 every N steps (0 = at checkpoints only)")
+    progress: bool = _f(True, "show a progress bar with ETA")
+
+    def __post_init__(self):
+        checks = [
+            (self.steps >= 1, "steps must be >= 1"),
+            (self.batch_size >= 1, "batch_size must be >= 1"),
+            (self.hidden % self.heads == 0, f"hidden {self.hidden} not divisible by heads {self.heads}"),
+            (self.hidden % 4 == 0, "hidden must be divisible by 4 (2-D sinusoidal positions)"),
+            (self.chunk >= 1 and self.latent >= 1, "chunk and latent must be >= 1"),
+            (self.warmup >= 0 and self.decay_steps >= 1, "warmup >= 0 and decay_steps >= 1"),
+            (self.ckpt_every >= 1 and self.ckpt_keep >= 1, "ckpt_every and ckpt_keep must be >= 1"),
+            (self.log_every >= 1, "log_every must be >= 1"),
+            (not self.cache_backbone_features or self.freeze_backbone,
+             "--cache-backbone-features needs --freeze-backbone (trained features change)"),
+            (not self.cache_backbone_features or self.augment_shift == 0,
+             "--cache-backbone-features needs image augmentation off (augmented frames differ)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(f"TrainConfig: {msg}")
+
+    def act_config(self, n_cameras: int, state_dim: int = 10, ft_dim: int = 6,
+                   action_dim: int = 10) -> ACTConfig:
+        return ACTConfig(
+            hidden=self.hidden, ff=self.ff, heads=self.heads, enc_layers=self.enc_layers,
+            dec_layers=self.dec_layers, cvae_layers=self.cvae_layers, latent=self.latent,
+            chunk=self.chunk, state_dim=state_dim, ft_dim=ft_dim, action_dim=action_dim,
+            n_cameras=n_cameras, backbone=self.backbone, freeze_backbone=self.freeze_backbone,
+            dropout=self.dropout, dtype="bfloat16" if self.precision == "bf16" else "float32",
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"TrainConfig: unknown keys {unknown}")
+        return cls(**d)
+
+
+# Every preset is complete: the dataclass defaults are the quickstart.
+PRESETS: dict[str, dict[str, Any]] = {
+    # CPU-sized: a small CNN and a 2+2-layer transformer on the embedded simulator's data.
+    "quickstart": {},
+    # Sim-sized GPU run: trainable ResNet18, mid-size transformer.
+    "sim": dict(
+        dataset="data/sim", out="runs/sim", steps=50000, batch_size=128, backbone="resnet18",
+        hidden=256, ff=1024, heads=8, enc_layers=4, dec_layers=6, cvae_layers=4, chunk=50,
+        warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
+    ),
+    # The seed paper (§IV): frozen DINOv2-small, decoder 9 layers, chunk 100, hidden 512, FF 3200,
+    # 8 heads, encoder 4 layers, cosine 1e-4 -> 1e-5 (warm-up 1000, decay 150000), 200k steps,
+    # 128 per GPU x 8 GPUs, FP32.
+    "paper": dict(
+        dataset="data/paper", out="runs/paper", steps=200000, batch_size=1024,
+        backbone="vit_s14", freeze_backbone=True, image_size=224, hidden=512, ff=3200, heads=8,
+        enc_layers=4, dec_layers=9, cvae_layers=4, chunk=100, warmup=1000, decay_steps=150000,
+        lr=1e-4, lr_end=1e-5, ckpt_every=5000, log_every=100,
+    ),
+}
+
+
+def preset(name: str, **overrides) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}: expected one of {list(PRESETS)}")
+    return TrainConfig(**{**PRESETS[name], "preset": name, **overrides})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m jaxact.train",
+        description="Train an ACT policy. With no flags: the CPU quickstart on the embedded "
+        "simulator's dataset. A --preset fills every field; other flags override it.",
+    )
+    defaults = TrainConfig()
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        kw: dict[str, Any] = dict(
+            help=f"{f.metadata['help']} (quickstart: {getattr(defaults, f.name)!r})",
+            default=argparse.SUPPRESS)
+        if f.type in ("bool", bool):
+            kw["action"] = argparse.BooleanOptionalAction
+        else:
+            kw["type"] = {"int": int, "float": float, "str": str}[str(f.type)]
+            kw["metavar"] = f.name.upper()
+        if "choices" in f.metadata:
+            kw["choices"] = f.metadata["choices"]
+        p.add_argument(flag, **kw)
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> TrainConfig:
+    given = vars(build_parser().parse_args(argv))
+    name = given.pop("preset", "quickstart")
+    return preset(name, **given)

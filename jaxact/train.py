@@ -1,0 +1,483 @@
+"""`python -m jaxact.train`: train ACT, data parallel over every device of every host.
+
+    python -m jaxact.train                          # the CPU quickstart on the simulator's data
+    python -m jaxact.train --preset paper --dataset DIR --vit-weights dinov2-small.safetensors
+    python -m jaxact.train --out runs/x --resume    # continue exactly where runs/x stopped
+
+Determinism: the batch of step k is `pipe.batch(k)`, a pure function of (seed, k), and the step's
+rng is fold_in(PRNGKey(seed), k), so a resumed run repeats the uninterrupted one.
+
+Parallelism: one 'data' mesh axis over all devices; params and optimizer state are replicated,
+the global batch is split along it (jax.sharding). With JAX_COORDINATOR_ADDRESS /
+JAX_NUM_PROCESSES / JAX_PROCESS_ID set (or under SLURM / Open MPI with several tasks),
+jax.distributed is initialised and each process feeds its slice of the global batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from jaxact.config import TrainConfig, parse_args
+from jaxact.models.act import ACT, ACTConfig, act_loss, init_params
+
+EXIT_NONFINITE = 3
+EXIT_SIGTERM = 143
+
+# --------------------------------------------------------------------------- distributed set-up
+_DIST_DONE = False
+
+
+def maybe_initialize_distributed() -> None:
+    """jax.distributed.initialize when a multi-process launch is detected (idempotent)."""
+    global _DIST_DONE
+    if _DIST_DONE:
+        return
+    env = os.environ
+    if env.get("JAX_COORDINATOR_ADDRESS"):
+        missing = [k for k in ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID") if k not in env]
+        if missing:
+            raise ValueError(f"JAX_COORDINATOR_ADDRESS is set but {missing} are not")
+        jax.distributed.initialize(
+            coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+            num_processes=int(env["JAX_NUM_PROCESSES"]),
+            process_id=int(env["JAX_PROCESS_ID"]),
+        )
+    elif int(env.get("SLURM_NTASKS", "1")) > 1 or int(env.get("OMPI_COMM_WORLD_SIZE", "1")) > 1:
+        jax.distributed.initialize()  # the cluster's own auto-detection
+    _DIST_DONE = True
+
+
+def _maybe_compilation_cache() -> None:
+    cache = os.environ.get("JAXACT_COMPILATION_CACHE")
+    if cache:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+# ----------------------------------------------------------------------------- optimisation
+def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
+    """Linear warm-up 0 -> lr over `warmup` steps, then cosine lr -> lr_end over `decay_steps`
+    steps, then constant lr_end (the paper: 1000, 150000, 1e-4 -> 1e-5)."""
+    cosine = optax.cosine_decay_schedule(cfg.lr, cfg.decay_steps, alpha=cfg.lr_end / cfg.lr)
+    if cfg.warmup == 0:
+        return cosine
+    warm = optax.linear_schedule(0.0, cfg.lr, cfg.warmup)
+    return optax.join_schedules([warm, cosine], [cfg.warmup])
+
+
+def backbone_mask(params) -> dict:
+    """Pytree of bools: True for the backbone's parameters."""
+    return {k: jax.tree_util.tree_map(lambda _: k == "backbone", v) for k, v in params.items()}
+
+
+def make_optimizer(grad_clip: float, weight_decay: float, freeze_backbone: bool,
+                   params) -> optax.GradientTransformation:
+    """AdamW *without* its learning-rate scaling (the step multiplies by -lr, which it takes
+    as an argument, so one compiled step serves any schedule): clip_by_global_norm ->
+    scale_by_adam -> add_decayed_weights, exactly optax.adamw's chain. A frozen backbone gets
+    no update at all (set_to_zero on its partition: no Adam moments, no weight decay)."""
+    parts = []
+    if grad_clip > 0:
+        parts.append(optax.clip_by_global_norm(grad_clip))
+    parts += [optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8),
+              optax.add_decayed_weights(weight_decay)]
+    tx = optax.chain(*parts)
+    if freeze_backbone:
+        labels = jax.tree_util.tree_map(lambda b: "frozen" if b else "train", backbone_mask(params))
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, labels)
+    return tx
+
+
+# ------------------------------------------------------------------------------- train step
+def resize_images(images, size: int):
+    """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, size, size, 3) uint8 (antialiased bilinear)."""
+    if size <= 0 or images.shape[2:4] == (size, size):
+        return images
+    b, n = images.shape[:2]
+    out = jax.image.resize(images.astype(jnp.float32), (b, n, size, size, 3), "bilinear")
+    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+
+
+MODEL_KEYS = ("images", "state", "ft", "actions", "action_mask")
+
+
+@functools.lru_cache(maxsize=16)
+def make_train_step(act_cfg: ACTConfig, grad_clip: float, weight_decay: float,
+                    kl_weight: float, image_size: int):
+    """(step_fn, optimizer). step_fn(state, batch, base_rng, lr) -> (state, metrics).
+
+    `batch` holds "features" instead of "images" when backbone features are cached. A
+    non-finite loss or gradient leaves the state unchanged (metrics["finite"] False), so the
+    last good state is never overwritten. Cached per configuration: runs in one process share
+    one compiled step.
+    """
+    model = ACT(act_cfg)
+
+    def loss_fn(params, batch, rng):
+        d, l = jax.random.split(rng)
+        features = batch.get("features")
+        if features is None:
+            batch = {**batch, "images": resize_images(batch["images"], image_size)}
+        pred, mu, logvar = model.apply({"params": params}, batch, train=True, features=features,
+                                       rngs={"dropout": d, "latent": l})
+        return act_loss(pred, mu, logvar, batch, kl_weight)
+
+    def optimizer(params):
+        return make_optimizer(grad_clip, weight_decay, act_cfg.freeze_backbone, params)
+
+    def step(state, batch, base_rng, lr):
+        tx = optimizer(state["params"])
+        rng = jax.random.fold_in(base_rng, state["step"])
+        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+            state["params"], batch, rng)
+        gnorm = optax.tree.norm(grads) if hasattr(optax, "tree") else optax.global_norm(grads)
+        updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
+        updates = jax.tree_util.tree_map(lambda u: -lr * u, updates)
+        params = optax.apply_updates(state["params"], updates)
+        finite = jnp.isfinite(metrics["loss"]) & jnp.isfinite(gnorm)
+        new = {"step": state["step"] + 1, "params": params, "opt_state": opt_state}
+        new = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
+        return new, {**metrics, "grad_norm": gnorm, "finite": finite, "lr": lr}
+
+    return jax.jit(step, donate_argnums=0), optimizer
+
+
+# ------------------------------------------------------------------------------ data feeding
+class Feeder:
+    """Puts (slices of) the global batch on the mesh: batch axis sharded over 'data'."""
+
+    def __init__(self, mesh: Mesh, global_batch: int):
+        self.mesh = mesh
+        self.sharding = NamedSharding(mesh, P("data"))
+        self.replicated = NamedSharding(mesh, P())
+        n_dev, n_proc = mesh.devices.size, jax.process_count()
+        if global_batch % n_dev:
+            raise ValueError(f"global batch {global_batch} is not divisible by the {n_dev} "
+                             "devices (pass --batch-size as a multiple of the device count)")
+        self.global_batch = global_batch
+        self.local = global_batch // n_proc
+        self.pid = jax.process_index()
+
+    def __call__(self, batch: dict) -> dict:
+        if jax.process_count() == 1:
+            return jax.device_put(batch, self.sharding)
+        out = {}
+        lo = self.pid * self.local
+        for k, v in batch.items():
+            local = np.asarray(v)[lo: lo + self.local]
+            out[k] = jax.make_array_from_process_local_data(
+                self.sharding, local, (self.global_batch, *local.shape[1:]))
+        return out
+
+
+# -------------------------------------------------------------------------------- the run
+@dataclasses.dataclass
+class RunResult:
+    out: Path
+    start_step: int
+    end_step: int
+    status: str  # "done" | "nonfinite" | "sigterm"
+    last_checkpoint: int | None
+    exit_code: int
+
+
+# Fields that may change between a run and its --resume; everything else must match.
+RESUMABLE_CHANGES = {"steps", "resume", "progress", "log_every", "ckpt_every", "ckpt_keep",
+                     "val_every", "out", "dataset"}
+
+
+def _ensure_quickstart_dataset(path: Path, log) -> None:
+    try:
+        from sims import collect  # noqa: PLC0415
+        ensure = collect.ensure_dataset
+    except (ImportError, AttributeError) as e:
+        raise SystemExit(
+            f"jaxact.train: the dataset {path} does not exist and the simulator's dataset recipe "
+            f"(sims.collect.ensure_dataset) is not available yet ({e}). Pass --dataset DIR with "
+            "a dataset in the native format (see data/README.md)."
+        ) from e
+    log(f"making the quickstart dataset in {path} with the embedded simulator ...")
+    ensure(recipe="quickstart", out=str(path))
+
+
+def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
+    import jaxact.datasets as jd
+
+    path = Path(cfg.dataset)
+    if not path.exists():
+        if cfg.preset == "quickstart":
+            _ensure_quickstart_dataset(path, log)
+        else:
+            raise ValueError(f"--dataset {path}: no such directory")
+    ds = jd.open_dataset(path)
+    if resume_meta is not None:
+        data = resume_meta["data"]
+        train_ids = np.asarray(data["dataset"]["episodes"], np.int64)
+        stats = data["stats"]
+    else:
+        train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
+        stats = None
+    all_ids = np.arange(ds.num_episodes)
+    val_ids = np.setdiff1d(all_ids, train_ids)
+    augment = {"shift": cfg.augment_shift} if cfg.augment_shift else None
+    pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
+                            batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
+                            seed=cfg.seed, stats=stats)
+    if pipe.image_shape is None:
+        raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
+    val = None
+    if val_ids.size and cfg.val_every:
+        val = jd.BatchPipeline(ds, episodes=val_ids, encoding=cfg.encoding, chunk=cfg.chunk,
+                               batch_size=cfg.batch_size, norm_mode=cfg.norm_mode,
+                               seed=cfg.seed + 1, stats=pipe.stats)
+    return ds, pipe, val
+
+
+def _model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
+    return (cfg.image_size, cfg.image_size) if cfg.image_size else tuple(pipe.image_shape)
+
+
+def init_state(cfg: TrainConfig, act_cfg: ACTConfig, image_shape, log=print):
+    params = init_params(act_cfg, cfg.seed, image_shape)
+    if act_cfg.backbone == "vit_s14":
+        if cfg.vit_weights:
+            from jaxact.models.backbones import load_dinov2_safetensors
+
+            params = {**params, "backbone": load_dinov2_safetensors(cfg.vit_weights,
+                                                                    params["backbone"])}
+            log(f"loaded DINOv2-small weights from {cfg.vit_weights}")
+        elif cfg.freeze_backbone:
+            raise ValueError("a frozen vit_s14 backbone needs --vit-weights "
+                             "(facebook/dinov2-small model.safetensors): random frozen features "
+                             "would be useless")
+    _, optimizer = make_train_step(*step_key(cfg, act_cfg))
+    opt_state = optimizer(params).init(params)
+    return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt_state}
+
+
+def step_key(cfg: TrainConfig, act_cfg: ACTConfig) -> tuple:
+    return (act_cfg, float(cfg.grad_clip), float(cfg.weight_decay), float(cfg.kl_weight),
+            int(cfg.image_size))
+
+
+def _check_resume_config(saved: dict, cfg: TrainConfig) -> None:
+    diff = {k: (saved.get(k), v) for k, v in cfg.to_dict().items()
+            if k not in RESUMABLE_CHANGES and saved.get(k) != v}
+    if diff:
+        raise ValueError("--resume with a config that differs from the checkpoint's in "
+                         + ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items()))
+
+
+class _Writer:
+    """metrics.jsonl + TensorBoard scalars, process 0 only."""
+
+    def __init__(self, out: Path, enabled: bool):
+        self.enabled = enabled
+        if not enabled:
+            return
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(str(out / "tb"))
+        self.jsonl = open(out / "metrics.jsonl", "a", buffering=1)
+
+    def write(self, step: int, scalars: dict[str, float]) -> None:
+        if not self.enabled:
+            return
+        for k, v in scalars.items():
+            self.tb.add_scalar(f"train/{k}" if not k.startswith("val/") else k, v, step)
+        self.jsonl.write(json.dumps({"step": step, **scalars}) + "\n")
+
+    def close(self) -> None:
+        if self.enabled:
+            self.tb.close()
+            self.jsonl.close()
+
+
+def run(cfg: TrainConfig, log=print) -> RunResult:
+    maybe_initialize_distributed()
+    _maybe_compilation_cache()
+    from jaxact.checkpoint import Checkpointer
+
+    out = Path(cfg.out).absolute()
+    primary = jax.process_index() == 0
+    log = log if primary else (lambda *a, **k: None)
+    ckpt = Checkpointer(out, keep=cfg.ckpt_keep)
+    restored_meta = None
+    if ckpt.steps() and not cfg.resume:
+        raise ValueError(f"{ckpt.directory} already holds checkpoints {ckpt.steps()}: pass "
+                         "--resume to continue, or another --out")
+    if cfg.resume and ckpt.steps():
+        restored_meta = ckpt.read_meta(ckpt.steps()[-1])
+        _check_resume_config(restored_meta["config"], cfg)
+
+    ds, pipe, val_pipe = _open_data(cfg, restored_meta, log)
+    spec = pipe.spec
+    act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
+    image_shape = _model_image_shape(cfg, pipe)
+    mesh = Mesh(np.asarray(jax.devices()), ("data",))
+    feed = Feeder(mesh, cfg.batch_size)
+
+    state = init_state(cfg, act_cfg, image_shape, log)
+    state = jax.device_put(state, feed.replicated)
+    start = 0
+    if cfg.resume:
+        target = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+        got = ckpt.restore_latest(target, log=log)
+        if got is None:
+            log(f"--resume: no intact checkpoint in {ckpt.directory}; starting from step 0")
+        else:
+            start, state, _ = got
+            log(f"resumed from {ckpt.step_dir(start)} (step {start})")
+    last_ckpt = start if start else None
+
+    meta = {
+        "config": cfg.to_dict(),
+        "act_config": dataclasses.asdict(act_cfg),
+        "image_shape": list(image_shape),
+        "data": pipe.meta(),
+        "jaxact_version": jaxact.__version__,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    if primary:
+        _atomic_write(out / "config.json", json.dumps(meta["config"], indent=2, sort_keys=True))
+
+    schedule = lr_schedule(cfg)
+    cache = None
+    if cfg.cache_backbone_features:
+        from jaxact.feature_cache import FeatureCache
+
+        cache = FeatureCache.build(out / "feature_cache", ds, pipe.episodes, act_cfg,
+                                   state["params"], cfg.image_size, log=log)
+    step_fn, _ = make_train_step(*step_key(cfg, act_cfg))
+    base_rng = jax.device_put(jax.random.PRNGKey(cfg.seed), feed.replicated)
+    val_fn = _make_val_fn(act_cfg, cfg.image_size) if val_pipe is not None else None
+
+    stop = {"sigterm": False}
+    old_handler = None
+    if _in_main_thread():
+        old_handler = signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__("sigterm", True))
+
+    writer = _Writer(out, primary)
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.steps, initial=start, disable=not (cfg.progress and primary),
+               desc="train", unit="step", dynamic_ncols=True)
+    status, exit_code = "done", 0
+    window_t, window_n = time.perf_counter(), 0
+    step = start
+    try:
+        for step, batch in pipe.iterate(start, cfg.steps):
+            batch = {k: batch[k] for k in MODEL_KEYS if k in batch} | (
+                {"features": cache.gather(batch)} if cache is not None else {})
+            if cache is not None:
+                batch.pop("images", None)
+            lr = np.float32(schedule(step))
+            state, metrics = step_fn(state, feed(batch), base_rng, lr)
+            m = jax.device_get(metrics)
+            bar.update(1)
+            window_n += 1
+            if not bool(m["finite"]):
+                status, exit_code = "nonfinite", EXIT_NONFINITE
+                where = (f"step {last_ckpt} in {ckpt.step_dir(last_ckpt)}" if last_ckpt
+                         else "none (no checkpoint was written yet)")
+                log(f"\njaxact.train: non-finite loss at step {step} (loss={float(m['loss'])}, "
+                    f"grad_norm={float(m['grad_norm'])}); training stopped. "
+                    f"The last good checkpoint is {where}.")
+                break
+            done = step + 1
+            if done % cfg.log_every == 0 or done == cfg.steps:
+                dt = time.perf_counter() - window_t
+                scalars = {k: float(m[k]) for k in ("loss", "l1", "kl", "grad_norm", "lr")}
+                scalars["samples_per_s"] = window_n * cfg.batch_size / max(dt, 1e-9)
+                if val_fn is not None and done % cfg.val_every == 0:
+                    scalars["val/l1"] = _validate(val_fn, val_pipe, state, feed, done)
+                writer.write(step, scalars)
+                bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+                window_t, window_n = time.perf_counter(), 0
+            if done % cfg.ckpt_every == 0 or done == cfg.steps or stop["sigterm"]:
+                ckpt.save(done, state, meta)
+                last_ckpt = done
+                window_t = time.perf_counter()  # throughput excludes checkpoint writes
+            if stop["sigterm"]:
+                status, exit_code = "sigterm", EXIT_SIGTERM
+                log(f"\njaxact.train: SIGTERM — saved {ckpt.step_dir(done)}; continue with "
+                    f"--resume --out {out}")
+                break
+    finally:
+        bar.close()
+        writer.close()
+        ckpt.close()
+        if old_handler is not None:
+            signal.signal(signal.SIGTERM, old_handler)
+    end = int(jax.device_get(state["step"]))
+    if status == "done":
+        log(f"jaxact.train: trained steps {start}..{end} -> {out}\n"
+            f"  checkpoints: {ckpt.directory} (latest step {last_ckpt})\n"
+            f"  TensorBoard: tensorboard --logdir {out / 'tb'}\n"
+            f"  metrics:     {out / 'metrics.jsonl'}")
+    return RunResult(out, start, end, status, last_ckpt, exit_code)
+
+
+def _make_val_fn(act_cfg: ACTConfig, image_size: int):
+    model = ACT(act_cfg)
+
+    @jax.jit
+    def val_l1(params, batch):
+        batch = {**batch, "images": resize_images(batch["images"], image_size)}
+        pred, mu, logvar = model.apply({"params": params}, batch, train=False)
+        _, m = act_loss(pred, mu, logvar, batch, 0.0)
+        return m["l1"]
+
+    return val_l1
+
+
+def _validate(val_fn, val_pipe, state, feed, step: int, n_batches: int = 2) -> float:
+    vals = []
+    for i in range(n_batches):
+        b = val_pipe.batch(step * n_batches + i)
+        vals.append(float(val_fn(state["params"], feed({k: b[k] for k in MODEL_KEYS}))))
+    return float(np.mean(vals))
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _in_main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def main(argv=None) -> int:
+    cfg = parse_args(argv)
+    try:
+        result = run(cfg)
+    except ValueError as e:
+        print(f"jaxact.train: {e}", file=sys.stderr)
+        return 2
+    return result.exit_code
+
+
+if __name__ == "__main__":
+    sys.exit(main())

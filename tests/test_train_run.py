@@ -1,0 +1,241 @@
+"""End-to-end `jaxact.train` on a small real dataset (jaxact.datasets), real Orbax, real
+jax.sharding: overfitting, 8 devices vs 1, SIGKILL + --resume, corrupt checkpoint fallback,
+SIGTERM, non-finite loss, feature cache.
+
+Every in-process run uses one tiny configuration, so they share one compiled train step.
+"""
+
+import dataclasses
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import numpy as np
+import pytest
+
+import jaxact.datasets as jd
+from jaxact import checkpoint
+from jaxact.config import preset
+from jaxact.datasets.synthetic import make_episodes
+from jaxact.spec import GHOST
+from jaxact.train import EXIT_NONFINITE, Feeder, init_state, make_train_step, run, step_key
+
+TINY = dict(steps=8, batch_size=8, chunk=8, hidden=32, ff=64, heads=4, enc_layers=1,
+            dec_layers=1, cvae_layers=1, latent=8, dropout=0.0, lr=1e-3, lr_end=1e-4,
+            warmup=2, decay_steps=20, ckpt_every=3, ckpt_keep=3, log_every=1, progress=False,
+            val_fraction=0.2)
+
+
+def _flags(d):
+    out = []
+    for k, v in d.items():
+        flag = "--" + k.replace("_", "-")
+        if isinstance(v, bool):
+            out.append(flag if v else "--no-" + k.replace("_", "-"))
+        else:
+            out += [flag, str(v)]
+    return out
+
+
+def _losses(out: Path) -> dict[int, float]:
+    """step -> loss from metrics.jsonl (a resumed run's later lines win)."""
+    d = {}
+    for line in (out / "metrics.jsonl").read_text().splitlines():
+        r = json.loads(line)
+        d[r["step"]] = r["loss"]
+    return d
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory):
+    path = tmp_path_factory.mktemp("train_data") / "ds"
+    jd.write_dataset(path, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=0),
+                     GHOST, source="synthetic (tests/test_train_run.py)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def base_cfg(dataset):
+    return preset("quickstart", dataset=str(dataset), **TINY)
+
+
+@pytest.fixture(scope="session")
+def uninterrupted(base_cfg, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "a"
+    result = run(dataclasses.replace(base_cfg, out=str(out)))
+    return out, result
+
+
+@pytest.fixture(scope="session")
+def killed_on_8_devices(base_cfg, tmp_path_factory):
+    """A run on 8 (virtual CPU) devices in a subprocess, SIGKILLed after its first checkpoint."""
+    out = tmp_path_factory.mktemp("run") / "killed"
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=8 "
+                        "--xla_cpu_use_fusion_emitters=false")
+    cfg = {**TINY, "dataset": base_cfg.dataset, "out": str(out)}
+    proc = subprocess.Popen([sys.executable, "-m", "jaxact.train", *_flags(cfg)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    deadline = time.time() + 400
+    first = out / "checkpoints" / "3"
+    while not first.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    output = proc.communicate()[0].decode(errors="replace")
+    assert first.exists(), f"the 8-device run wrote no checkpoint:\n{output[-3000:]}"
+    return out, proc.returncode, output
+
+
+def test_run_writes_checkpoints_metadata_and_logs(uninterrupted, base_cfg):
+    out, result = uninterrupted
+    assert (result.status, result.start_step, result.end_step) == ("done", 0, 8)
+    assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [3, 6, 8]
+    assert sorted(_losses(out)) == list(range(8))
+    rec = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
+    assert {"loss", "l1", "kl", "lr", "grad_norm", "samples_per_s"} <= set(rec)
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    params, meta = checkpoint.load(out)
+    assert meta["step"] == 8 and meta["config"] == base_cfg.to_dict() | {"out": str(out)}
+    assert meta["data"]["encoding"] == "eps" and meta["data"]["chunk"] == 8
+    assert set(json.loads(meta["data"]["stats"])) == {"state", "ft", "action"}
+    assert meta["data"]["spec"]["joint_names"] == list(GHOST.joint_names)
+    assert meta["act_config"]["n_cameras"] == 3 and meta["image_shape"] == [32, 32]
+    assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(params))
+
+
+def test_overfits_one_batch(base_cfg):
+    cfg = base_cfg
+    ds = jd.open_dataset(cfg.dataset)
+    pipe = jd.BatchPipeline(ds, encoding=cfg.encoding, chunk=cfg.chunk, batch_size=cfg.batch_size)
+    act_cfg = cfg.act_config(3)
+    step_fn, _ = make_train_step(*step_key(cfg, act_cfg))
+    feed = Feeder(jax.sharding.Mesh(np.asarray(jax.devices()), ("data",)), cfg.batch_size)
+    state = jax.device_put(init_state(cfg, act_cfg, (32, 32)), feed.replicated)
+    b = pipe.batch(0)
+    batch = feed({k: b[k] for k in ("images", "state", "ft", "actions", "action_mask")})
+    rng = jax.device_put(jax.random.PRNGKey(0), feed.replicated)
+    losses = []
+    for _ in range(150):
+        state, m = step_fn(state, batch, rng, np.float32(1e-3))
+        losses.append(float(m["loss"]))
+    assert np.mean(losses[-5:]) < np.mean(losses[:3]) / 10, losses[::10]
+
+
+def test_eight_devices_match_one(killed_on_8_devices, uninterrupted):
+    out8, rc, output = killed_on_8_devices
+    one = _losses(uninterrupted[0])
+    eight = _losses(out8)
+    assert len(eight) >= 3, output[-2000:]
+    for step, loss in eight.items():
+        np.testing.assert_allclose(loss, one[step], rtol=1e-4, err_msg=f"step {step}")
+
+
+def test_sigkill_then_resume_reproduces_the_losses(killed_on_8_devices, uninterrupted, base_cfg):
+    out8, rc, output = killed_on_8_devices
+    assert rc == -signal.SIGKILL, f"the run was not killed mid-way (rc {rc}):\n{output[-2000:]}"
+    run_dir = out8.parent / "resumed"
+    shutil.copytree(out8, run_dir)
+    complete = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    result = run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True))
+    assert result.status == "done" and result.start_step == max(complete) and result.end_step == 8
+    resumed, one = _losses(run_dir), _losses(uninterrupted[0])
+    for step in range(result.start_step, 8):
+        # The first steps ran on 8 devices (reduction order differs at ~1e-7): allclose.
+        np.testing.assert_allclose(resumed[step], one[step], rtol=1e-4, err_msg=f"step {step}")
+
+
+def test_corrupt_latest_checkpoint_falls_back_to_the_previous(uninterrupted, base_cfg, tmp_path):
+    src, _ = uninterrupted
+    run_dir = tmp_path / "corrupt"
+    shutil.copytree(src, run_dir)
+    files = sorted((run_dir / "checkpoints" / "8" / "state").rglob("*"),
+                   key=lambda p: p.stat().st_size if p.is_file() else -1)
+    victim = files[-1]
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
+    messages = []
+    result = run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True),
+                 log=messages.append)
+    assert any("corrupt" in m and "/8" in m for m in messages), messages
+    assert result.start_step == 6 and result.end_step == 8
+    assert list((run_dir / "corrupt_checkpoints").iterdir())
+    resumed, one = _losses(run_dir), _losses(src)
+    for step in (6, 7):
+        assert resumed[step] == one[step]  # same device count: bit-exact continuation
+    p_resumed, _ = checkpoint.load(run_dir, step=8)
+    p_one, _ = checkpoint.load(src, step=8)
+    for a, b in zip(jax.tree_util.tree_leaves(p_resumed), jax.tree_util.tree_leaves(p_one)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_sigterm_saves_then_resume_is_exact(uninterrupted, base_cfg, tmp_path):
+    run_dir = tmp_path / "term"
+    metrics = run_dir / "metrics.jsonl"
+
+    def terminate_after_two_steps():
+        deadline = time.time() + 300
+        while time.time() < deadline:
+            if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+                os.kill(os.getpid(), signal.SIGTERM)
+                return
+            time.sleep(0.002)
+
+    threading.Thread(target=terminate_after_two_steps, daemon=True).start()
+    cfg = dataclasses.replace(base_cfg, out=str(run_dir), steps=200, ckpt_every=1000)
+    result = run(cfg)
+    assert result.status == "sigterm" and result.exit_code == 143
+    assert result.last_checkpoint == result.end_step
+    assert (run_dir / "checkpoints" / str(result.end_step)).exists()
+    if result.end_step < 8:
+        run(dataclasses.replace(cfg, steps=8, resume=True))
+    got, one = _losses(run_dir), _losses(uninterrupted[0])
+    for step in range(8):
+        assert got[step] == one[step], step
+
+
+def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(base_cfg, tmp_path):
+    # lr 1e30 after a zero-lr first step: the second update blows the weights up to ~1e30 and
+    # the next forward pass overflows.
+    cfg = dataclasses.replace(base_cfg, out=str(tmp_path / "nan"), lr=1e30, lr_end=1e29,
+                              warmup=1, ckpt_every=1)
+    messages = []
+    result = run(cfg, log=messages.append)
+    assert result.status == "nonfinite" and result.exit_code == EXIT_NONFINITE
+    assert result.end_step < cfg.steps
+    text = "\n".join(messages)
+    assert "non-finite loss at step" in text and "last good checkpoint" in text
+    steps = sorted(int(p.name) for p in (tmp_path / "nan" / "checkpoints").iterdir())
+    assert steps and steps[-1] == result.last_checkpoint <= result.end_step
+    params, meta = checkpoint.load(tmp_path / "nan")
+    assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(params))
+
+
+def test_refuses_to_overwrite_and_checks_resume_config(uninterrupted, base_cfg, tmp_path):
+    src, _ = uninterrupted
+    with pytest.raises(ValueError, match="already holds checkpoints"):
+        run(dataclasses.replace(base_cfg, out=str(src)))
+    run_dir = tmp_path / "cfg"
+    shutil.copytree(src, run_dir)
+    with pytest.raises(ValueError, match="hidden: saved 32, given 64"):
+        run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True, hidden=64))
+
+
+def test_missing_quickstart_dataset_explains_itself(base_cfg, tmp_path):
+    try:
+        from sims import collect
+
+        if hasattr(collect, "ensure_dataset"):
+            pytest.skip("the simulator's dataset recipe exists; nothing to explain")
+    except ImportError:
+        pass
+    cfg = dataclasses.replace(base_cfg, dataset=str(tmp_path / "none"), out=str(tmp_path / "o"))
+    with pytest.raises(SystemExit, match="not available yet.*--dataset"):
+        run(cfg)
