@@ -235,7 +235,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
     rail_len = RAIL_X_RANGE[1] - RAIL_X_RANGE[0] + 0.6
     return f"""<mujoco model="bottle_recovery_{env.name}_{bt.name}">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="6"
+  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="10" ls_iterations="10"
           cone="elliptic" impratio="10"/>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset><material name="default_material" rgba="0.8 0.8 0.8 1"/></asset>

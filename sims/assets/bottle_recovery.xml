@@ -1,6 +1,6 @@
 <mujoco model="bottle_recovery_A_glass_amber">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="6"
+  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="10" ls_iterations="10"
           cone="elliptic" impratio="10"/>
   <visual><global offwidth="640" offheight="480"/></visual>
   <asset><material name="default_material" rgba="0.8 0.8 0.8 1"/></asset>
