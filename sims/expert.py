@@ -1,0 +1,441 @@
+"""The scripted expert: the teleoperator's stand-in for the bottle-recovery task (jit/vmap-able).
+
+```python
+from sims import expert as ex
+bot = ex.Expert(env)                           # env: sims.env.BottleRecoveryEnv
+es = bot.init(env_state, rng)                  # draws this episode's operator "style"
+action, es = bot.step(es, env_state, rng)      # (10,) absolute joint targets, GHOST order
+```
+
+It sees privileged simulator state (bottle pose, board heights): it plays the teleoperator, the
+policy never sees any of this. Strategy, per phase of a small state machine (`PHASES`):
+
+  wait -> approach -> descend -> close -> lift -> upright -> place -> release -> backoff -> home
+  -> done
+
+The fallen bottle is grasped across its axis, from above (tilted a little towards the robot),
+with the hand's x axis along the bottle pointing towards -X. Lifted clear of the board, it is
+brought upright by rotating it *in the grasp*: the wrist turns the hand until its approach
+axis is horizontal and the bottle axis vertical, neck up (the neck ends up pointing where the
+hand's x axis points, so the approach finishes pointing along the neck's original heading,
+tilted `approach_yaw` into the shelf). It is then lowered until its bottom touches the board
+(closed loop on the live bottle pose), released, and the hand backs off along its approach axis
+before returning home. The Z rail rises a few cm while the bottle is turned and comes back down
+at the end; the X rail mostly stays put (as in the paper's data) but sometimes re-centres the
+carriage on the bottle during the approach.
+
+Commands come from Cartesian grasp-point targets: each phase interpolates from where the
+previous phase left the command to its target with a minimum-jerk profile (position) and a
+quaternion slerp (orientation), and damped least squares on MJX Jacobians
+(`sims.kinematics.solve_ik`, warm-started from the previous step's solution, with the rails at
+their commanded values) turns the commanded pose into arm joint targets every control step.
+
+Human-like variation, all seeded: per-episode speed, grasp point along the bottle, grasp tilt,
+approach path (a curved path through a random via point), an aiming error on the approach that
+is corrected during the descent, pre-grasp distance, lift clearance, placement spot, final
+approach heading, rail usage, a small hand tremor, and random pauses between phases (drawn from
+the per-step rng at each phase change). No Python control flow on traced values: the phase
+machine is `jnp.where` over per-phase tables.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sims import kinematics, layouts, mjcf, world
+
+PHASES = ("wait", "approach", "descend", "close", "lift", "upright", "place", "release",
+          "backoff", "home", "done")
+P = {name: i for i, name in enumerate(PHASES)}
+N_PHASES = len(PHASES)
+
+# Nominal phase durations (s) at speed 1; "done" is the final hold before the episode ends.
+NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 1.6, 0.9, 0.45, 0.7, 1.3, 0.4], np.float32)
+SPEED_RANGE = (0.8, 1.3)  # duration divisor per episode
+DURATION_JITTER = 0.15  # each phase's duration x U(1 - j, 1 + j)
+PAUSE_PROB = 0.3  # chance of a pause after a phase
+PAUSE_S = (0.1, 0.5)
+MAX_PAUSES_S = 1.6  # total pause budget per episode (bounds the episode length)
+IK_ITERS = 3
+MAX_RETRIES = 2
+GRASP_ALONG_SPREAD = 0.012  # grasp point within +- this of the centre of mass, along the bottle (m)
+# Closed-gripper target this far inside the bottle's surface (m), per episode: a harder squeeze
+# slips less in the grasp, but the soft pad contacts then sink in deeper.
+GRIP_SQUEEZE = (0.015, 0.03)
+
+GRIPPER_OPEN = mjcf.GRIPPER_OPEN
+TIP_CLEARANCE = 0.036  # grasp point at least this far above the board (fingertips clear it)
+PLACE_PRESS = 0.002  # command the bottom this far into the board so it really touches
+
+
+def _grasp_span_table():
+    """Per bottle type: centre and usable half-span (m, along the axis from the body centre)
+    of the straight part of the collision capsule where both pads sit fully on the side (on
+    the rounded end the squeeze would push the bottle out along its axis)."""
+    centre, half = [], []
+    for bt in world.BOTTLE_TYPES:
+        radius, half_len, z = mjcf.bottle_geometry(bt)["capsule"]
+        centre.append(z)
+        half.append(half_len - mjcf.PAD_HALF[0] - 0.006)
+    return jnp.asarray(np.array(centre, np.float32)), jnp.asarray(np.array(half, np.float32))
+
+
+def max_episode_steps(control_dt: float) -> int:
+    """An upper bound on the expert's episode length in control steps (slowest style)."""
+    slowest = NOMINAL_S * (1 + DURATION_JITTER) / SPEED_RANGE[0]
+    return int(np.ceil((slowest.sum() + MAX_PAUSES_S) / control_dt)) + N_PHASES
+
+
+class Style(NamedTuple):
+    """One episode's operator style (drawn once by `Expert.init`)."""
+
+    speed: jax.Array  # durations are divided by this
+    grasp_along: jax.Array  # grasp point along the bottle, in [-1, 1] of GRASP_ALONG_SPREAD
+    grasp_tilt: jax.Array  # approach tilted this far (rad) from vertical towards the robot
+    pre_distance: jax.Array  # pre-grasp distance back along the approach (m)
+    via: jax.Array  # (3,) bend of the approach path at its middle (m)
+    aim_error: jax.Array  # (3,) pre-grasp aiming error, corrected while descending (m)
+    lift_clearance: jax.Array  # bottle bottom above the board while turning it (m)
+    place_offset: jax.Array  # (2,) placement spot relative to the pick-up spot (m)
+    approach_yaw: jax.Array  # final horizontal approach heading into the shelf (rad)
+    rail_x_gain: jax.Array  # fraction of the carriage-to-bottle X offset the rail removes
+    rail_z_lift: jax.Array  # Z rail rise while the bottle is turned (m)
+    backoff: jax.Array  # back-off distance after release (m)
+    squeeze: jax.Array  # closed-gripper target inside the bottle's surface (m)
+    tremor_amp: jax.Array  # (3,) m
+    tremor_freq: jax.Array  # (3,) Hz
+    tremor_phase: jax.Array  # (3,) rad
+
+
+class ExpertState(NamedTuple):
+    phase: jax.Array  # int32 index into PHASES
+    t_phase: jax.Array  # int32 control steps spent in the phase
+    t: jax.Array  # int32 control steps since reset
+    duration: jax.Array  # int32 steps of motion in the current phase
+    pause: jax.Array  # int32 steps of hold after the motion
+    pause_left: jax.Array  # f32 remaining pause budget (steps)
+    start_pos: jax.Array  # (3,) commanded grasp-point position when the phase began
+    start_quat: jax.Array  # (4,) commanded hand orientation when the phase began
+    start_rail: jax.Array  # (2,)
+    start_grip: jax.Array  # ()
+    cmd_pos: jax.Array  # (3,) current command
+    cmd_quat: jax.Array  # (4,)
+    cmd_rail: jax.Array  # (2,)
+    cmd_grip: jax.Array  # ()
+    q_arm: jax.Array  # (7,) last IK solution (warm start)
+    home_pos: jax.Array  # (3,)
+    home_quat: jax.Array  # (4,)
+    rail0: jax.Array  # (2,) rails at reset
+    neck_sign: jax.Array  # +1 if the fallen bottle's neck points towards +X, else -1
+    grasp_quat: jax.Array  # (4,)
+    upright_quat: jax.Array  # (4,)
+    pick_pos: jax.Array  # (3,) the fallen bottle's centre at reset (or at the last regrasp)
+    retries: jax.Array  # int32 regrasps so far
+    style: Style
+
+
+# ---- rotations ---------------------------------------------------------------------------
+
+
+def frame(x_axis, z_axis) -> jax.Array:
+    """Rotation matrix with z along `z_axis` and x along `x_axis` made orthogonal to it."""
+    z = z_axis / jnp.linalg.norm(z_axis)
+    x = x_axis - (x_axis @ z) * z
+    x = x / jnp.linalg.norm(x)
+    return jnp.stack([x, jnp.cross(z, x), z], axis=1)
+
+
+def mat_to_quat(m: jax.Array) -> jax.Array:
+    """(w, x, y, z) of a rotation matrix; branch-free (all four Shepperd cases, pick the best)."""
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    cands = jnp.stack([
+        jnp.stack([1 + tr, m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]),
+        jnp.stack([m[2, 1] - m[1, 2], 1 + m[0, 0] - m[1, 1] - m[2, 2], m[0, 1] + m[1, 0], m[0, 2] + m[2, 0]]),
+        jnp.stack([m[0, 2] - m[2, 0], m[0, 1] + m[1, 0], 1 - m[0, 0] + m[1, 1] - m[2, 2], m[1, 2] + m[2, 1]]),
+        jnp.stack([m[1, 0] - m[0, 1], m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], 1 - m[0, 0] - m[1, 1] + m[2, 2]]),
+    ])
+    k = jnp.argmax(jnp.stack([tr, m[0, 0], m[1, 1], m[2, 2]]))
+    q = cands[k]
+    q = q / jnp.linalg.norm(q)
+    return q * jnp.where(q[0] < 0, -1.0, 1.0)
+
+
+def quat_to_mat(q: jax.Array) -> jax.Array:
+    w, x, y, z = q
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def slerp(q0: jax.Array, q1: jax.Array, f: jax.Array) -> jax.Array:
+    """Shortest-arc spherical interpolation between unit quaternions."""
+    d = q0 @ q1
+    q1 = jnp.where(d < 0, -q1, q1)
+    d = jnp.abs(d)
+    theta = jnp.arccos(jnp.clip(d, -1.0, 1.0))
+    sin = jnp.sin(theta)
+    small = sin < 1e-4
+    safe = jnp.where(small, 1.0, sin)
+    a = jnp.where(small, 1 - f, jnp.sin((1 - f) * theta) / safe)
+    b = jnp.where(small, f, jnp.sin(f * theta) / safe)
+    q = a * q0 + b * q1
+    return q / jnp.linalg.norm(q)
+
+
+def min_jerk(tau: jax.Array) -> jax.Array:
+    tau = jnp.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+# ---- the expert ----------------------------------------------------------------------------
+
+
+def _uniform(key, lo, hi, shape=()):
+    return jax.random.uniform(key, shape, minval=lo, maxval=hi)
+
+
+def sample_style(rng: jax.Array) -> Style:
+    k = jax.random.split(rng, 17)
+    rail_moves = jax.random.bernoulli(k[9], 0.35)
+    return Style(
+        speed=_uniform(k[0], *SPEED_RANGE),
+        grasp_along=_uniform(k[1], -1.0, 1.0),
+        grasp_tilt=_uniform(k[2], 0.0, np.radians(20.0)),
+        pre_distance=_uniform(k[3], 0.07, 0.11),
+        via=_uniform(k[4], jnp.array([-0.04, -0.03, -0.01]), jnp.array([0.04, 0.03, 0.025]), (3,)),
+        aim_error=_uniform(k[5], jnp.array([-0.015, -0.012, -0.005]), jnp.array([0.015, 0.012, 0.01]), (3,)),
+        lift_clearance=_uniform(k[6], 0.022, 0.04),
+        place_offset=_uniform(k[7], jnp.array([-0.03, 0.0]), jnp.array([0.03, 0.05]), (2,)),
+        approach_yaw=_uniform(k[8], np.radians(5.0), np.radians(30.0)),
+        rail_x_gain=jnp.where(rail_moves, _uniform(k[10], 0.3, 0.9), 0.0),
+        rail_z_lift=_uniform(k[11], 0.0, 0.05),
+        backoff=_uniform(k[12], 0.08, 0.11),
+        squeeze=_uniform(k[16], *GRIP_SQUEEZE),
+        tremor_amp=_uniform(k[13], 0.0, 0.0015, (3,)),
+        tremor_freq=_uniform(k[14], 0.3, 1.2, (3,)),
+        tremor_phase=_uniform(k[15], 0.0, 2 * np.pi, (3,)),
+    )
+
+
+class Expert:
+    """Scripted bottle-recovery expert for one `BottleRecoveryEnv` (see the module doc).
+
+    `init` and `step` are pure functions of their arguments (the env only supplies static
+    indices and the model), so they jit and vmap over worlds.
+    """
+
+    def __init__(self, env, ik_iters: int = IK_ITERS):
+        self.env = env
+        self.ik_iters = int(ik_iters)
+        self.dt = float(env.control_dt)
+        self.nominal_steps = NOMINAL_S / self.dt
+        self.max_steps = max_episode_steps(self.dt)
+
+    # -- privileged observations --------------------------------------------------------------
+    def _bottle(self, env_state):
+        d, b = env_state.data, self.env.bottle_body_id
+        return d.xpos[b], d.xmat[b][:, 2]
+
+    def _tcp(self, env_state):
+        d = env_state.data
+        return d.site_xpos[self.env.tcp_site_id], d.site_xmat[self.env.tcp_site_id]
+
+    def _draw_timing(self, key, phase, speed, pause_left):
+        """Duration and trailing pause (steps) of `phase`, drawn when it starts."""
+        k1, k2, k3 = jax.random.split(key, 3)
+        jitter = _uniform(k1, 1 - DURATION_JITTER, 1 + DURATION_JITTER)
+        duration = jnp.maximum(1.0, jnp.round(jnp.asarray(self.nominal_steps)[phase] * jitter / speed))
+        wants = jax.random.bernoulli(k2, PAUSE_PROB) & (phase != P["done"]) & (phase != P["wait"])
+        pause = jnp.where(wants, jnp.round(_uniform(k3, *PAUSE_S) / self.dt), 0.0)
+        pause = jnp.minimum(pause, pause_left)
+        return duration.astype(jnp.int32), pause.astype(jnp.int32), pause_left - pause
+
+    def _frames(self, style: Style, axis: jax.Array):
+        """Neck side (+1: towards +X), grasp and upright hand orientations for a bottle lying
+        along `axis` (unit, towards the neck)."""
+        neck = axis.at[2].set(0.0)
+        neck = neck / jnp.maximum(jnp.linalg.norm(neck), 1e-6)
+        sx = jnp.where(neck[0] >= 0, 1.0, -1.0)
+        # Grasp: hand x along the bottle towards -X (the wrist then stays near its home
+        # heading), approach from above tilted towards the robot.
+        x_g = -sx * neck
+        side = jnp.cross(jnp.array([0.0, 0.0, 1.0]), x_g)
+        side = side * jnp.where(side[1] >= 0, 1.0, -1.0)  # horizontal, into the shelf
+        z_g = -jnp.cos(style.grasp_tilt) * jnp.array([0.0, 0.0, 1.0]) + jnp.sin(style.grasp_tilt) * side
+        # Upright: the hand's x (and with it the bottle's axis, neck up) vertical, approach
+        # horizontal along the neck's old heading, turned into the shelf.
+        h = jnp.array([sx * jnp.cos(style.approach_yaw), jnp.sin(style.approach_yaw), 0.0])
+        upright = frame(jnp.array([0.0, 0.0, 1.0]) * (-sx), h)
+        return sx, mat_to_quat(frame(x_g, z_g)), mat_to_quat(upright)
+
+    def holds_bottle(self, env_state) -> jax.Array:
+        """The bottle's axis passes between the pads (privileged check used for regrasps)."""
+        centre, axis = self._bottle(env_state)
+        tcp, _ = self._tcp(env_state)
+        rel = tcp - centre
+        radial = rel - (rel @ axis) * axis
+        radius = layouts.bottle_radius(env_state.layout.bottle_type)
+        return jnp.linalg.norm(radial) < radius + 0.012
+
+    def init(self, env_state, rng: jax.Array) -> ExpertState:
+        env = self.env
+        k_style, k_time = jax.random.split(rng)
+        style = sample_style(k_style)
+        centre, axis = self._bottle(env_state)
+        sx, grasp_quat, upright_quat = self._frames(style, axis)
+        pos, mat = self._tcp(env_state)
+        quat = mat_to_quat(mat)
+        rail = env_state.data.qpos[env.qpos_ids[:2]]
+        duration, pause, left = self._draw_timing(k_time, P["wait"], style.speed, MAX_PAUSES_S / self.dt)
+        return ExpertState(
+            phase=jnp.int32(P["wait"]), t_phase=jnp.int32(0), t=jnp.int32(0),
+            duration=duration, pause=pause, pause_left=jnp.asarray(left, jnp.float32),
+            start_pos=pos, start_quat=quat, start_rail=rail, start_grip=jnp.float32(GRIPPER_OPEN),
+            cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=jnp.float32(GRIPPER_OPEN),
+            q_arm=env_state.data.qpos[env.qpos_ids[2:9]],
+            home_pos=pos, home_quat=quat, rail0=rail, neck_sign=sx,
+            grasp_quat=grasp_quat, upright_quat=upright_quat,
+            pick_pos=centre, retries=jnp.int32(0), style=style,
+        )
+
+    # -- per-phase targets ----------------------------------------------------------------------
+    def _targets(self, es: ExpertState, env_state):
+        """Target (pos, quat, rail, grip) of every phase, from the live privileged state."""
+        env, st, lay = self.env, es.style, env_state.layout
+        centre, axis = self._bottle(env_state)
+        top = layouts.board_top(lay.environment, lay.level)
+        half_h = env._bottle_half_height[lay.bottle_type]
+        radius = layouts.bottle_radius(lay.bottle_type)
+        grasp_mat = quat_to_mat(es.grasp_quat)
+        z_g = grasp_mat[:, 2]
+        # The grasp point on the live bottle (it may have rolled a little since reset).
+        # Near the centre of mass (the grip must hold the bottle's weight while it is turned),
+        # on the straight part of its side.
+        span_c, span_h = _grasp_span_table()
+        along = jnp.clip(GRASP_ALONG_SPREAD * st.grasp_along, span_c[lay.bottle_type] - span_h[lay.bottle_type],
+                         span_c[lay.bottle_type] + span_h[lay.bottle_type])
+        grasp = centre + along * axis  # the body's z axis points at the neck
+        grasp = grasp.at[2].set(jnp.maximum(grasp[2], top + TIP_CLEARANCE))
+        pre = grasp - st.pre_distance * z_g
+        # Turning height: the bottle's bottom (half_h + along below the grasp point once upright)
+        # clears the board by lift_clearance; the sweep of the turn needs a little more.
+        turn_z = top + half_h + along + st.lift_clearance + 0.012
+        lifted = es.start_pos.at[2].set(jnp.maximum(turn_z, es.start_pos[2] + 0.03))
+        # Placement: near the pick-up spot, kept clear of the cabinet wall on the wrist's side.
+        x_c = layouts.cabinet_x(lay.environment, lay.cabinet)
+        margin = world.CABINET_WIDTH / 2 - 0.19
+        place_x = es.pick_pos[0] + st.place_offset[0]
+        place_x = jnp.where(es.neck_sign > 0, jnp.maximum(place_x, x_c - margin),
+                            jnp.minimum(place_x, x_c + margin))
+        place_y = es.pick_pos[1] + st.place_offset[1]
+        hover = jnp.stack([place_x, place_y, top + half_h + along + st.lift_clearance])
+        # Lowering: closed loop on the bottle's lowest point (from the live pose).
+        tcp, _ = self._tcp(env_state)
+        horiz = jnp.sqrt(jnp.maximum(1.0 - axis[2] ** 2, 0.0))
+        lowest = jnp.minimum(centre[2] - half_h * axis[2], centre[2] + half_h * axis[2]) - radius * horiz
+        # Only while the bottle is really in the hand (a dropped bottle is not chased).
+        held = jnp.linalg.norm(centre - tcp) < half_h + 0.03
+        place_z = jnp.clip(tcp[2] - (lowest - top) - PLACE_PRESS, es.start_pos[2] - 0.08, es.start_pos[2])
+        place = es.start_pos.at[2].set(jnp.where(held, place_z, es.start_pos[2]))
+        h = quat_to_mat(es.upright_quat)[:, 2]
+        backoff = es.start_pos - st.backoff * h + jnp.array([0.0, 0.0, 0.01])
+        rail_x = es.rail0[0] + st.rail_x_gain * (es.pick_pos[0] - es.rail0[0])
+        rail_up = jnp.stack([rail_x, es.rail0[1] + st.rail_z_lift])
+        rail_grasp = jnp.stack([rail_x, es.rail0[1]])
+
+        # The bottle may turn a little in the grasp while it is brought upright: aim the hand
+        # so that the bottle's *measured* axis (in the hand frame) ends vertical.
+        _, hand_mat = self._tcp(env_state)
+        axis_in_hand = hand_mat.T @ axis
+        v = quat_to_mat(es.upright_quat) @ axis_in_hand
+        align = jnp.concatenate([1.0 + v[2:3], jnp.cross(v, jnp.array([0.0, 0.0, 1.0]))])
+        align = align / jnp.linalg.norm(align)
+        upright_quat = quat_mul(align, es.upright_quat)
+
+        hold_pos, hold_quat = es.start_pos, es.start_quat
+        o, c = GRIPPER_OPEN, jnp.maximum(radius - st.squeeze, 0.0)
+        pos = jnp.stack([hold_pos, pre + st.aim_error, grasp, hold_pos, lifted, hover, place, hold_pos,
+                         backoff, es.home_pos, hold_pos])
+        quat = jnp.stack([hold_quat, es.grasp_quat, es.grasp_quat, hold_quat, es.grasp_quat,
+                          upright_quat, upright_quat, hold_quat, hold_quat, es.home_quat,
+                          hold_quat])
+        rail = jnp.stack([es.rail0, rail_grasp, rail_grasp, rail_grasp, rail_up, rail_up, rail_up,
+                          rail_up, rail_up, es.rail0, es.rail0])
+        grip = jnp.stack([o, o, o, c, c, c, c, o, o, o, o])
+        return pos, quat, rail, grip
+
+    # -- one control step -----------------------------------------------------------------------
+    def step(self, es: ExpertState, env_state, rng: jax.Array):
+        """One control step: (expert_state, env_state, rng) -> (action (10,), expert_state)."""
+        env = self.env
+        # Phase change first (the previous step finished the phase's motion and pause).
+        finished = (es.t_phase >= es.duration + es.pause) & (es.phase < P["done"])
+        nxt = jnp.where(finished, es.phase + 1, es.phase)
+        # A failed grasp (nothing between the pads after the lift) is retried from the approach,
+        # with the grasp planned afresh on wherever the bottle now lies.
+        regrasp = (finished & (es.phase == P["lift"]) & ~self.holds_bottle(env_state)
+                   & (es.retries < MAX_RETRIES))
+        nxt = jnp.where(regrasp, P["approach"], nxt)
+        centre, axis = self._bottle(env_state)
+        sx, gq, uq = self._frames(es.style, axis)
+        es = es._replace(
+            neck_sign=jnp.where(regrasp, sx, es.neck_sign),
+            grasp_quat=jnp.where(regrasp, gq, es.grasp_quat),
+            upright_quat=jnp.where(regrasp, uq, es.upright_quat),
+            pick_pos=jnp.where(regrasp, centre, es.pick_pos),
+            retries=es.retries + regrasp.astype(jnp.int32),
+        )
+        duration, pause, left = self._draw_timing(rng, nxt, es.style.speed, es.pause_left)
+        es = es._replace(
+            phase=nxt,
+            t_phase=jnp.where(finished, 0, es.t_phase),
+            duration=jnp.where(finished, duration, es.duration),
+            pause=jnp.where(finished, pause, es.pause),
+            pause_left=jnp.where(finished, left, es.pause_left),
+            start_pos=jnp.where(finished, es.cmd_pos, es.start_pos),
+            start_quat=jnp.where(finished, es.cmd_quat, es.start_quat),
+            start_rail=jnp.where(finished, es.cmd_rail, es.start_rail),
+            start_grip=jnp.where(finished, es.cmd_grip, es.start_grip),
+        )
+        pos_t, quat_t, rail_t, grip_t = self._targets(es, env_state)
+        k = es.phase
+        tau = (es.t_phase + 1).astype(jnp.float32) / es.duration.astype(jnp.float32)
+        f = min_jerk(tau)
+        bend = jnp.where(k == P["approach"], 4.0 * f * (1 - f), 0.0) * es.style.via
+        pos = es.start_pos + f * (pos_t[k] - es.start_pos) + bend
+        # Tremor only where precision does not matter; it fades in and out with the motion.
+        calm = (k == P["approach"]) | (k == P["upright"]) | (k == P["home"]) | (k == P["lift"])
+        wave = jnp.sin(2 * np.pi * es.style.tremor_freq * es.t.astype(jnp.float32) * self.dt
+                       + es.style.tremor_phase)
+        pos = pos + jnp.where(calm, 4.0 * f * (1 - f), 0.0) * es.style.tremor_amp * wave
+        quat = slerp(es.start_quat, quat_t[k], f)
+        rail = es.start_rail + f * (rail_t[k] - es.start_rail)
+        grip = es.start_grip + f * (grip_t[k] - es.start_grip)
+
+        model = env.world_model(env_state.layout)
+        q = env_state.data.qpos.at[env.qpos_ids[:2]].set(rail).at[env.qpos_ids[2:9]].set(es.q_arm)
+        q = kinematics.solve_ik(env, model, q, pos, quat_to_mat(quat), iters=self.ik_iters)
+        q_arm = q[env.qpos_ids[2:9]]
+        action = jnp.concatenate([rail, q_arm, grip[None]]).astype(jnp.float32)
+        es = es._replace(t_phase=es.t_phase + 1, t=es.t + 1, cmd_pos=pos, cmd_quat=quat,
+                         cmd_rail=rail, cmd_grip=grip, q_arm=q_arm)
+        return action, es
+
+    def done(self, es: ExpertState) -> jax.Array:
+        """True once the expert has finished its final hold."""
+        return (es.phase == P["done"]) & (es.t_phase >= es.duration)
