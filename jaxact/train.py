@@ -237,17 +237,35 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
     all_ids = np.arange(ds.num_episodes)
     val_ids = np.setdiff1d(all_ids, train_ids)
     augment = {"shift": cfg.augment_shift} if cfg.augment_shift else None
+    render = _render_fn(ds, path)
+    if render is not None and cfg.cache_backbone_features:
+        raise ValueError(f"{path}: --cache-backbone-features needs stored images; this dataset "
+                         "re-renders its frames on device")
     pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                             batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
-                            seed=cfg.seed, stats=stats)
+                            seed=cfg.seed, stats=stats, render_fn=render)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
     val = None
     if val_ids.size and cfg.val_every:
         val = jd.BatchPipeline(ds, episodes=val_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                                batch_size=cfg.batch_size, norm_mode=cfg.norm_mode,
-                               seed=cfg.seed + 1, stats=pipe.stats)
+                               seed=cfg.seed + 1, stats=pipe.stats, render_fn=render)
     return ds, pipe, val
+
+
+def _render_fn(ds, path):
+    """For datasets that keep only the simulator state: the simulator's on-device renderer."""
+    if ds.stores_images or not (ds.sim_keys or ds.sim_episode_keys):
+        return None
+    if ds.image_shape is None:
+        raise ValueError(f"{path}: stores neither images nor a render size for its sim state")
+    try:
+        from sims.collect import render_fn  # noqa: PLC0415
+    except ImportError as e:
+        raise ValueError(f"{path}: its frames are re-rendered from sim state, which needs the "
+                         f"sims package ({e})") from e
+    return render_fn(tuple(ds.image_shape), ds.spec.cameras)
 
 
 def _model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:

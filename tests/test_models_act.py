@@ -9,8 +9,9 @@ import pytest
 
 from jaxact.models import ACT, ACTConfig, act_loss, init_params, kl_divergence, masked_l1
 
+# The act config of tests/test_train_run.py's runs: one compiled initialiser serves both.
 CFG = ACTConfig(hidden=32, ff=64, heads=4, enc_layers=1, dec_layers=2, cvae_layers=1, latent=8,
-                chunk=8, n_cameras=2, backbone="small_cnn", freeze_backbone=False, dropout=0.0)
+                chunk=8, n_cameras=3, backbone="small_cnn", freeze_backbone=True, dropout=0.0)
 B, HW = 3, 32
 
 
@@ -19,7 +20,7 @@ def _batch(seed=0):
     mask = np.ones((B, CFG.chunk), bool)
     mask[1, 5:] = False  # sample 1: its episode ends after 5 steps
     return {
-        "images": jnp.asarray(r.integers(0, 256, (B, 2, HW, HW, 3)), jnp.uint8),
+        "images": jnp.asarray(r.integers(0, 256, (B, 3, HW, HW, 3)), jnp.uint8),
         "state": jnp.asarray(r.standard_normal((B, 10)), jnp.float32),
         "ft": jnp.asarray(r.standard_normal((B, 6)), jnp.float32),
         "actions": jnp.asarray(r.standard_normal((B, CFG.chunk, 10)), jnp.float32),
@@ -33,9 +34,7 @@ def model():
     rngs = {"dropout": jax.random.PRNGKey(1), "latent": jax.random.PRNGKey(2)}
     train = jax.jit(lambda p, b: ACT(CFG).apply({"params": p}, b, train=True, rngs=rngs))
     infer = jax.jit(lambda p, b: ACT(CFG).apply({"params": p}, b, train=False))
-    latent = jax.jit(lambda p, b: ACT(CFG).apply(
-        {"params": p}, jnp.concatenate([b["state"], b["ft"]], -1), b["actions"],
-        b["action_mask"], True, method=ACT.encode_latent))
+    latent = lambda p, b: train(p, b)[1:]  # noqa: E731  (mu, logvar of the CVAE encoder)
     return params, train, infer, latent
 
 
@@ -119,8 +118,8 @@ def test_loss_terms_match_numpy_formulas():
 
 
 def test_frozen_backbone_gets_no_gradient(model):
-    cfg = ACTConfig(**{**CFG.__dict__, "freeze_backbone": True})
-    params = model[0]  # freezing changes no parameter, only where gradients flow
+    cfg = CFG
+    params = model[0]
     rngs = {"dropout": jax.random.PRNGKey(1), "latent": jax.random.PRNGKey(2)}
 
     def loss(p):

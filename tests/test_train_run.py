@@ -28,10 +28,12 @@ from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 from jaxact.train import EXIT_NONFINITE, Feeder, init_state, make_train_step, run, step_key
 
+# Frozen backbone (the paper's setting): the feature-cache test can then reuse these runs.
+# No dropout: its threefry bits cost more CPU compile time than the rest of the model.
 TINY = dict(steps=8, batch_size=8, chunk=8, hidden=32, ff=64, heads=4, enc_layers=1,
-            dec_layers=1, cvae_layers=1, latent=8, dropout=0.0, lr=1e-3, lr_end=1e-4,
+            dec_layers=2, cvae_layers=1, latent=8, dropout=0.0, lr=1e-3, lr_end=1e-4,
             warmup=2, decay_steps=20, ckpt_every=3, ckpt_keep=3, log_every=1, progress=False,
-            val_fraction=0.2)
+            val_fraction=0.2, val_every=0, freeze_backbone=True)
 
 
 def _flags(d):
@@ -239,3 +241,16 @@ def test_missing_quickstart_dataset_explains_itself(base_cfg, tmp_path):
     cfg = dataclasses.replace(base_cfg, dataset=str(tmp_path / "none"), out=str(tmp_path / "o"))
     with pytest.raises(SystemExit, match="not available yet.*--dataset"):
         run(cfg)
+
+
+def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, tmp_path):
+    # Frozen backbone, no augmentation: cached features must give the same losses as the
+    # backbone recomputed every step (the uninterrupted run).
+    messages = []
+    run(dataclasses.replace(base_cfg, out=str(tmp_path / "cached"), steps=3, ckpt_every=100,
+                            cache_backbone_features=True), log=messages.append)
+    assert any("feature cache: computing" in m for m in messages), messages
+    assert list((tmp_path / "cached" / "feature_cache").glob("*.npy"))
+    a, b = _losses(uninterrupted[0]), _losses(tmp_path / "cached")
+    for step in range(3):
+        np.testing.assert_allclose(b[step], a[step], rtol=1e-5, err_msg=f"step {step}")

@@ -1,0 +1,194 @@
+"""Training throughput of jaxact's ACT: samples/s and model FLOP utilisation (MFU).
+
+    python benchmarks/train_throughput.py                 # GPU: paper + sim configs
+    python benchmarks/train_throughput.py --quick         # CPU-sized smoke figures
+
+What is timed: the jitted train step of `jaxact.train` (forward + backward + AdamW, the same
+function `python -m jaxact.train` runs), on device-resident random batches of the configured
+shape (the data pipeline is not in the loop), sharded over every local device. Each variant is
+compiled, warmed up, then timed over --steps steps (block_until_ready on the last one).
+
+FLOPs: XLA's own count for the compiled step (`compiled.cost_analysis()["flops"]`: the executed
+HLO, so a frozen backbone's missing backward pass is not counted). MFU = FLOPs per step / step
+time / peak. Peaks default to the H100 SXM dense figures: 989 TFLOP/s bf16, 67 TFLOP/s fp32
+(non-tensor-core FP32; TF32 tensor cores would be 494) — override with --peak-bf16/--peak-fp32.
+On CPU no peak is assumed (MFU is printed only when --peak-* is given).
+
+Feature cache (--cache-backbone-features in train.py): for the frozen ViT variants the step is
+also timed with precomputed backbone features as input, plus the one-off cost of computing
+the features of one batch of frames; the speedup is images-step time / features-step time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxact.config import TrainConfig, preset
+from jaxact.models.act import backbone_features, init_params
+from jaxact.train import Feeder, make_train_step, resize_images, step_key
+
+
+def variants(quick: bool, which: str):
+    """(name, TrainConfig, n_cameras, image (H, W))."""
+    out = []
+    if quick:
+        base = dict(hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=2, cvae_layers=1,
+                    chunk=16, latent=16, dropout=0.0, batch_size=8)
+        if which in ("all", "paper"):
+            out += [
+                ("quick-paper-vit_s14-frozen", preset("paper", **base), 3, (56, 56)),
+                ("quick-paper-resnet18", preset("paper", **base, backbone="resnet18",
+                                                freeze_backbone=False, image_size=0), 3, (64, 64)),
+            ]
+        if which in ("all", "sim"):
+            out.append(("quick-sim-small_cnn", preset("quickstart", **base), 3, (32, 32)))
+        return out
+    if which in ("all", "paper"):
+        paper = dict(batch_size=128)
+        out += [
+            ("paper-vit_s14-frozen", preset("paper", **paper), 3, (224, 224)),
+            ("paper-resnet18", preset("paper", **paper, backbone="resnet18",
+                                      freeze_backbone=False, image_size=0), 3, (224, 224)),
+        ]
+    if which in ("all", "sim"):
+        out.append(("sim-resnet18", preset("sim", batch_size=128), 3, (96, 96)))
+    return out
+
+
+def random_batch(cfg: TrainConfig, n_cam: int, hw, seed=0):
+    r = np.random.default_rng(seed)
+    b = cfg.batch_size
+    return {
+        "images": r.integers(0, 256, (b, n_cam, *hw, 3), dtype=np.uint8),
+        "state": r.standard_normal((b, 10)).astype(np.float32),
+        "ft": r.standard_normal((b, 6)).astype(np.float32),
+        "actions": r.standard_normal((b, cfg.chunk, 10)).astype(np.float32),
+        "action_mask": np.ones((b, cfg.chunk), bool),
+    }
+
+
+def time_step(step_fn, state, batch, rng, steps: int, warmup: int):
+    lr = np.float32(1e-4)
+    t0 = time.perf_counter()
+    compiled = step_fn.lower(state, batch, rng, lr).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    for _ in range(warmup):
+        state, m = step_fn(state, batch, rng, lr)
+    jax.block_until_ready(m)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        state, m = step_fn(state, batch, rng, lr)
+    jax.block_until_ready(m)
+    return (time.perf_counter() - t0) / steps, flops, compile_s, state
+
+
+def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
+    cfg = dataclasses.replace(cfg, precision=precision,
+                              image_size=cfg.image_size if cfg.image_size else 0)
+    if cfg.image_size and tuple(hw) != (cfg.image_size, cfg.image_size):
+        cfg = dataclasses.replace(cfg, image_size=hw[0])
+    act_cfg = cfg.act_config(n_cam)
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()), ("data",))
+    feed = Feeder(mesh, cfg.batch_size)
+    step_fn, optimizer = make_train_step(*step_key(cfg, act_cfg))
+    params = init_params(act_cfg, cfg.seed, hw)  # random weights: timing only
+    state = {"step": jnp.zeros((), jnp.int32), "params": params,
+             "opt_state": optimizer(params).init(params)}
+    state = jax.device_put(state, feed.replicated)
+    rng = jax.device_put(jax.random.PRNGKey(0), feed.replicated)
+    host = random_batch(cfg, n_cam, hw)
+    batch = feed(host)
+    dt, flops, compile_s, state = time_step(step_fn, state, batch, rng, args.steps, args.warmup)
+    peak = {"fp32": args.peak_fp32, "bf16": args.peak_bf16}[precision]
+    row = {
+        "variant": name, "precision": precision, "backbone": cfg.backbone,
+        "frozen_backbone": cfg.freeze_backbone, "global_batch": cfg.batch_size,
+        "cameras": n_cam, "image": list(hw), "hidden": cfg.hidden, "ff": cfg.ff,
+        "heads": cfg.heads, "enc_layers": cfg.enc_layers, "dec_layers": cfg.dec_layers,
+        "cvae_layers": cfg.cvae_layers, "chunk": cfg.chunk, "latent": cfg.latent,
+        "devices": len(jax.devices()), "device_kind": jax.devices()[0].device_kind,
+        "step_ms": dt * 1e3, "samples_per_s": cfg.batch_size / dt,
+        "gflops_per_step": flops / 1e9, "achieved_tflops": flops / dt / 1e12,
+        "mfu": (flops / dt / (peak * 1e12 * len(jax.devices()))) if peak else None,
+        "peak_tflops_per_device": peak, "compile_s": compile_s,
+    }
+    if cfg.freeze_backbone and not args.no_cache:
+        feat_fn = jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(
+            im, cfg.image_size)))
+        t0 = time.perf_counter()
+        feats = jax.block_until_ready(feat_fn(state["params"], batch["images"]))
+        t_first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            feats = feat_fn(state["params"], batch["images"])
+        jax.block_until_ready(feats)
+        feat_dt = (time.perf_counter() - t0) / args.steps
+        fbatch = {k: v for k, v in batch.items() if k != "images"}
+        fbatch["features"] = jax.device_put(feats, feed.sharding)
+        dt_c, flops_c, _, _ = time_step(step_fn, state, fbatch, rng, args.steps, args.warmup)
+        row.update({
+            "cached_step_ms": dt_c * 1e3, "cached_samples_per_s": cfg.batch_size / dt_c,
+            "cached_gflops_per_step": flops_c / 1e9, "cache_speedup": dt / dt_c,
+            "feature_compute_ms_per_batch": feat_dt * 1e3,
+            "feature_first_call_s": t_first,
+            "feature_bytes_per_frame": int(np.prod(feats.shape[1:])) * feats.dtype.itemsize,
+        })
+    return row
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="CPU-sized models and images")
+    p.add_argument("--config", default="all", choices=("all", "paper", "sim"))
+    p.add_argument("--precision", default="all", choices=("all", "fp32", "bf16"))
+    p.add_argument("--steps", type=int, default=None, help="timed steps (20; quick: 3)")
+    p.add_argument("--warmup", type=int, default=None, help="untimed steps after compile (3; quick: 1)")
+    p.add_argument("--peak-fp32", type=float, default=None, help="TFLOP/s per device (H100: 67)")
+    p.add_argument("--peak-bf16", type=float, default=None, help="TFLOP/s per device (H100: 989)")
+    p.add_argument("--no-cache", action="store_true", help="skip the feature-cache timing")
+    p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    args = p.parse_args(argv)
+    on_cpu = jax.devices()[0].platform == "cpu"
+    if args.steps is None:
+        args.steps = 3 if args.quick else 20
+    if args.warmup is None:
+        args.warmup = 1 if args.quick else 3
+    if not on_cpu:
+        args.peak_fp32 = args.peak_fp32 or 67.0
+        args.peak_bf16 = args.peak_bf16 or 989.0
+    precisions = ("fp32", "bf16") if args.precision == "all" else (args.precision,)
+    rows = []
+    for name, cfg, n_cam, hw in variants(args.quick, args.config):
+        for prec in precisions:
+            row = bench_one(name, cfg, n_cam, hw, prec, args)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print("\nvariant | prec | batch | step ms | samples/s | GFLOP/step | TFLOP/s | MFU | "
+          "cached step ms | cache speedup")
+    for r in rows:
+        mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "n/a"
+        cached = (f"{r['cached_step_ms']:.1f} | {r['cache_speedup']:.2f}x"
+                  if "cached_step_ms" in r else "- | -")
+        print(f"{r['variant']} | {r['precision']} | {r['global_batch']} | {r['step_ms']:.1f} | "
+              f"{r['samples_per_s']:.1f} | {r['gflops_per_step']:.1f} | "
+              f"{r['achieved_tflops']:.3f} | {mfu} | {cached}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
