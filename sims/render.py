@@ -60,7 +60,7 @@ MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 
 _NEAR = 1e-3  # metres of z-depth; hits and boxes nearer than this are clipped
 _TINY = 1e-12
-_UNROLL = 16  # candidate slots unrolled per type; more run in a lax.scan
+_SCAN_UNROLL = 1  # candidate slots per loop iteration (a tuning knob for accelerators)
 _CORNER_SIGNS = np.array(
     [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32
 )
@@ -387,14 +387,13 @@ def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, ca
         closer = t < t_best
         return jnp.where(closer, t, t_best), jnp.where(closer, j, s_best)
 
+    # A loop over candidate slots, not an unrolled chain: unrolled, XLA fuses the whole chain
+    # into each consumer below (gather, normal, colour) and recomputes it there, or
+    # materialises every candidate's divides/square roots (measured 4x slower on CPU).
     carry = (jnp.full(full, jnp.inf, jnp.float32), jnp.zeros(full, jnp.int32))
-    if k <= _UNROLL:  # unrolled: elementwise only, one fused pass per pixel
-        for j in range(k):
-            carry = test_slot(carry, j, cand[:, :, j], valid[:, :, j])
-    else:  # many candidates (exhaustive renders): a loop keeps the program small
-        xs = (jnp.arange(k, dtype=jnp.int32), jnp.moveaxis(cand, 2, 0), jnp.moveaxis(valid, 2, 0))
-        carry, _ = jax.lax.scan(lambda cr, x: (test_slot(cr, *x), None), carry, xs)
-    t_best, s_best = carry
+    xs = (jnp.arange(k, dtype=jnp.int32), jnp.moveaxis(cand, 2, 0), jnp.moveaxis(valid, 2, 0))
+    (t_best, s_best), _ = jax.lax.scan(lambda cr, x: (test_slot(cr, *x), None), carry, xs,
+                                       unroll=_SCAN_UNROLL)
 
     # Winner's parameters per pixel, then its normal in the camera frame (M^T n_local).
     tile_id = (jnp.arange(nty)[:, None] * ntx + jnp.arange(ntx)[None, :])[:, :, None, None]
