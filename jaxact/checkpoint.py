@@ -105,6 +105,16 @@ class Checkpointer:
         out = self._mgr.restore(int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
         return dict(out["meta"])
 
+    def latest_readable_meta(self) -> dict[str, Any] | None:
+        """The meta of the newest step whose meta item reads (a corrupt step is skipped here and
+        reported by restore_latest)."""
+        for step in reversed(self.steps()):
+            try:
+                return self.read_meta(step)
+            except Exception:  # noqa: BLE001
+                continue
+        return None
+
     def _restore_step(self, step: int, target):
         restore = ocp.args.StandardRestore(target) if target is not None else ocp.args.StandardRestore()
         out = self._mgr.restore(int(step), args=ocp.args.Composite(

@@ -66,7 +66,7 @@ class TrainConfig:
     ckpt_every: int = _f(500, "save a checkpoint every N steps (and at the end)")
     ckpt_keep: int = _f(3, "keep the last K checkpoints")
     log_every: int = _f(50, "TensorBoard / metrics.jsonl every N steps")
-    val_every: int = _f(0, "validation L1 every N steps (0 = at checkpoints only)")
+    val_every: int = _f(0, "validation L1 (z = 0) on held-out episodes every N steps (0 = off)")
     progress: bool = _f(True, "show a progress bar with ETA")
 
     def __post_init__(self):

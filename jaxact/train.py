@@ -342,8 +342,9 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         raise ValueError(f"{ckpt.directory} already holds checkpoints {ckpt.steps()}: pass "
                          "--resume to continue, or another --out")
     if cfg.resume and ckpt.steps():
-        restored_meta = ckpt.read_meta(ckpt.steps()[-1])
-        _check_resume_config(restored_meta["config"], cfg)
+        restored_meta = ckpt.latest_readable_meta()
+        if restored_meta is not None:
+            _check_resume_config(restored_meta["config"], cfg)
 
     ds, pipe, val_pipe = _open_data(cfg, restored_meta, log)
     spec = pipe.spec
