@@ -97,6 +97,14 @@ def _episode(env, bot, key, layout, steps: int):
 
 
 _ROLLOUTS: dict = {}
+_EXPERTS: dict = {}
+
+
+def expert_for(env) -> expert_lib.Expert:
+    """One Expert per env, so every caller shares the compiled rollouts."""
+    if id(env) not in _EXPERTS:
+        _EXPERTS[id(env)] = expert_lib.Expert(env)
+    return _EXPERTS[id(env)]
 
 
 def run_episodes(env, bot, keys: jax.Array, layout, steps: int) -> Trajectory:
@@ -203,7 +211,7 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
     envs = _check_environments(environments)
     max_attempts = max_attempts or max(2 * episodes, episodes + 2 * batch)
     env = sims.make("bottle_recovery", image_size=None)
-    bot = expert_lib.Expert(env)
+    bot = expert_for(env)
     steps = bot.max_steps + TAIL_STEPS
     render = render_fn(image_size, cameras) if image_size else None
     if render is not None:
@@ -382,7 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int)
     p.add_argument("--batch", type=int, help="episodes rolled in parallel (default 8)")
     p.add_argument("--image-size", type=int,
-                   help="stored camera images (square, px); 0 = store sim state only (default 32)")
+                   help="stored camera images (square, px); 0 = store sim state only (default 0, the smoke recipe)")
     p.add_argument("--render-size", type=int, help="with --image-size 0: the size to re-render at")
     p.add_argument("--split", choices=("id", "ood"), help="layout split (default id)")
     p.add_argument("--overwrite", action="store_true")

@@ -54,7 +54,7 @@ P = {name: i for i, name in enumerate(PHASES)}
 N_PHASES = len(PHASES)
 
 # Nominal phase durations (s) at speed 1; "done" is the final hold before the episode ends.
-NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 1.6, 0.9, 0.45, 0.7, 1.3, 0.4], np.float32)
+NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 1.6, 0.7, 0.45, 0.7, 1.3, 0.4], np.float32)
 SPEED_RANGE = (0.8, 1.3)  # duration divisor per episode
 DURATION_JITTER = 0.15  # each phase's duration x U(1 - j, 1 + j)
 PAUSE_PROB = 0.3  # chance of a pause after a phase
@@ -62,10 +62,13 @@ PAUSE_S = (0.1, 0.5)
 MAX_PAUSES_S = 1.6  # total pause budget per episode (bounds the episode length)
 IK_ITERS = 3
 MAX_RETRIES = 2
-GRASP_ALONG_SPREAD = 0.012  # grasp point within +- this of the centre of mass, along the bottle (m)
+# Grasp point along the bottle, from its centre of mass (m): the soft pad contacts give little
+# torsional grip, so any lever arm of the weight turns the bottle in the hand while it is
+# brought upright; within a few mm of the centre of mass it follows the hand.
+GRASP_ALONG = (-0.004, 0.004)
 # Closed-gripper target this far inside the bottle's surface (m), per episode: a harder squeeze
 # slips less in the grasp, but the soft pad contacts then sink in deeper.
-GRIP_SQUEEZE = (0.015, 0.03)
+GRIP_SQUEEZE = (0.024, 0.032)
 
 GRIPPER_OPEN = mjcf.GRIPPER_OPEN
 TIP_CLEARANCE = 0.036  # grasp point at least this far above the board (fingertips clear it)
@@ -94,7 +97,7 @@ class Style(NamedTuple):
     """One episode's operator style (drawn once by `Expert.init`)."""
 
     speed: jax.Array  # durations are divided by this
-    grasp_along: jax.Array  # grasp point along the bottle, in [-1, 1] of GRASP_ALONG_SPREAD
+    grasp_along: jax.Array  # grasp point along the bottle from its centre of mass (m)
     grasp_tilt: jax.Array  # approach tilted this far (rad) from vertical towards the robot
     pre_distance: jax.Array  # pre-grasp distance back along the approach (m)
     via: jax.Array  # (3,) bend of the approach path at its middle (m)
@@ -214,12 +217,12 @@ def sample_style(rng: jax.Array) -> Style:
     rail_moves = jax.random.bernoulli(k[9], 0.35)
     return Style(
         speed=_uniform(k[0], *SPEED_RANGE),
-        grasp_along=_uniform(k[1], -1.0, 1.0),
+        grasp_along=_uniform(k[1], *GRASP_ALONG),
         grasp_tilt=_uniform(k[2], 0.0, np.radians(20.0)),
         pre_distance=_uniform(k[3], 0.07, 0.11),
         via=_uniform(k[4], jnp.array([-0.04, -0.03, -0.01]), jnp.array([0.04, 0.03, 0.025]), (3,)),
         aim_error=_uniform(k[5], jnp.array([-0.015, -0.012, -0.005]), jnp.array([0.015, 0.012, 0.01]), (3,)),
-        lift_clearance=_uniform(k[6], 0.022, 0.04),
+        lift_clearance=_uniform(k[6], 0.02, 0.035),
         place_offset=_uniform(k[7], jnp.array([-0.03, 0.0]), jnp.array([0.03, 0.05]), (2,)),
         approach_yaw=_uniform(k[8], np.radians(5.0), np.radians(30.0)),
         rail_x_gain=jnp.where(rail_moves, _uniform(k[10], 0.3, 0.9), 0.0),
@@ -327,7 +330,7 @@ class Expert:
         # Near the centre of mass (the grip must hold the bottle's weight while it is turned),
         # on the straight part of its side.
         span_c, span_h = _grasp_span_table()
-        along = jnp.clip(GRASP_ALONG_SPREAD * st.grasp_along, span_c[lay.bottle_type] - span_h[lay.bottle_type],
+        along = jnp.clip(st.grasp_along, span_c[lay.bottle_type] - span_h[lay.bottle_type],
                          span_c[lay.bottle_type] + span_h[lay.bottle_type])
         grasp = centre + along * axis  # the body's z axis points at the neck
         grasp = grasp.at[2].set(jnp.maximum(grasp[2], top + TIP_CLEARANCE))
@@ -343,13 +346,17 @@ class Expert:
         place_x = jnp.where(es.neck_sign > 0, jnp.maximum(place_x, x_c - margin),
                             jnp.minimum(place_x, x_c + margin))
         place_y = es.pick_pos[1] + st.place_offset[1]
-        hover = jnp.stack([place_x, place_y, top + half_h + along + st.lift_clearance])
-        # Lowering: closed loop on the bottle's lowest point (from the live pose).
+        # Closed loop on where the bottle sits in the grasp (it may creep): once upright, its
+        # bottom will be (a + half_h) below the grasp point.
         tcp, _ = self._tcp(env_state)
+        held = jnp.linalg.norm(centre - tcp) < half_h + 0.03
+        a = jnp.where(held, (tcp - centre) @ axis, along)
+        hover_z = top + half_h + jnp.clip(a, along - 0.01, along + 0.04) + st.lift_clearance
+        hover = jnp.stack([place_x, place_y, hover_z])
+        # Lowering: closed loop on the bottle's lowest point (from the live pose).
         horiz = jnp.sqrt(jnp.maximum(1.0 - axis[2] ** 2, 0.0))
         lowest = jnp.minimum(centre[2] - half_h * axis[2], centre[2] + half_h * axis[2]) - radius * horiz
         # Only while the bottle is really in the hand (a dropped bottle is not chased).
-        held = jnp.linalg.norm(centre - tcp) < half_h + 0.03
         place_z = jnp.clip(tcp[2] - (lowest - top) - PLACE_PRESS, es.start_pos[2] - 0.08, es.start_pos[2])
         place = es.start_pos.at[2].set(jnp.where(held, place_z, es.start_pos[2]))
         h = quat_to_mat(es.upright_quat)[:, 2]
