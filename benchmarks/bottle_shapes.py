@@ -58,7 +58,7 @@ def scene(kind: str) -> str:
     pairs = "".join(f'<pair geom1="{g}" geom2="board"/>' for g in names)
     pairs += "".join(f'<pair geom1="s0" geom2="{p}" condim="4"/>' for p in ("pad_l", "pad_r"))
     return f"""<mujoco>
-  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="4" ls_iterations="6"
+  <option timestep="0.004" integrator="implicitfast" solver="Newton" iterations="10" ls_iterations="10"
           cone="elliptic" impratio="10"/>
   {asset}
   <default><geom contype="0" conaffinity="0"/></default>

@@ -13,6 +13,7 @@ and writes JSON (`--json`).
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -73,7 +74,7 @@ def measure(n: int, steps: int, image_size: int | None, repeats: int) -> dict:
     }
     if image_size:
         try:
-            import sims.render  # noqa: F401
+            importlib.import_module("sims.render")
         except ImportError as e:  # the renderer is a separate module
             row["camera_frames_per_s"] = None
             row["render_note"] = f"sims.render unavailable: {e}"

@@ -137,6 +137,8 @@ def eval_grid(split: str = "id", environment="B") -> Layout:
     levels (unseen X). Bottle types cycle over the split's types (the unseen type only in "ood").
     The carriage starts square in front of the bottle at the level's working height."""
     env_idx = _environment_index(environment)
+    if env_idx is None:
+        raise ValueError("eval_grid: environment must be 'A' or 'B' (the paper evaluates in B)")
     slots = world.slot_offsets()
     if split == "id":
         cells = [(c, k, s) for k in world.ID_LEVELS for c in world.ID_CABINETS for s in range(len(slots))]

@@ -16,7 +16,8 @@ and `wrist` (on the hand).
 Contacts are all explicit `<pair>`s (every geom has contype=conaffinity=0): the fallen bottle's
 capsule and foot spheres against the support board of its level, the bottle against the two box
 finger pads, the fingertips and the hand against the support board, and the hand against the
-board above. Collision proxies are in group 3 (not rendered); what the camera sees are
+board above, and the bottle against the floor (a bottle knocked off the shelf lands there
+instead of falling forever). Collision proxies are in group 3 (not rendered); what the camera sees are
 visual-only geoms in groups 0-2 (bottles are drawn as cylinders).
 """
 
@@ -27,8 +28,12 @@ import math
 from sims import world
 
 ARM_BASE_Y = 0.12  # arm base on the lift, towards the shelves
-HEAD_CAMERA_HEIGHT = 0.50  # above the arm base
-HEAD_CAMERA_TILT_DEG = 31.0
+# The stereo head sits beside the arm (to its right, seen from the robot) at the working level's
+# height: from there both cameras see the fallen bottle past the arm in every ID layout (checked
+# with mj_ray from candidate mounts; above the arm the forearm and hand hide the bottle).
+HEAD_CAMERA_X = 0.20
+HEAD_CAMERA_HEIGHT = 0.25  # above the arm base
+HEAD_CAMERA_TILT_DEG = 12.0
 HEAD_BASELINE = 0.12
 FINGER_Z = 0.0584  # finger bodies below the hand origin (Panda)
 PAD_HALF = (0.015, 0.006, 0.022)  # finger pad box half-sizes (x, thickness y, length z)
@@ -179,7 +184,7 @@ def _arm_xml() -> str:
                           <geom type="box" size="0.02 0.095 0.025" pos="0 0 0.03" {white} group="0"/>
                           <geom name="hand_collision" type="capsule" fromto="0 -0.085 0.03 0 0.085 0.03" size="0.028" group="3"/>
                           <camera name="wrist" pos="0.065 0 0.02" xyaxes="0 1 0 {tc:.6f} 0 {ts:.6f}" fovy="75"/>
-                          <geom type="box" size="0.012 0.02 0.012" pos="0.065 0 0.01" {grey} group="0"/>
+                          <geom type="box" size="0.012 0.02 0.012" pos="0.065 0 -0.006" {grey} group="0"/>
                           {_finger_xml("gripper", 1)}
                           {_finger_xml("gripper_mirror", -1)}
                         </body>
@@ -218,7 +223,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
     bt = world.BOTTLE_TYPES[bottle_type]
     th = math.radians(HEAD_CAMERA_TILT_DEG)
     cams = "\n        ".join(
-        f'<camera name="head_{side}" pos="{_f(dx, -0.02, HEAD_CAMERA_HEIGHT)}" '
+        f'<camera name="head_{side}" pos="{_f(HEAD_CAMERA_X + dx, -0.02, HEAD_CAMERA_HEIGHT)}" '
         f'xyaxes="1 0 0 0 {math.sin(th):.6f} {math.cos(th):.6f}" fovy="62"/>'
         for side, dx in (("left", -HEAD_BASELINE / 2), ("right", HEAD_BASELINE / 2))
     )
@@ -246,6 +251,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
   <worldbody>
     <light name="sun" pos="1.5 -1.5 3.5" dir="0 0.6 -0.8" directional="true"/>
     <geom name="floor" type="box" size="{_f(rail_len / 2 + 1.0, 1.5, 0.01)}" pos="{_f(1.8, 0.4, -0.01)}" rgba="0.35 0.36 0.38 1" group="0"/>
+    <geom name="floor_collision" type="plane" size="0 0 1" pos="0 0 0" group="3"/>
     <geom name="rail" type="box" size="{_f(rail_len / 2, 0.05, 0.02)}" pos="{_f(1.8, 0.0, 0.02)}" rgba="0.2 0.2 0.22 1" group="0"/>
     {_shelf_xml(env, environment)}
     <body name="carriage" pos="0 0 0.04">
@@ -257,7 +263,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
         <inertial pos="0 0 0.2" mass="10" diaginertia="0.5 0.5 0.5"/>
         <joint name="rail_z" type="slide" axis="0 0 1" range="{_f(*RAIL_Z_RANGE)}" damping="2200" armature="0"/>
         <geom type="box" size="0.12 0.05 0.05" pos="0 0.06 -0.05" rgba="0.20 0.22 0.30 1" group="0"/>
-        <geom type="box" size="0.10 0.03 0.03" pos="0 -0.02 {HEAD_CAMERA_HEIGHT:.6g}" rgba="0.15 0.15 0.18 1" group="0"/>
+        <geom type="box" size="0.10 0.025 0.03" pos="{HEAD_CAMERA_X:.6g} -0.05 {HEAD_CAMERA_HEIGHT:.6g}" rgba="0.15 0.15 0.18 1" group="0"/>
         {cams}
         {_arm_xml()}
       </body>
@@ -273,6 +279,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
     <pair geom1="tip_right" geom2="support_board" {board_pair}/>
     <pair geom1="hand_collision" geom2="support_board" {board_pair}/>
     <pair geom1="hand_collision" geom2="upper_board" {board_pair}/>
+    <pair geom1="bottle_capsule" geom2="floor_collision" {board_pair}/>
   </contact>
   <equality>
     <joint name="gripper_coupling" joint1="gripper_mirror" joint2="gripper" polycoef="0 1 0 0 0"/>

@@ -321,3 +321,29 @@ def test_eval_grid_and_sampling(env):
         env.sample_layout(keys[0], "train")
     with pytest.raises(ValueError, match="environment"):
         env.sample_layout(keys[0], "id", "C")
+
+
+def test_observe_renders_camera_images(env, fns, four_layouts):
+    pytest.importorskip("sims.render")
+    cam_env = sims.make("bottle_recovery", image_size=32, cameras=("head_left", "wrist"))
+    s = fns["reset"](_keys(7), four_layouts)
+    obs = jax.jit(jax.vmap(cam_env.observe))(s)
+    assert set(obs["images"]) == {"head_left", "wrist"}
+    for img in obs["images"].values():
+        assert img.shape == (B, 32, 32, 3) and img.dtype == jnp.uint8
+        assert np.asarray(img).reshape(B, -1).std(axis=1).min() > 5  # a scene, not a flat colour
+    # Worlds differ (layouts differ), so their head images differ.
+    head = np.asarray(obs["images"]["head_left"]).astype(int)
+    assert np.abs(head[0] - head[1]).mean() > 1
+
+
+def test_bottle_pushed_off_the_shelf_lands_on_the_floor(env, fns, four_layouts):
+    """Off the board's robot-side edge the bottle falls to the floor and rests there (a real
+    outcome, not a divergence)."""
+    y = jax.vmap(layouts.rail_distance)(four_layouts.environment) - 0.06
+    lay = four_layouts._replace(bottle_pos=four_layouts.bottle_pos.at[:, 1].set(y))
+    s = fns["reset"](_keys(10), lay)
+    s = _run(fns, s, [_hold(env, s)] * 60)
+    r = np.asarray(layouts.bottle_radius(lay.bottle_type))
+    np.testing.assert_allclose(np.asarray(s.data.xpos[:, env.bottle_body_id, 2]), r, atol=0.01)
+    assert not np.asarray(s.diverged).any()

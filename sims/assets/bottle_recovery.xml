@@ -11,6 +11,7 @@
   <worldbody>
     <light name="sun" pos="1.5 -1.5 3.5" dir="0 0.6 -0.8" directional="true"/>
     <geom name="floor" type="box" size="3.35 1.5 0.01" pos="1.8 0.4 -0.01" rgba="0.35 0.36 0.38 1" group="0"/>
+    <geom name="floor_collision" type="plane" size="0 0 1" pos="0 0 0" group="3"/>
     <geom name="rail" type="box" size="2.35 0.05 0.02" pos="1.8 0 0.02" rgba="0.2 0.2 0.22 1" group="0"/>
     <geom name="board_0_0" type="box" size="0.45 0.225 0.01" pos="0.45 0.725 0.24" rgba="0.62 0.60 0.58 1" group="0"/>
     <geom name="board_0_1" type="box" size="0.45 0.225 0.01" pos="0.45 0.725 0.57" rgba="0.62 0.60 0.58 1" group="0"/>
@@ -131,9 +132,9 @@
         <inertial pos="0 0 0.2" mass="10" diaginertia="0.5 0.5 0.5"/>
         <joint name="rail_z" type="slide" axis="0 0 1" range="0 2" damping="2200" armature="0"/>
         <geom type="box" size="0.12 0.05 0.05" pos="0 0.06 -0.05" rgba="0.20 0.22 0.30 1" group="0"/>
-        <geom type="box" size="0.10 0.03 0.03" pos="0 -0.02 0.5" rgba="0.15 0.15 0.18 1" group="0"/>
-        <camera name="head_left" pos="-0.06 -0.02 0.5" xyaxes="1 0 0 0 0.515038 0.857167" fovy="62"/>
-        <camera name="head_right" pos="0.06 -0.02 0.5" xyaxes="1 0 0 0 0.515038 0.857167" fovy="62"/>
+        <geom type="box" size="0.10 0.025 0.03" pos="0.2 -0.05 0.25" rgba="0.15 0.15 0.18 1" group="0"/>
+        <camera name="head_left" pos="0.14 -0.02 0.25" xyaxes="1 0 0 0 0.207912 0.978148" fovy="62"/>
+        <camera name="head_right" pos="0.26 -0.02 0.25" xyaxes="1 0 0 0 0.207912 0.978148" fovy="62"/>
         <body name="link0" pos="0 0.12 0" quat="0.7071068 0 0 0.7071068" gravcomp="1">
           <inertial pos="0 0 0.1" mass="3.5" diaginertia="0.02 0.02 0.01"/>
           <geom type="cylinder" size="0.07 0.03" pos="0 0 0.03" rgba="0.25 0.25 0.28 1" group="0"/>
@@ -174,7 +175,7 @@
                           <geom type="box" size="0.02 0.095 0.025" pos="0 0 0.03" rgba="0.92 0.92 0.92 1" group="0"/>
                           <geom name="hand_collision" type="capsule" fromto="0 -0.085 0.03 0 0.085 0.03" size="0.028" group="3"/>
                           <camera name="wrist" pos="0.065 0 0.02" xyaxes="0 1 0 0.939693 0 0.342020" fovy="75"/>
-                          <geom type="box" size="0.012 0.02 0.012" pos="0.065 0 0.01" rgba="0.25 0.25 0.28 1" group="0"/>
+                          <geom type="box" size="0.012 0.02 0.012" pos="0.065 0 -0.006" rgba="0.25 0.25 0.28 1" group="0"/>
                           <body name="finger_left" pos="0 0 0.0584" gravcomp="1">
                             <inertial pos="0 0.006 0.03" mass="0.05" diaginertia="2e-5 2e-5 1e-5"/>
                             <joint name="gripper" type="slide" axis="0 1 0" range="0 0.045" armature="0.01" damping="2"/>
@@ -225,6 +226,7 @@
     <pair geom1="tip_right" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="hand_collision" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="hand_collision" geom2="upper_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
+    <pair geom1="bottle_capsule" geom2="floor_collision" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
   </contact>
   <equality>
     <joint name="gripper_coupling" joint1="gripper_mirror" joint2="gripper" polycoef="0 1 0 0 0"/>
