@@ -116,6 +116,7 @@ class BottleRecoveryEnv:
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self._bottle_geom_mask = (m.geom_bodyid == self.bottle_body_id)
         self._bottle_half_height = jnp.asarray([b.height / 2 for b in world.BOTTLE_TYPES], jnp.float32)
+        self.bottle_half_height = self._bottle_half_height  # per bottle type, m
         self._home = np.asarray(m.qpos0, np.float32).copy()
         self._home[self.qpos_ids[:2]] = 0.0
         self._home[self.qpos_ids[2:9]] = PANDA_READY
