@@ -9,7 +9,10 @@ The synthetic scene is built from an MJCF string below: a carriage on X/Z slides
 arm of capsules and boxes with a box gripper, two head cameras and a wrist camera; 3 cabinets x 6
 shelf boards (boxes, with side and back panels); 10 standing bottles per level (body + neck
 cylinders); one fallen bottle; a floor plane. Each world gets a different random rail/arm pose, so
-the cameras see different parts of the shelf. Frames/s counts camera frames (worlds x 3 / time).
+the cameras see different parts of the shelf. Frames/s counts camera frames (worlds x 3 / time),
+best of --repeats calls after a warm-up call. The xla_* figures are XLA's own cost analysis of the
+compiled program for the first world count; it counts a loop body once (not per trip), so they
+undercount the per-candidate work (see ARCHITECTURE.md for the hand count).
 """
 
 from __future__ import annotations
@@ -170,8 +173,8 @@ def bench_synthetic(worlds, sizes, repeats, png, seed=0):
                 first = time.perf_counter() - t0
                 fps = nw * len(cams) / best
                 row = dict(worlds=nw, size=size, frames_per_s=fps, s_per_call=best,
-                           compile_and_first_s=first, xla_flops_per_frame=flops,
-                           xla_bytes_per_frame=nbytes)
+                           compile_and_first_s=first, xla_flops_per_frame_loop_bodies_once=flops,
+                           xla_bytes_per_frame_loop_bodies_once=nbytes)
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))
             except Exception as e:  # noqa: BLE001  (an OOM at 4096 x 224^2 is a result too)
@@ -197,29 +200,55 @@ def _max_tile_load(scene, mx, data_all, cams, size, worlds):
 
 
 def bench_real(worlds, sizes, repeats, png):
+    """The env's own scene: sims.make('bottle_recovery'), different layouts per world."""
     if not hasattr(sims, "make"):
-        raise SystemExit("--scene real needs sims.make (sims/env.py), which is not available yet")
+        raise SystemExit("--scene real needs sims.make (sims/env.py), which is not available")
     rows = []
+    env = sims.make("bottle_recovery", image_size=None)
+    mj_model = env.mj_model
+    scene = render.make_scene(mj_model)
+    cams = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS)
+    counts = {k: len(v) for k, v in zip(render.TYPES, scene.ids)}
+    print(f"scene: {mj_model.ngeom} geoms, drawn {scene.num_rendered} {counts}, tile {scene.tile}, "
+          f"budget {dict(zip(render.TYPES, scene.budget))}", flush=True)
+    nmax = max(worlds)
+    keys = jax.random.split(jax.random.PRNGKey(0), nmax)
+    layouts = jax.vmap(lambda k: env.sample_layout(k, split="id", environment="A"))(keys)
+    states = jax.jit(jax.vmap(env.reset))(keys, layouts)
+    models = jax.vmap(env.world_model)(states.layout)
     for size in sizes:
-        env = sims.make("bottle_recovery", image_size=size, cameras=CAMERAS)
+        load = _max_tile_load_models(scene, models, states.data, cams, size, min(16, nmax))
+        print(f"  {size}^2 max geoms per tile over {min(16, nmax)} worlds: {load}", flush=True)
+        fn = jax.jit(jax.vmap(lambda m, d: render.render_cameras(scene, m, d, cams, size, size)))
         for nw in worlds:
-            keys = jax.random.split(jax.random.PRNGKey(0), nw)
-            layouts = jax.vmap(lambda k: env.sample_layout(k, split="id", environment="A"))(keys)
-            states = jax.jit(jax.vmap(env.reset))(keys, layouts)
-            fn = jax.jit(jax.vmap(lambda s: env.observe(s)["images"]))
+            m, d = jax.tree_util.tree_map(lambda x: x[:nw], (models, states.data))
             try:
                 t0 = time.perf_counter()
-                best, out = _time(fn, states, repeats=repeats)
+                best, out = _time(fn, m, d, repeats=repeats)
                 first = time.perf_counter() - t0
-                row = dict(worlds=nw, size=size, frames_per_s=nw * len(CAMERAS) / best,
-                           s_per_call=best, compile_and_first_s=first, note="env.observe (incl. state/ft)")
+                row = dict(worlds=nw, size=size, frames_per_s=nw * len(cams) / best,
+                           s_per_call=best, compile_and_first_s=first)
                 if png and nw == worlds[0] and size == max(sizes):
-                    render.save_png(png, np.stack([np.asarray(out[c][0]) for c in CAMERAS]))
+                    render.save_png(png, np.asarray(out[0]))
             except Exception as e:  # noqa: BLE001
                 row = dict(worlds=nw, size=size, error=f"{type(e).__name__}: {str(e)[:200]}")
             rows.append(row)
             print("  " + json.dumps(row), flush=True)
     return rows
+
+
+def _max_tile_load_models(scene, models, datas, cams, size, worlds):
+    def load(mx, d):
+        out = {}
+        for c in cams:
+            per = render.tile_load(scene, d.geom_xpos, d.geom_xmat, mx.geom_size, mx.geom_rgba,
+                                   d.cam_xpos[c], d.cam_xmat[c], mx.cam_fovy[c], size, size)
+            for k, v in per.items():
+                out[k] = jnp.maximum(out.get(k, 0), v.max())
+        return out
+
+    m, d = jax.tree_util.tree_map(lambda x: x[:worlds], (models, datas))
+    return {k: int(v.max()) for k, v in jax.jit(jax.vmap(load))(m, d).items()}
 
 
 def main(argv=None):

@@ -364,7 +364,6 @@ def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, ca
     else:
         slot_ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (nty, ntx, n))
         valid = overlap
-    k = slot_ids.shape[-1]
     cand = params[slot_ids]  # (nty, ntx, K, 18)
 
     # Pixel grid (nty, ntx, T, T): u varies along tile columns, v along tile rows.
@@ -380,24 +379,26 @@ def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, ca
         return oo, d, ss
 
     hit = _HIT[kind]
-    def test_slot(carry, j, c, ok):  # c: (nty, ntx, 18) candidate j of every tile
-        t_best, s_best = carry
+    def test_slot(carry, x):
+        t_best, g_best = carry
+        g, c, ok = x  # (nty, ntx): candidate's geom (index within the type), params, validity
         oo, d, ss = ray(c[:, :, None, None, :])
         t = jnp.where(ok[:, :, None, None], hit(oo, d, ss), jnp.inf)
-        closer = t < t_best
-        return jnp.where(closer, t, t_best), jnp.where(closer, j, s_best)
+        g = g[:, :, None, None]
+        # Nearest wins; an exact tie (coplanar faces) goes to the lower geom index, so the
+        # result does not depend on the order in which candidates were selected.
+        closer = (t < t_best) | ((t == t_best) & (g < g_best) & (t < jnp.inf))
+        return (jnp.where(closer, t, t_best), jnp.where(closer, g, g_best)), None
 
     # A loop over candidate slots, not an unrolled chain: unrolled, XLA fuses the whole chain
     # into each consumer below (gather, normal, colour) and recomputes it there, or
     # materialises every candidate's divides/square roots (measured 4x slower on CPU).
     carry = (jnp.full(full, jnp.inf, jnp.float32), jnp.zeros(full, jnp.int32))
-    xs = (jnp.arange(k, dtype=jnp.int32), jnp.moveaxis(cand, 2, 0), jnp.moveaxis(valid, 2, 0))
-    (t_best, s_best), _ = jax.lax.scan(lambda cr, x: (test_slot(cr, *x), None), carry, xs,
-                                       unroll=_SCAN_UNROLL)
+    xs = (jnp.moveaxis(slot_ids, 2, 0), jnp.moveaxis(cand, 2, 0), jnp.moveaxis(valid, 2, 0))
+    (t_best, g_best), _ = jax.lax.scan(test_slot, carry, xs, unroll=_SCAN_UNROLL)
 
     # Winner's parameters per pixel, then its normal in the camera frame (M^T n_local).
-    tile_id = (jnp.arange(nty)[:, None] * ntx + jnp.arange(ntx)[None, :])[:, :, None, None]
-    win = cand.reshape(nty * ntx * k, 18)[tile_id * k + s_best]  # (nty, ntx, T, T, 18)
+    win = params[g_best]  # (nty, ntx, T, T, 18)
     oo, d, ss = ray(win)
     t_safe = jnp.where(jnp.isfinite(t_best), t_best, 0.0)
     p = tuple(oo[i] + t_safe * d[i] for i in range(3))
