@@ -26,7 +26,7 @@ class TrainConfig:
                        choices=("abs", "eps", "chunk", "statefree"))
     dataset: str = _f("data/quickstart", "dataset directory (the native format)")
     out: str = _f("runs/quickstart", "run directory: checkpoints/, tb/, metrics.jsonl")
-    steps: int = _f(3000, "total optimizer steps")
+    steps: int = _f(2000, "total optimizer steps")
     batch_size: int = _f(16, "GLOBAL batch size, split over every device of every process")
     resume: bool = _f(False, "continue from the latest complete checkpoint in --out")
     precision: str = _f("fp32", "fp32, or bf16 compute with fp32 params/optimizer",
@@ -47,10 +47,10 @@ class TrainConfig:
     chunk: int = _f(20, "actions per chunk")
     dropout: float = _f(0.1, "dropout in the transformer layers")
     # optimisation
-    lr: float = _f(1e-4, "peak learning rate (after warm-up)")
-    lr_end: float = _f(1e-5, "learning rate at the end of the cosine decay")
-    warmup: int = _f(1000, "linear warm-up steps (0 -> lr)")
-    decay_steps: int = _f(150000, "cosine decay steps after the warm-up (then constant lr_end)")
+    lr: float = _f(3e-4, "peak learning rate (after warm-up)")
+    lr_end: float = _f(3e-5, "learning rate at the end of the cosine decay")
+    warmup: int = _f(100, "linear warm-up steps (0 -> lr)")
+    decay_steps: int = _f(2000, "cosine decay steps after the warm-up (then constant lr_end)")
     weight_decay: float = _f(1e-4, "AdamW weight decay")
     grad_clip: float = _f(1.0, "clip the global gradient norm to this (0 = off)")
     kl_weight: float = _f(10.0, "weight of the CVAE KL term")
@@ -121,7 +121,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "sim": dict(
         dataset="data/sim", out="runs/sim", steps=50000, batch_size=128, backbone="resnet18",
         hidden=256, ff=1024, heads=8, enc_layers=4, dec_layers=6, cvae_layers=4, chunk=50,
-        warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
+        lr=1e-4, lr_end=1e-5, warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
     ),
     # The seed paper (§IV): frozen DINOv2-small, decoder 9 layers, chunk 100, hidden 512, FF 3200,
     # 8 heads, encoder 4 layers, cosine 1e-4 -> 1e-5 (warm-up 1000, decay 150000), 200k steps,

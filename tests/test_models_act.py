@@ -115,17 +115,3 @@ def test_loss_terms_match_numpy_formulas():
     loss, m = act_loss(jnp.asarray(pred), mu, logvar, {"actions": target, "action_mask": mask}, 10.0)
     np.testing.assert_allclose(loss, l1 + 10 * kl, rtol=1e-5)
     np.testing.assert_allclose(m["l1"], l1, rtol=1e-5)
-
-
-def test_frozen_backbone_gets_no_gradient(model):
-    cfg = CFG
-    params = model[0]
-    rngs = {"dropout": jax.random.PRNGKey(1), "latent": jax.random.PRNGKey(2)}
-
-    def loss(p):
-        pred, mu, lv = ACT(cfg).apply({"params": p}, _batch(), train=True, rngs=rngs)
-        return act_loss(pred, mu, lv, _batch(), 10.0)[0]
-
-    grads = jax.jit(jax.grad(loss))(params)
-    assert all(float(jnp.abs(g).max()) == 0 for g in jax.tree_util.tree_leaves(grads["backbone"]))
-    assert float(jnp.abs(grads["feature_proj"]["kernel"]).max()) > 0

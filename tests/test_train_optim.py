@@ -39,6 +39,7 @@ def test_paper_schedule_matches_the_formula():
 
 def test_schedule_without_warmup():
     cfg = TrainConfig(warmup=0, decay_steps=100, lr=1e-3, lr_end=1e-4)
+    assert preset("sim").lr == 1e-4 and preset("paper").warmup == 1000
     for t in (0, 50, 100, 300):
         np.testing.assert_allclose(float(lr_schedule(cfg)(t)),
                                    _formula(t, 1e-3, 1e-4, 0, 100), rtol=1e-5)

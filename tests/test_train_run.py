@@ -111,6 +111,13 @@ def test_run_writes_checkpoints_metadata_and_logs(uninterrupted, base_cfg):
     assert meta["data"]["spec"]["joint_names"] == list(GHOST.joint_names)
     assert meta["act_config"]["n_cameras"] == 3 and meta["image_shape"] == [32, 32]
     assert all(np.isfinite(x).all() for x in jax.tree_util.tree_leaves(params))
+    # Frozen backbone: 8 steps of AdamW (weight decay included) left it exactly at its init;
+    # everything else moved.
+    init = init_state(base_cfg, base_cfg.act_config(3), (32, 32))["params"]
+    for a, b in zip(jax.tree_util.tree_leaves(params["backbone"]),
+                    jax.tree_util.tree_leaves(init["backbone"])):
+        np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(params["feature_proj"]["kernel"], init["feature_proj"]["kernel"])
 
 
 def test_overfits_one_batch(base_cfg):
