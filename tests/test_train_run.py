@@ -237,15 +237,16 @@ def test_refuses_to_overwrite_and_checks_resume_config(uninterrupted, base_cfg, 
         run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True, hidden=64))
 
 
-def test_missing_quickstart_dataset_explains_itself(base_cfg, tmp_path):
-    try:
-        from sims import collect
+def test_missing_dataset_explains_itself(base_cfg, tmp_path, monkeypatch):
+    with pytest.raises(ValueError, match="no such directory"):
+        run(dataclasses.replace(base_cfg, preset="sim", dataset=str(tmp_path / "none"),
+                                out=str(tmp_path / "o1")))
+    # The quickstart makes its dataset with the simulator; without sims.collect it says so.
+    import sims
 
-        if hasattr(collect, "ensure_dataset"):
-            pytest.skip("the simulator's dataset recipe exists; nothing to explain")
-    except ImportError:
-        pass
-    cfg = dataclasses.replace(base_cfg, dataset=str(tmp_path / "none"), out=str(tmp_path / "o"))
+    monkeypatch.delattr(sims, "collect", raising=False)
+    monkeypatch.setitem(sys.modules, "sims.collect", None)
+    cfg = dataclasses.replace(base_cfg, dataset=str(tmp_path / "none"), out=str(tmp_path / "o2"))
     with pytest.raises(SystemExit, match="not available yet.*--dataset"):
         run(cfg)
 
