@@ -173,14 +173,29 @@ def sample_layouts(seed: int, first: int, count: int, environments: Sequence[str
     """Layouts of episodes first..first+count-1: episode i draws from fold_in(seed, i) in
     environment environments[i % len]."""
     envs = [world.ENV_INDEX[e] for e in environments]
-    keys = [jax.random.fold_in(jax.random.PRNGKey(seed), i) for i in range(first, first + count)]
-    lays = [layouts_lib.sample(jax.random.fold_in(k, 0), split, envs[i % len(envs)])
-            for i, k in zip(range(first, first + count), keys)]
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *lays)
+    idx = np.arange(first, first + count)
+    base = jax.random.PRNGKey(seed)
+    parts, order = [], []
+    for j, e in enumerate(envs):  # one vmapped draw per environment, then back in episode order
+        mine = idx[idx % len(envs) == j]
+        if len(mine):
+            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 0))(jnp.asarray(mine))
+            parts.append(jax.vmap(lambda k, e=e: layouts_lib.sample(k, split, e))(keys))
+            order.append(mine)
+    lay = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
+    perm = np.argsort(np.concatenate(order), kind="stable")
+    return jax.tree_util.tree_map(lambda x: x[perm], lay)
 
 
 def _episode_key(seed: int, i: int) -> jax.Array:
     return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i), 1)
+
+
+def episode_keys_for(seed: int, first: int, count: int) -> jax.Array:
+    """(count, 2) keys of episodes first..first+count-1 (the per-episode rollout keys)."""
+    base = jax.random.PRNGKey(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 1))(
+        jnp.arange(first, first + count))
 
 
 def _check_environments(environments) -> list[str]:
@@ -223,7 +238,7 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
                dynamic_ncols=True)
     while len(kept) < episodes and attempts < max_attempts:
         lay = sample_layouts(seed, attempts, batch, envs, split)
-        keys = jnp.stack([_episode_key(seed, i) for i in range(attempts, attempts + batch)])
+        keys = episode_keys_for(seed, attempts, batch)
         traj = jax.device_get(run_episodes(env, bot, keys, lay, steps))
         lay_np = jax.device_get(lay)
         for j in range(batch):

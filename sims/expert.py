@@ -393,10 +393,10 @@ class Expert:
         # Phase change first (the previous step finished the phase's motion and pause).
         finished = (es.t_phase >= es.duration + es.pause) & (es.phase < P["done"])
         nxt = jnp.where(finished, es.phase + 1, es.phase)
-        # A failed grasp (nothing between the pads after the lift) is retried from the approach,
-        # with the grasp planned afresh on wherever the bottle now lies.
-        regrasp = (finished & (es.phase == P["lift"]) & ~self.holds_bottle(env_state)
-                   & (es.retries < MAX_RETRIES))
+        # A failed grasp (nothing between the pads after the lift, or the bottle dropped while
+        # it was turned) is retried from the approach, planned afresh on where it now lies.
+        regrasp = (finished & ((es.phase == P["lift"]) | (es.phase == P["upright"]))
+                   & ~self.holds_bottle(env_state) & (es.retries < MAX_RETRIES))
         nxt = jnp.where(regrasp, P["approach"], nxt)
         centre, axis = self._bottle(env_state)
         sx, gq, uq = self._frames(es.style, axis)

@@ -1,0 +1,103 @@
+"""sims.collect on real MJX (CPU): a tiny dataset the jaxact.datasets validator accepts,
+byte-identical for the same seed, with the recorded arrays matching the simulator's own."""
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import sims  # noqa: F401  (sets XLA flags before jax)
+import jax
+
+import jaxact.datasets as jd
+from jaxact.spec import GHOST
+from sims import collect, recipes, world
+
+KW = dict(episodes=2, environments=("A", "B"), seed=5, batch=4, image_size=16, progress=False)
+
+
+def _digest(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def two_runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("collect")
+    a = collect.collect(base / "a", **KW)
+    b = collect.collect(base / "b", **KW)
+    return a, b
+
+
+def test_dataset_validates_and_has_the_expected_content(two_runs):
+    path = two_runs[0]
+    jd.validate_dataset(path)
+    ds = jd.open_dataset(path)
+    assert ds.num_episodes == 2
+    assert ds.spec == GHOST
+    assert ds.image_shape == (16, 16)
+    c = ds.meta["extra"]["collect"]
+    assert c["kept"] == 2 and c["attempts"] >= 2
+    assert 0.0 <= c["failure_rate"] < 1.0
+    assert c["failure_rate"] == pytest.approx(c["failed"] / c["attempts"])
+    for i in range(ds.num_episodes):
+        ep = ds.episode(i)
+        m = ds.meta["episodes"][i]["meta"]
+        assert m["success"] and m["score"] == 4 and m["split"] == "id"
+        assert m["environment"] in ("A", "B") and m["cabinet"] in world.ID_CABINETS
+        assert m["level"] in world.ID_LEVELS
+        T = len(ep["state"])
+        assert T == m["length"] and ep["action"].shape == (T, 10) and ep["ft"].shape == (T, 6)
+        # The first state is the layout's rail start (the carriage starts where the layout says).
+        np.testing.assert_allclose(ep["state"][0, :2], m["rail_start"], atol=1e-5)
+        # state_t is the qpos of the recorded frame in GHOST joint order.
+        env = sims.make("bottle_recovery", image_size=None)
+        np.testing.assert_allclose(ep["state"], np.asarray(ep["sim"]["qpos"])[:, env.qpos_ids], atol=1e-6)
+        for cam in GHOST.cameras:
+            img = np.asarray(ep["images"][cam])
+            assert img.shape == (T, 16, 16, 3) and img.dtype == np.uint8
+            assert img.std() > 1.0  # a real picture, not a blank
+
+
+def test_same_seed_gives_identical_bytes(two_runs):
+    a, b = two_runs
+    da, db = _digest(a), _digest(b)
+    assert da.keys() == db.keys()
+    assert da == db
+
+
+def test_stored_images_match_a_fresh_render_of_the_stored_state(two_runs):
+    ds = jd.open_dataset(two_runs[0])
+    ep = ds.episode(0)
+    render = jax.jit(collect.render_fn(16))
+    t = [0, len(ep["state"]) // 2]
+    sim = {"qpos": np.asarray(ep["sim"]["qpos"])[t]}
+    sim.update({k: np.repeat(np.asarray(v)[None], len(t), 0) for k, v in ep["sim_episode"].items()})
+    imgs = np.asarray(render(sim))
+    for i, cam in enumerate(GHOST.cameras):
+        np.testing.assert_array_equal(imgs[:, i], np.asarray(ep["images"][cam])[t])
+
+
+def test_bad_arguments_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="environments"):
+        collect.collect(tmp_path / "x", episodes=1, environments=("C",), progress=False)
+    with pytest.raises(ValueError, match="recipe"):
+        recipes.get("nope")
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(ValueError, match="exists"):
+        collect.ensure_dataset("quickstart", out=tmp_path / "exists", progress=False)
+
+
+def test_episode_keys_and_layouts_are_per_episode_not_per_batch():
+    """Episode i's key and layout do not depend on which batch it was rolled in."""
+    k_all = np.asarray(collect.episode_keys_for(3, 0, 6))
+    k_tail = np.asarray(collect.episode_keys_for(3, 4, 2))
+    np.testing.assert_array_equal(k_all[4:], k_tail)
+    np.testing.assert_array_equal(k_all[1], np.asarray(collect._episode_key(3, 1)))
+    lay_all = collect.sample_layouts(3, 0, 6, ("A", "B"))
+    lay_tail = collect.sample_layouts(3, 4, 2, ("A", "B"))
+    for a, b in zip(lay_all, lay_tail):
+        np.testing.assert_array_equal(np.asarray(a)[4:], np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(lay_all.environment), [0, 1, 0, 1, 0, 1])
+    assert set(np.asarray(lay_all.level).tolist()) <= set(world.ID_LEVELS)
