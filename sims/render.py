@@ -330,7 +330,8 @@ def _local_normal(kind, p, s):
 # --------------------------------------------------------------------------------------------
 # One primitive type: candidates per tile, nearest hit per pixel, its normal and colour.
 
-_P_M, _P_O, _P_S, _P_C = slice(0, 9), slice(9, 12), slice(12, 15), slice(15, 18)
+# Per-candidate parameter layout: M (9), camera position in the geom frame (3), size (3), rgb (3).
+_P_RGB = slice(15, 18)
 
 
 def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat,
@@ -379,6 +380,7 @@ def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, ca
         return oo, d, ss
 
     hit = _HIT[kind]
+
     def test_slot(carry, x):
         t_best, g_best = carry
         g, c, ok = x  # (nty, ntx): candidate's geom (index within the type), params, validity
@@ -406,7 +408,7 @@ def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, ca
     nl = tuple(jnp.broadcast_to(x, full) for x in nl)
     mm = [win[..., i] for i in range(9)]
     n_cam = tuple(mm[j] * nl[0] + mm[3 + j] * nl[1] + mm[6 + j] * nl[2] for j in range(3))
-    rgb = win[..., _P_C]
+    rgb = win[..., _P_RGB]
     if kind == "plane":
         parity = (jnp.floor(p[0] / CHECKER) + jnp.floor(p[1] / CHECKER)) % 2.0
         rgb = rgb * jnp.where(parity > 0.5, CHECKER_DARK, 1.0)[..., None]
