@@ -143,6 +143,7 @@ def render_fn(image_size: int | tuple[int, int], cameras: Sequence[str] = GHOST.
     def one(qpos, layout):
         model = env.world_model(layout)
         data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
+        data = mjx.camlight(model, data)  # camera poses are not part of mjx.kinematics
         return render.render_cameras(scene, model, data, ids, h, w)
 
     def fn(sim_batch: dict) -> jax.Array:

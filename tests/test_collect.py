@@ -57,7 +57,8 @@ def test_dataset_validates_and_has_the_expected_content(two_runs):
         for cam in GHOST.cameras:
             img = np.asarray(ep["images"][cam])
             assert img.shape == (T, 16, 16, 3) and img.dtype == np.uint8
-            assert img.std() > 1.0  # a real picture, not a blank
+            # A real picture, not a blank: many distinct colours in every camera's frames.
+            assert len(np.unique(img.reshape(-1, 3), axis=0)) > 20
 
 
 def test_same_seed_gives_identical_bytes(two_runs):
