@@ -185,15 +185,24 @@ class BottleRecoveryEnv:
     def joint_state(self, state: State) -> jax.Array:
         return state.data.qpos[self.qpos_ids]
 
+    @property
+    def render_scene(self):
+        """The renderer's static scene of this env (built once, on first use)."""
+        if self._scene is None:
+            from sims import render  # lazy: only envs that render need it
+
+            # Up to 15 boxes overlap one 8x8 tile in this scene (render.tile_load): the default
+            # budget of 12 could drop pixels on some layouts.
+            self._scene = render.make_scene(self.mj_model, budget={"box": 16})
+        return self._scene
+
     def observe(self, state: State) -> dict[str, Any]:
         obs = {"state": self.joint_state(state), "ft": state.data.sensordata[self.ft_ids]}
         if self.image_size and self.cameras:
-            from sims import render  # lazy: the renderer is an optional, separately built module
+            from sims import render
 
-            if self._scene is None:
-                self._scene = render.make_scene(self.mj_model)
             ids = tuple(int(self.camera_ids[c]) for c in self.cameras)
-            imgs = render.render_cameras(self._scene, self.world_model(state.layout), state.data,
+            imgs = render.render_cameras(self.render_scene, self.world_model(state.layout), state.data,
                                          ids, self.image_size[0], self.image_size[1])
             obs["images"] = {c: imgs[i] for i, c in enumerate(self.cameras)}
         return obs
