@@ -322,7 +322,7 @@ class Expert:
         env, st, lay = self.env, es.style, env_state.layout
         centre, axis = self._bottle(env_state)
         top = layouts.board_top(lay.environment, lay.level)
-        half_h = env._bottle_half_height[lay.bottle_type]
+        half_h = env.bottle_half_height[lay.bottle_type]
         radius = layouts.bottle_radius(lay.bottle_type)
         grasp_mat = quat_to_mat(es.grasp_quat)
         z_g = grasp_mat[:, 2]
