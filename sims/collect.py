@@ -137,7 +137,7 @@ def render_fn(image_size: int | tuple[int, int], cameras: Sequence[str] = GHOST.
 
     h, w = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     env = sims.make("bottle_recovery", image_size=None)
-    scene = render.make_scene(env.mj_model)
+    scene = env.render_scene  # the same scene (and culling budgets) as env.observe
     ids = tuple(int(env.camera_ids[c]) for c in cameras)
 
     def one(qpos, layout):
