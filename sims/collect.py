@@ -31,11 +31,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
-import os
-import shutil
 import sys
-import uuid
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
@@ -332,30 +328,12 @@ def write(out, kept: list[dict], summary: dict, config: dict, overwrite: bool = 
     if not image_size and config.get("render_size"):
         r = config["render_size"]
         render_shape = (r, r) if isinstance(r, int) else tuple(r)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.collect-{uuid.uuid4().hex[:8]}"
     extra = {"collect": {**config, **{k: v for k, v in summary.items()}},
              "layout_fields": list(LAYOUT_FIELDS)}
-    try:
-        jd.write_dataset(tmp, kept, GHOST, source=SOURCE, extra_meta=extra, render_shape=render_shape)
-        # write_dataset stamps the wall clock; replace it by the seed's stamp for reproducibility.
-        version = (tmp / "CURRENT").read_text().strip()
-        meta_path = tmp / version / "meta.json"
-        meta = json.loads(meta_path.read_text())
-        meta["created"] = meta["updated"] = _seed_timestamp(config.get("seed", 0))
-        tmp_meta = meta_path.with_name(".meta.json.tmp")
-        tmp_meta.write_text(json.dumps(meta, indent=1, allow_nan=False))
-        os.replace(tmp_meta, meta_path)
-        if out.exists():
-            trash = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(out, trash)
-            os.rename(tmp, out)
-            shutil.rmtree(trash)
-        else:
-            os.rename(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    # write_dataset is atomic (temp dir, then rename); the seed's stamp instead of the wall
+    # clock makes identical runs give identical bytes.
+    jd.write_dataset(out, kept, GHOST, source=SOURCE, extra_meta=extra, render_shape=render_shape,
+                     overwrite=overwrite, created=_seed_timestamp(config.get("seed", 0)))
     return out
 
 

@@ -216,16 +216,7 @@ def lying_quat(yaw: jax.Array) -> jax.Array:
     # Rotate the bottle's axis (+z) onto +x (90 deg about +y), then yaw about world z.
     q_tip = jnp.array([np.sqrt(0.5), 0.0, np.sqrt(0.5), 0.0], jnp.float32)
     q_yaw = jnp.stack([jnp.cos(yaw / 2), 0.0 * yaw, 0.0 * yaw, jnp.sin(yaw / 2)])
-    return _quat_mul(q_yaw, q_tip)
-
-
-def _quat_mul(a, b):
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+    return kinematics.quat_mul(q_yaw, q_tip)
 
 
 @functools.lru_cache(maxsize=None)

@@ -176,13 +176,7 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
     ])
 
 
-def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
-    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+quat_mul = kinematics.quat_mul
 
 
 def slerp(q0: jax.Array, q1: jax.Array, f: jax.Array) -> jax.Array:

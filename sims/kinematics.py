@@ -104,3 +104,13 @@ def solve_ik_numpy(mj_model, qpos, site_id: int, qpos_ids, dof_ids, target_pos, 
         dq *= min(1.0, 0.2 / (np.abs(dq).max() + 1e-12))
         q[qpos_ids] = np.clip(q[qpos_ids] + dq, lo, hi)
     return q
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product of (w, x, y, z) quaternions: the rotation b, then a."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return jnp.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                      w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])

@@ -158,6 +158,7 @@ def write_dataset(
     extra_meta: Mapping[str, Any] | None = None,
     render_shape: tuple[int, int] | None = None,
     overwrite: bool = False,
+    created: str | None = None,
 ) -> "Dataset":
     """Write a new dataset at `path` (built in a temporary sibling directory, then renamed).
 
@@ -165,7 +166,8 @@ def write_dataset(
                 "images": {cam: (T, H, W, 3) uint8} (optional), "sim": {key: (T, ...)} (optional),
                 "sim_episode": {key: array} (optional, per-episode layout), "meta": {...}}]
     fps overrides spec.fps (the stored spec carries the dataset's rate). `render_shape` records
-    the (H, W) a render_fn produces when no images are stored. Returns the opened dataset.
+    the (H, W) a render_fn produces when no images are stored. `created` (ISO 8601) replaces the
+    wall-clock stamp, for byte-identical datasets from identical inputs. Returns the opened dataset.
     """
     path = Path(path)
     if fps is not None and float(fps) != spec.fps:
@@ -183,8 +185,8 @@ def write_dataset(
             "format": FORMAT_NAME,
             "format_version": FORMAT_VERSION,
             "version": 1,
-            "created": _now(),
-            "updated": _now(),
+            "created": created or _now(),
+            "updated": created or _now(),
             "source": str(source),
             "fps": spec.fps,
             "spec": spec.to_dict(),
@@ -206,17 +208,23 @@ def write_dataset(
         }
         _write_version(tmp, meta)
         _fsync_write(tmp / CURRENT_FILE, "v000001\n")
-        if path.exists():
-            trash = path.parent / f".{path.name}.old-{uuid.uuid4().hex[:8]}"
-            os.rename(path, trash)
-            os.rename(tmp, path)
-            shutil.rmtree(trash)
-        else:
-            os.rename(tmp, path)
+        replace_dir(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_dataset(path)
+
+
+def replace_dir(tmp: Path, dst: Path) -> None:
+    """Move the finished directory `tmp` to `dst`, replacing any old `dst` only once `tmp` is
+    complete (the old one is renamed aside first, so `dst` is never half-written)."""
+    if dst.exists():
+        trash = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
+        os.rename(dst, trash)
+        os.rename(tmp, dst)
+        shutil.rmtree(trash)
+    else:
+        os.rename(tmp, dst)
 
 
 def _write_version(root: Path, meta: dict) -> str:

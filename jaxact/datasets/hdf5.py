@@ -21,7 +21,6 @@ import numpy as np
 
 from jaxact.datasets import format as F
 from jaxact.datasets import validate as V
-from jaxact.datasets.lerobot import _replace
 from jaxact.spec import RobotSpec
 
 FT_PATHS = ("/observations/ft", "/observations/force_torque", "/observations/wrench")
@@ -135,7 +134,7 @@ def import_hdf5(
                 F.write_dataset(tmp, batch, spec, source=f"hdf5:{src}")
             else:
                 F.append_episodes(tmp, batch)
-        _replace(tmp, dst)
+        F.replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -17,7 +17,6 @@ v3.0 layout (several episodes share one parquet file and one mp4 per camera):
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import uuid
 from pathlib import Path
@@ -307,7 +306,7 @@ def import_lerobot(
                 batch = []
         if batch:
             _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
-        _replace(tmp, dst)
+        F.replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -343,16 +342,6 @@ def _flush(tmp: Path, batch, spec, written: bool, source: str, extra) -> bool:
     else:
         F.append_episodes(tmp, batch)
     return True
-
-
-def _replace(tmp: Path, dst: Path) -> None:
-    if dst.exists():
-        trash = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
-        os.rename(dst, trash)
-        os.rename(tmp, dst)
-        shutil.rmtree(trash)
-    else:
-        os.rename(tmp, dst)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -534,7 +523,7 @@ def export_lerobot(
         stats.update(_image_stats(ds, cam_keys))
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
         (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
-        _replace(tmp, dst)
+        F.replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
