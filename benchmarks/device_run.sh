@@ -24,6 +24,7 @@ for w in $what; do case $w in
   render)   run render 150 python3 benchmarks/render_throughput.py --scene real --worlds 1 64 1024 4096 --sizes 32 64 128 224 --json "$OUT/render.json" ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$OUT/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$OUT/train.json" ;;
-  expert)   run expert 300 python3 benchmarks/expert_throughput.py --batch 1024 4096 --json "$OUT/expert.json" ;;
+  expert)   run expert 150 python3 benchmarks/expert_throughput.py --batch 1024 --repeats 1 --json "$OUT/expert.json"
+            run expert_success 200 python3 benchmarks/expert_throughput.py --success 1000 --batch 1000 --json "$OUT/expert_success.json" ;;
   *) echo "unknown benchmark $w" ;;
 esac; done
