@@ -28,16 +28,18 @@ import jax.numpy as jnp
 ArrayFn = Callable[..., jnp.ndarray]
 
 
-def _rail_mask(rail_dims: tuple[int, ...], dim: int, dtype) -> jnp.ndarray:
+def _rail_mask(rail_dims: tuple[int, ...], dim: int) -> jnp.ndarray:
+    """A boolean (D,) mask of the rail dims. Encodings select with it (jnp.where) rather than
+    multiply, so the other dims pass through bit for bit (XLA flushes subnormals in arithmetic)."""
     bad = [d for d in rail_dims if not 0 <= d < dim]
     if bad:
         raise ValueError(
             f"rail dims {bad} out of range for a {dim}-D state: expected indices in [0, {dim})"
         )
-    mask = [0.0] * dim
+    mask = [False] * dim
     for d in rail_dims:
-        mask[d] = 1.0
-    return jnp.asarray(mask, dtype=dtype)
+        mask[d] = True
+    return jnp.asarray(mask)
 
 
 def _check_state_pair(state, state0) -> None:
@@ -76,35 +78,40 @@ class Encoding:
     def encode_state(self, state, state0):
         state, state0 = jnp.asarray(state), jnp.asarray(state0)
         _check_state_pair(state, state0)
-        mask = _rail_mask(self.rail_dims, state.shape[-1], state.dtype)
+        rails = _rail_mask(self.rail_dims, state.shape[-1])
         if self.zero_state == "all":
             return jnp.zeros_like(state)
         if self.zero_state == "rails":
-            return state * (1 - mask)
+            return jnp.where(rails, jnp.zeros_like(state), state)
         if self.state_origin == "episode":
-            return state - mask * state0
+            return jnp.where(rails, state - state0, state)
         return state
 
     def reference(self, state, state0):
         """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
         state, state0 = jnp.asarray(state), jnp.asarray(state0)
         _check_state_pair(state, state0)
-        mask = _rail_mask(self.rail_dims, state.shape[-1], state.dtype)
+        rails = _rail_mask(self.rail_dims, state.shape[-1])
         if self.action_reference == "episode":
-            return mask * state0
+            return jnp.where(rails, state0, 0)
         if self.action_reference == "current":
-            return mask * state
+            return jnp.where(rails, state, 0)
         return jnp.zeros_like(state)
 
-    def encode_actions(self, actions, state, state0):
+    def _shift_actions(self, actions, state, state0, sign):
         actions, state = jnp.asarray(actions), jnp.asarray(state)
         _check_actions(actions, state)
-        return actions - self.reference(state, state0)[..., None, :]
+        if self.action_reference == "none":
+            return actions
+        rails = _rail_mask(self.rail_dims, state.shape[-1])
+        shifted = actions + sign * self.reference(state, state0)[..., None, :]
+        return jnp.where(rails, shifted, actions)
+
+    def encode_actions(self, actions, state, state0):
+        return self._shift_actions(actions, state, state0, -1)
 
     def decode_actions(self, actions_encoded, state, state0):
-        actions_encoded, state = jnp.asarray(actions_encoded), jnp.asarray(state)
-        _check_actions(actions_encoded, state)
-        return actions_encoded + self.reference(state, state0)[..., None, :]
+        return self._shift_actions(actions_encoded, state, state0, +1)
 
 
 _REGISTRY: dict[str, dict[str, str]] = {

@@ -162,3 +162,18 @@ def test_zero_ft():
         encodings.zero_ft(jnp.zeros((3, 5)), jnp.zeros(5))
     with pytest.raises(ValueError, match="broadcasts"):
         encodings.zero_ft(jnp.zeros((3, 6)), jnp.zeros((2, 6)))
+
+
+@pytest.mark.parametrize("name", encodings.names())
+def test_non_rail_dims_pass_through_bit_for_bit_even_subnormals(name):
+    # XLA flushes subnormals to zero in arithmetic; the encodings select, so they survive.
+    tiny = np.float32(1e-45)
+    state = jnp.full((3,), tiny)
+    actions = jnp.full((1, 3), tiny)
+    enc = encodings.get(name, rail_dims=(0,))
+    out = np.asarray(enc.encode_actions(actions, state, state))
+    np.testing.assert_array_equal(out[:, 1:], np.asarray(actions)[:, 1:])
+    back = np.asarray(enc.decode_actions(out, state, state))
+    np.testing.assert_array_equal(back[:, 1:], np.asarray(actions)[:, 1:])
+    if name in ("abs", "eps"):
+        np.testing.assert_array_equal(np.asarray(enc.encode_state(state, state))[1:], np.asarray(state)[1:])
