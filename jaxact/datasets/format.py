@@ -215,6 +215,17 @@ def write_dataset(
     return open_dataset(path)
 
 
+def write_or_append(path, episodes, spec: RobotSpec, written: bool, source: str,
+                    extra_meta: Mapping[str, Any] | None = None) -> bool:
+    """Stream episodes into a dataset part by part: the first call writes it, later ones append.
+    Returns True (the new `written`), so an importer keeps memory to one part at a time."""
+    if written:
+        append_episodes(path, episodes)
+    else:
+        write_dataset(path, episodes, spec, source=source, extra_meta=extra_meta)
+    return True
+
+
 def replace_dir(tmp: Path, dst: Path) -> None:
     """Move the finished directory `tmp` to `dst`, replacing any old `dst` only once `tmp` is
     complete (the old one is renamed aside first, so `dst` is never half-written)."""

@@ -123,17 +123,10 @@ def import_hdf5(
                 raise ValueError(str(err)) from None
             batch.append(ep)
             if len(batch) == episodes_per_part:
-                if not written:
-                    F.write_dataset(tmp, batch, spec, source=f"hdf5:{src}")
-                    written = True
-                else:
-                    F.append_episodes(tmp, batch)
+                written = F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")
                 batch = []
         if batch:
-            if not written:
-                F.write_dataset(tmp, batch, spec, source=f"hdf5:{src}")
-            else:
-                F.append_episodes(tmp, batch)
+            F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")
         F.replace_dir(tmp, dst)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -335,13 +335,8 @@ def _runs(x: np.ndarray):
 
 
 def _flush(tmp: Path, batch, spec, written: bool, source: str, extra) -> bool:
-    if not written:
-        F.write_dataset(tmp, batch, spec, source=source,
-                        extra_meta={"lerobot_info": {k: extra.get(k) for k in
-                                                     ("codebase_version", "robot_type", "fps")}})
-    else:
-        F.append_episodes(tmp, batch)
-    return True
+    info = {k: extra.get(k) for k in ("codebase_version", "robot_type", "fps")}
+    return F.write_or_append(tmp, batch, spec, written, source, extra_meta={"lerobot_info": info})
 
 
 # ---------------------------------------------------------------------------------------------
