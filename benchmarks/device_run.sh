@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Run the GPU benchmarks in one device call (the device tool: carry [".whl"]).
-#   bash benchmarks/device_run.sh [sim] [render] [pipeline] [train] [expert] [tests]
+#   bash benchmarks/device_run.sh [sim] [render] [pipeline] [train] [expert] ...
 # Each benchmark writes JSON and a log under $OUT (or /tmp/bench_out); per-benchmark time limits
-# keep one slow benchmark from eating the whole call.
+# keep one slow benchmark from eating the whole call (NAME:SECONDS overrides one, e.g. sim:200).
 set -u
 OUT=${OUT:-/tmp/bench_out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 PYTHONPATH="/tmp/site:$PWD"
@@ -13,14 +13,18 @@ fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, optax, orbax.checkpoint, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 what=${*:-sim render pipeline train}
-run() {  # name limit_s cmd...
-  local name=$1 limit=$2; shift 2
+run() {  # name default_limit_s cmd...
+  local name=$1 limit=${limit_override:-$2}; shift 2
   echo "=== $name ($(date +%T), limit ${limit}s): $*"
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1; echo "=== $name rc=$? ($(date +%T))"
   tail -n 25 "$OUT/$name.log"
 }
-for w in $what; do case $w in
-  sim)      run sim 240 python3 benchmarks/sim_throughput.py --worlds 1 64 1024 4096 16384 --steps 50 --json "$OUT/sim.json" ;;
+for item in $what; do w=${item%%:*}; limit_override=; [ "$w" != "$item" ] && limit_override=${item#*:}
+case $w in
+  sim)      run sim 240 python3 benchmarks/sim_throughput.py --worlds 4096 16384 1024 64 1 --steps 50 --json "$OUT/sim.json" ;;
+  sim_ablate)  # where the time goes: solver iterations 4 vs the shipped 10; Triton GEMMs
+            run sim_it4 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --iterations 4 --json "$OUT/sim_it4.json"
+            XLA_FLAGS=--xla_gpu_triton_gemm_any=true run sim_triton 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --json "$OUT/sim_triton.json" ;;
   render)   run render 150 python3 benchmarks/render_throughput.py --scene real --worlds 1 64 1024 4096 --sizes 32 64 128 224 --json "$OUT/render.json" ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$OUT/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$OUT/train.json" ;;

@@ -13,6 +13,7 @@ and writes JSON (`--json`).
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
 import json
 import os
@@ -38,8 +39,13 @@ def _timed(fn, *args, repeats: int):
     return out, compile_s, (time.perf_counter() - t0) / repeats
 
 
-def measure(n: int, steps: int, image_size: int | None, repeats: int) -> dict:
+def measure(n: int, steps: int, image_size: int | None, repeats: int,
+            iterations: int | None = None) -> dict:
     env = sims.make("bottle_recovery", image_size=image_size)
+    if iterations is not None:  # profiling ablation: the shipped model keeps its own settings
+        env = copy.copy(env)
+        opt = env.mjx_model.opt.replace(iterations=iterations, ls_iterations=iterations)
+        env.mjx_model = env.mjx_model.replace(opt=opt)
     keys = jax.random.split(jax.random.PRNGKey(n), n)
     split_ood = jnp.arange(n) % 2 == 1
 
@@ -71,6 +77,7 @@ def measure(n: int, steps: int, image_size: int | None, repeats: int) -> dict:
         "control_steps_per_s": n * steps / dt,
         "physics_steps_per_s": n * steps * env.substeps / dt,
         "diverged_worlds": diverged,
+        "solver_iterations": int(env.mjx_model.opt.iterations),
     }
     if image_size:
         try:
@@ -93,6 +100,8 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=50, help="control steps per timed rollout")
     p.add_argument("--image-size", type=int, default=64, help="0 disables the camera timing")
     p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--iterations", type=int, default=None,
+                   help="profiling ablation: override the solver's (ls_)iterations")
     p.add_argument("--quick", action="store_true", help="CPU smoke: 1 and 16 worlds, 10 steps, 32x32")
     p.add_argument("--json", default=None, help="output path (default benchmarks/sim_throughput_<backend>.json)")
     args = p.parse_args(argv)
@@ -104,7 +113,7 @@ def main(argv=None) -> None:
     print(f"backend={backend} devices={jax.devices()}")
     print(f"{'worlds':>7} {'physics/s':>12} {'control/s':>11} {'frames/s':>10} {'compile s':>9} {'diverged':>8}")
     for n in args.worlds:
-        r = measure(n, args.steps, args.image_size or None, args.repeats)
+        r = measure(n, args.steps, args.image_size or None, args.repeats, args.iterations)
         rows.append(r)
         fr = r.get("camera_frames_per_s")
         print(f"{n:>7} {r['physics_steps_per_s']:>12.4g} {r['control_steps_per_s']:>11.4g} "
