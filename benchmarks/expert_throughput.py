@@ -68,19 +68,22 @@ def success(n: int, batch: int, seed: int) -> dict:
     steps = bot.max_steps + collect.TAIL_STEPS
     out = {}
     for split in ("id", "ood"):
-        stages = []
+        stages, t0 = [], time.perf_counter()
         for first in range(0, n, batch):
             lay = collect.sample_layouts(seed + (split == "ood"), first, batch, ("A", "B"), split)
             keys = collect.episode_keys_for(seed + 7, first, batch)
             traj = jax.device_get(collect.run_episodes(env, bot, keys, lay, steps))
             stages.extend(np.asarray(traj.final_stage)[: n - first].tolist())
+        wall = time.perf_counter() - t0  # the first split includes the compilation
         st = np.asarray(stages)
-        out[split] = {"layouts": int(st.size), "mean_score": float(st.mean()),
+        out[split] = {"layouts": int(st.size), "mean_score": float(st.mean()), "wall_s": wall,
+                      "batch": batch, "control_steps": steps,
                       "score4": float(np.mean(st == 4)),
                       "reached": {str(k): float(np.mean(st >= k)) for k in (1, 2, 3, 4)}}
         print(f"{split}: {st.size} layouts, full success (score 4) {out[split]['score4']:.1%}, "
               f"mean score {st.mean():.2f}, reached stage 1/2/3/4: "
-              + " / ".join(f"{out[split]['reached'][str(k)]:.1%}" for k in (1, 2, 3, 4)), flush=True)
+              + " / ".join(f"{out[split]['reached'][str(k)]:.1%}" for k in (1, 2, 3, 4))
+              + f"; {wall:.1f} s wall", flush=True)
     return out
 
 
