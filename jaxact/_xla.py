@@ -2,19 +2,40 @@
 
 XLA's CPU fusion emitters make MJX kinematics of a chain deeper than ~6 hinges extremely slow
 (a 9-joint rail robot: 4.7 s per mjx.step at batch 8 with them, 5 ms without; see DESIGN.md).
-The flag only affects the CPU backend, so it is harmless where a GPU runs the work.
+The flag only affects the CPU backend, so it is harmless where a GPU runs the work -- but only
+XLA builds that still have it accept it: jaxlib 0.11 (seen with 0.11.2 on the GPU machine)
+aborts at start-up with "Unknown flag in XLA_FLAGS: --xla_cpu_use_fusion_emitters=false", so the
+flag is set only for the jaxlib versions known to have it.
 """
 
+import importlib.metadata
 import os
 import sys
 import warnings
 
-CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+FLAG_NAME = "xla_cpu_use_fusion_emitters"
+CPU_FLAG = f"--{FLAG_NAME}=false"
+LAST_JAXLIB_WITH_FLAG = (0, 10)  # major, minor
+
+
+def _jaxlib_version() -> tuple[int, int] | None:
+    try:
+        parts = importlib.metadata.version("jaxlib").split(".")
+        return int(parts[0]), int(parts[1])
+    except (importlib.metadata.PackageNotFoundError, ValueError, IndexError):
+        return None
+
+
+def cpu_flags() -> str:
+    """The XLA_FLAGS entry to add on this install ("" where XLA no longer knows the flag)."""
+    version = _jaxlib_version()
+    return CPU_FLAG if version is not None and version <= LAST_JAXLIB_WITH_FLAG else ""
 
 
 def configure() -> None:
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" in flags:
+    wanted = cpu_flags()
+    if not wanted or FLAG_NAME in flags:
         return
     if "jax" in sys.modules:
         warnings.warn(
@@ -24,4 +45,4 @@ def configure() -> None:
             stacklevel=3,
         )
         return
-    os.environ["XLA_FLAGS"] = (flags + " " + CPU_FLAG).strip()
+    os.environ["XLA_FLAGS"] = (flags + " " + wanted).strip()

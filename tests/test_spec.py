@@ -16,3 +16,24 @@ def test_bad_specs_are_clear_errors():
         RobotSpec(joint_names=("a", "a"), rail_dims=(0,), cameras=(), fps=50)
     with pytest.raises(ValueError, match="missing keys"):
         RobotSpec.from_dict({"joint_names": ["a"]})
+
+
+def test_cpu_xla_flag_only_where_xla_knows_it(monkeypatch):
+    from jaxact import _xla
+
+    # jaxlib 0.11.2 aborts on the flag ("Unknown flag in XLA_FLAGS"); 0.10 needs it for MJX speed.
+    monkeypatch.setattr(_xla, "_jaxlib_version", lambda: (0, 11))
+    assert _xla.cpu_flags() == ""
+    monkeypatch.setattr(_xla, "_jaxlib_version", lambda: (0, 10))
+    assert _xla.cpu_flags() == _xla.CPU_FLAG
+    monkeypatch.setattr(_xla, "_jaxlib_version", lambda: None)
+    assert _xla.cpu_flags() == ""
+
+
+def test_this_process_runs_with_the_flag_its_jaxlib_supports():
+    import os
+
+    from jaxact import _xla
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    assert (_xla.FLAG_NAME in flags) == bool(_xla.cpu_flags())

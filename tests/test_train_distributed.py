@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 import jaxact.datasets as jd
+from jaxact import _xla
 from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 
@@ -35,7 +36,7 @@ def _losses(out: Path) -> dict[int, float]:
 
 def _env(**extra):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_cpu_use_fusion_emitters=false"  # one device per process
+    env["XLA_FLAGS"] = _xla.cpu_flags()  # one device per process
     env.update(extra)
     return env
 

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 
 import jaxact.datasets as jd
-from jaxact import checkpoint
+from jaxact import _xla, checkpoint
 from jaxact.config import preset
 from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
@@ -81,8 +81,7 @@ def killed_on_8_devices(base_cfg, tmp_path_factory):
     """A run on 8 (virtual CPU) devices in a subprocess, SIGKILLed after its first checkpoint."""
     out = tmp_path_factory.mktemp("run") / "killed"
     env = dict(os.environ)
-    env["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=8 "
-                        "--xla_cpu_use_fusion_emitters=false")
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {_xla.cpu_flags()}".strip()
     cfg = {**TINY, "dataset": base_cfg.dataset, "out": str(out)}
     proc = subprocess.Popen([sys.executable, "-m", "jaxact.train", *_flags(cfg)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
