@@ -206,7 +206,7 @@ def bench_real(worlds, sizes, repeats, png):
     rows = []
     env = sims.make("bottle_recovery", image_size=None)
     mj_model = env.mj_model
-    scene = render.make_scene(mj_model)
+    scene = env.render_scene  # the budgets env.observe renders with
     cams = tuple(mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS)
     counts = {k: len(v) for k, v in zip(render.TYPES, scene.ids)}
     print(f"scene: {mj_model.ngeom} geoms, drawn {scene.num_rendered} {counts}, tile {scene.tile}, "
@@ -260,7 +260,11 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--png", default=None, help="save world 0's cameras at the largest size here")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
+    p.add_argument("--unroll", type=int, default=None,
+                   help="candidate slots per loop iteration of the hit search (tuning knob)")
     a = p.parse_args(argv)
+    if a.unroll:
+        render._SCAN_UNROLL = a.unroll
     worlds = tuple(a.worlds or ((1, 64) if a.quick else (1, 64, 1024, 4096)))
     sizes = tuple(a.sizes or ((32, 64) if a.quick else (32, 64, 128, 224)))
     repeats = a.repeats or (3 if a.quick else 10)
@@ -273,7 +277,8 @@ def main(argv=None):
         rows = bench_synthetic(worlds, sizes, repeats, a.png)
     if a.json:
         with open(a.json, "w") as f:
-            json.dump(dict(device=str(dev.device_kind), rows=rows), f, indent=1)
+            json.dump(dict(device=str(dev.device_kind), unroll=render._SCAN_UNROLL, rows=rows), f,
+                      indent=1)
 
 
 if __name__ == "__main__":

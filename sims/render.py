@@ -328,91 +328,108 @@ def _local_normal(kind, p, s):
 
 
 # --------------------------------------------------------------------------------------------
-# One primitive type: candidates per tile, nearest hit per pixel, its normal and colour.
+# Candidates per tile, the nearest hit per pixel over every type, then one shading pass.
+#
+# The per-pixel nearest-hit search is the hot loop (a few dozen candidate tests per pixel). Its
+# loop carry is one int32 per pixel: the hit distance's float32 bits with the low `index_bits`
+# replaced by the winner's index among the drawn geoms. Positive floats order like their bit
+# patterns, so `min` over packed values is "nearest, ties to the lower index" and one 4-byte
+# array round-trips memory per candidate slot (a distance + index pair would be 8 bytes, and a
+# result per type would be merged afterwards). The truncated bits only decide between surfaces
+# within 2^(index_bits - 23) relative depth of each other; the winner's depth is then recomputed
+# exactly, so depth maps and shading see full float32 precision.
 
 # Per-candidate parameter layout: M (9), camera position in the geom frame (3), size (3), rgb (3).
 _P_RGB = slice(15, 18)
+_NO_HIT = np.int32(np.iinfo(np.int32).max)
 
 
-def _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat,
-               u_tiles, v_tiles, check_overflow=False):
+def _candidate_params(ids, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat):
+    """(n, 18) ray parameters of one type's geoms, (n,) visibility, and the geoms' poses."""
     idx = jnp.asarray(ids, jnp.int32)
     pos, rot = geom_xpos[idx], geom_xmat[idx]
     size, rgba = geom_size[idx], geom_rgba[idx]
     n = len(ids)
-    nty, ntx, tile = v_tiles.shape[0], u_tiles.shape[0], u_tiles.shape[1]
-
-    # Per candidate: M = R^T C maps camera-frame directions into the geom frame, o = camera
-    # position in the geom frame; so a pixel's local ray is o + t * M @ (u, v, -1).
+    # M = R^T C maps camera-frame directions into the geom frame, o = camera position in the
+    # geom frame; so a pixel's local ray is o + t * M @ (u, v, -1).
     m = jnp.einsum("nki,kj->nij", rot, cam_mat)
     o = jnp.einsum("nki,nk->ni", rot, cam_pos[None] - pos)
-    params = jnp.concatenate([m.reshape(n, 9), o, size, rgba[:, :3]], -1)  # (n, 18)
-    visible = rgba[:, 3] > 0.0  # MuJoCo does not draw alpha-0 geoms
+    params = jnp.concatenate([m.reshape(n, 9), o, size, rgba[:, :3]], -1)
+    return params, rgba[:, 3] > 0.0, (pos, rot, size)  # MuJoCo does not draw alpha-0 geoms
 
+
+def _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles):
+    """(nty, ntx, n) bool tile overlap and (n,) nearest-corner depth of one type's geoms."""
+    n = visible.shape[0]
+    nty, ntx = v_tiles.shape[0], u_tiles.shape[0]
     if kind == "plane":
-        overlap = jnp.broadcast_to(visible, (nty, ntx, n))
-        near = jnp.zeros((n,), jnp.float32)
-    else:
-        rects = _screen_rects(kind, pos, rot, size, cam_pos, cam_mat)
-        overlap = _tile_overlap(rects, u_tiles, v_tiles) & visible
-        near = rects[4]
-    if check_overflow:
-        return overlap.sum(-1)
-    if budget:
-        score = jnp.where(overlap, -near, -jnp.inf)
-        top, slot_ids = jax.lax.top_k(score, budget)  # (nty, ntx, K)
-        valid = top > -jnp.inf
-    else:
-        slot_ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32), (nty, ntx, n))
-        valid = overlap
-    cand = params[slot_ids]  # (nty, ntx, K, 18)
+        return jnp.broadcast_to(visible, (nty, ntx, n)), jnp.zeros((n,), jnp.float32)
+    rects = _screen_rects(kind, *pose, cam_pos, cam_mat)
+    return _tile_overlap(rects, u_tiles, v_tiles) & visible, rects[4]
 
-    # Pixel grid (nty, ntx, T, T): u varies along tile columns, v along tile rows.
-    u = u_tiles[None, :, None, :]
-    v = v_tiles[:, None, :, None]
-    full = (nty, ntx, tile, tile)
 
-    def ray(c):  # c: (..., 18) broadcastable to the pixel grid
-        mm = [c[..., i] for i in range(9)]
-        d = tuple(u * mm[3 * i] + v * mm[3 * i + 1] - mm[3 * i + 2] for i in range(3))
-        oo = tuple(c[..., 9 + i] for i in range(3))
-        ss = tuple(c[..., 12 + i] for i in range(3))
-        return oo, d, ss
+def _ray(u, v, c):
+    """Geom-frame ray (origin, direction) and size from candidate parameters c (..., 18)."""
+    mm = [c[..., i] for i in range(9)]
+    d = tuple(u * mm[3 * i] + v * mm[3 * i + 1] - mm[3 * i + 2] for i in range(3))
+    oo = tuple(c[..., 9 + i] for i in range(3))
+    ss = tuple(c[..., 12 + i] for i in range(3))
+    return oo, d, ss
 
-    hit = _HIT[kind]
 
-    def test_slot(carry, x):
-        t_best, g_best = carry
-        g, c, ok = x  # (nty, ntx): candidate's geom (index within the type), params, validity
-        oo, d, ss = ray(c[:, :, None, None, :])
-        t = jnp.where(ok[:, :, None, None], hit(oo, d, ss), jnp.inf)
-        g = g[:, :, None, None]
-        # Nearest wins; an exact tie (coplanar faces) goes to the lower geom index, so the
-        # result does not depend on the order in which candidates were selected.
-        closer = (t < t_best) | ((t == t_best) & (g < g_best) & (t < jnp.inf))
-        return (jnp.where(closer, t, t_best), jnp.where(closer, g, g_best)), None
+def _nearest_hits(kind, best, params, slot_ids, valid, first_index, index_bits, u, v):
+    """Fold one type's per-tile candidates into the packed per-pixel carry `best`."""
+    hit, low = _HIT[kind], (1 << index_bits) - 1
+
+    def test_slot(best, x):
+        g, c, ok = x  # (nty, ntx): candidate's type-local index, its parameters, validity
+        oo, d, ss = _ray(u, v, c[:, :, None, None, :])
+        t = hit(oo, d, ss)
+        bits = jax.lax.bitcast_convert_type(t, jnp.int32)
+        packed = (bits & ~low) | (g + first_index)[:, :, None, None]
+        packed = jnp.where(ok[:, :, None, None] & (t < jnp.inf), packed, _NO_HIT)
+        return jnp.minimum(best, packed), None
 
     # A loop over candidate slots, not an unrolled chain: unrolled, XLA fuses the whole chain
-    # into each consumer below (gather, normal, colour) and recomputes it there, or
-    # materialises every candidate's divides/square roots (measured 4x slower on CPU).
-    carry = (jnp.full(full, jnp.inf, jnp.float32), jnp.zeros(full, jnp.int32))
-    xs = (jnp.moveaxis(slot_ids, 2, 0), jnp.moveaxis(cand, 2, 0), jnp.moveaxis(valid, 2, 0))
-    (t_best, g_best), _ = jax.lax.scan(test_slot, carry, xs, unroll=_SCAN_UNROLL)
+    # into each consumer (gather, normal, colour) and recomputes it there, or materialises
+    # every candidate's divides/square roots (measured 4x slower on CPU).
+    xs = (jnp.moveaxis(slot_ids, 2, 0), jnp.moveaxis(params[slot_ids], 2, 0),
+          jnp.moveaxis(valid, 2, 0))
+    return jax.lax.scan(test_slot, best, xs, unroll=_SCAN_UNROLL)[0]
 
-    # Winner's parameters per pixel, then its normal in the camera frame (M^T n_local).
-    win = params[g_best]  # (nty, ntx, T, T, 18)
-    oo, d, ss = ray(win)
-    t_safe = jnp.where(jnp.isfinite(t_best), t_best, 0.0)
+
+def _winner_surface(kinds, kind_of, params, best, index_bits, u, v, full):
+    """Exact depth, camera-frame normal (unnormalised) and colour of each pixel's winner."""
+    low = (1 << index_bits) - 1
+    hit_any = best != _NO_HIT
+    g = jnp.where(hit_any, best & low, 0)
+    win = params[g]  # (nty, ntx, T, T, 18)
+    oo, d, ss = _ray(u, v, win)
+    code = jnp.asarray(kind_of, jnp.int32)[g] if len(kinds) > 1 else None
+
+    def per_kind(values):  # select the winner's own type's value
+        out = values[kinds[0]]
+        for k in kinds[1:]:
+            out = jax.tree_util.tree_map(lambda a, b: jnp.where(code == TYPES.index(k), a, b),
+                                         values[k], out)
+        return out
+
+    t = per_kind({k: _HIT[k](oo, d, ss) for k in kinds})
+    # A grazing ray can miss in the recomputation by rounding: keep the search's distance.
+    t_search = jax.lax.bitcast_convert_type(best & ~low, jnp.float32)
+    t = jnp.where(hit_any, jnp.where(jnp.isfinite(t), t, t_search), jnp.inf)
+    t_safe = jnp.where(hit_any, t, 0.0)
     p = tuple(oo[i] + t_safe * d[i] for i in range(3))
-    nl = _local_normal(kind, p, ss)
-    nl = tuple(jnp.broadcast_to(x, full) for x in nl)
+    nl = per_kind({k: tuple(jnp.broadcast_to(x, full) for x in _local_normal(k, p, ss))
+                   for k in kinds})
     mm = [win[..., i] for i in range(9)]
     n_cam = tuple(mm[j] * nl[0] + mm[3 + j] * nl[1] + mm[6 + j] * nl[2] for j in range(3))
     rgb = win[..., _P_RGB]
-    if kind == "plane":
+    if "plane" in kinds:
         parity = (jnp.floor(p[0] / CHECKER) + jnp.floor(p[1] / CHECKER)) % 2.0
-        rgb = rgb * jnp.where(parity > 0.5, CHECKER_DARK, 1.0)[..., None]
-    return t_best, n_cam, rgb
+        dark = (parity > 0.5) if code is None else (parity > 0.5) & (code == TYPES.index("plane"))
+        rgb = rgb * jnp.where(dark, CHECKER_DARK, 1.0)[..., None]
+    return t, n_cam, rgb
 
 
 # --------------------------------------------------------------------------------------------
@@ -445,22 +462,41 @@ def render(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, ca
     u_tiles, v_tiles = _pixel_coords(height, width, tile, jnp.asarray(fovy_deg, f32))
     nty, ntx = v_tiles.shape[0], u_tiles.shape[0]
     full = (nty, ntx, tile, tile)
+    # Pixel grid (nty, ntx, T, T): u varies along tile columns, v along tile rows.
+    u = u_tiles[None, :, None, :]
+    v = v_tiles[:, None, :, None]
 
-    t = jnp.full(full, jnp.inf, f32)
-    n = tuple(jnp.zeros(full, f32) for _ in range(3))
-    rgb = jnp.broadcast_to(jnp.asarray(BACKGROUND, f32), full + (3,))
+    kinds = tuple(k for k, ids in zip(TYPES, scene.ids) if ids)
+    index_bits = max(1, (scene.num_rendered - 1).bit_length())
+    best = jnp.full(full, _NO_HIT, jnp.int32)
+    all_params, kind_of, first = [], [], 0
     for kind, ids, budget in zip(TYPES, scene.ids, scene.budget):
         if not ids:
             continue
-        tk, nk, ck = _type_pass(kind, ids, budget, geom_xpos, geom_xmat, geom_size, geom_rgba,
-                                cam_pos, cam_mat, u_tiles, v_tiles)
-        closer = tk < t
-        t = jnp.where(closer, tk, t)
-        n = tuple(jnp.where(closer, a, b) for a, b in zip(nk, n))
-        rgb = jnp.where(closer[..., None], ck, rgb)
+        params, visible, pose = _candidate_params(ids, geom_xpos, geom_xmat, geom_size,
+                                                  geom_rgba, cam_pos, cam_mat)
+        overlap, near = _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles)
+        if budget:
+            top, slot_ids = jax.lax.top_k(jnp.where(overlap, -near, -jnp.inf), budget)
+            valid = top > -jnp.inf  # (nty, ntx, K)
+        else:
+            slot_ids = jnp.broadcast_to(jnp.arange(len(ids), dtype=jnp.int32), overlap.shape)
+            valid = overlap
+        best = _nearest_hits(kind, best, params, slot_ids, valid, first, index_bits, u, v)
+        all_params.append(params)
+        kind_of += [TYPES.index(kind)] * len(ids)
+        first += len(ids)
 
-    u = u_tiles[None, :, None, :]
-    v = v_tiles[:, None, :, None]
+    if kinds:
+        t, n, rgb = _winner_surface(kinds, np.array(kind_of), jnp.concatenate(all_params),
+                                    best, index_bits, u, v, full)
+    else:
+        t = jnp.full(full, jnp.inf, f32)
+        n = tuple(jnp.zeros(full, f32) for _ in range(3))
+        rgb = jnp.zeros(full + (3,), f32)
+    hit = jnp.isfinite(t)
+    rgb = jnp.where(hit[..., None], rgb, jnp.asarray(BACKGROUND, f32))
+
     inv_n = jax.lax.rsqrt(jnp.maximum(n[0] * n[0] + n[1] * n[1] + n[2] * n[2], _TINY))
     nx, ny, nz = n[0] * inv_n, n[1] * inv_n, n[2] * inv_n
     # Face the camera (the view ray is (u, v, -1)): back faces seen from inside get lit too.
@@ -477,7 +513,6 @@ def render(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, ca
     spec = jnp.maximum((nx * hx + ny * hy + nz * hz) * inv_h, 0.0) ** SHININESS
     light = AMBIENT + HEADLIGHT * lambert_head + KEY_LIGHT * lambert_key
     shaded = rgb * light[..., None] + (SPECULAR * spec)[..., None]
-    hit = jnp.isfinite(t)
     color = jnp.where(hit[..., None], shaded, rgb)
     image = jnp.clip(jnp.round(color * 255.0), 0, 255).astype(jnp.uint8)
 
@@ -538,12 +573,14 @@ def tile_load(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos,
     geom_xmat = jnp.asarray(geom_xmat, f32).reshape(-1, 3, 3)
     u_tiles, v_tiles = _pixel_coords(int(height), int(width), scene.tile, jnp.asarray(fovy_deg, f32))
     out = {}
+    cam_pos, cam_mat = jnp.asarray(cam_pos, f32), jnp.asarray(cam_mat, f32).reshape(3, 3)
     for kind, ids in zip(TYPES, scene.ids):
         if ids:
-            out[kind] = _type_pass(kind, ids, 0, jnp.asarray(geom_xpos, f32), geom_xmat,
-                                   jnp.asarray(geom_size, f32), jnp.asarray(geom_rgba, f32),
-                                   jnp.asarray(cam_pos, f32), jnp.asarray(cam_mat, f32).reshape(3, 3),
-                                   u_tiles, v_tiles, check_overflow=True)
+            _, visible, pose = _candidate_params(
+                ids, jnp.asarray(geom_xpos, f32), geom_xmat, jnp.asarray(geom_size, f32),
+                jnp.asarray(geom_rgba, f32), cam_pos, cam_mat)
+            overlap, _ = _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles)
+            out[kind] = overlap.sum(-1)
     return out
 
 
