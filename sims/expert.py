@@ -54,7 +54,7 @@ P = {name: i for i, name in enumerate(PHASES)}
 N_PHASES = len(PHASES)
 
 # Nominal phase durations (s) at speed 1; "done" is the final hold before the episode ends.
-NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 1.6, 0.7, 0.45, 0.7, 1.3, 0.4], np.float32)
+NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 2.0, 0.7, 0.45, 0.7, 1.3, 0.4], np.float32)
 SPEED_RANGE = (0.8, 1.3)  # duration divisor per episode
 DURATION_JITTER = 0.15  # each phase's duration x U(1 - j, 1 + j)
 PAUSE_PROB = 0.3  # chance of a pause after a phase
@@ -66,12 +66,24 @@ MAX_RETRIES = 2
 # torsional grip, so any lever arm of the weight turns the bottle in the hand while it is
 # brought upright; within a few mm of the centre of mass it follows the hand.
 GRASP_ALONG = (-0.004, 0.004)
-# Closed-gripper target this far inside the bottle's surface (m), per episode: a harder squeeze
-# slips less in the grasp, but the soft pad contacts then sink in deeper.
+# Closed-gripper target this far inside the bottle's surface (m), per episode: with the
+# gripper's gain (`mjcf.GRIPPER_KP`) the fingers then squeeze with ~40-60 N.
 GRIP_SQUEEZE = (0.024, 0.032)
+# Approach tilt from vertical towards the robot (deg). A tilted grasp sits further from the
+# bottle's axis (the grasp point stays above `tip_clearance`) and the turn to upright then
+# starts from further away: measured on the small bottle, it creeps 2-4x further along the
+# pads at 15-20 deg than near 0 deg.
+GRASP_TILT_DEG = (0.0, 12.0)
 
 GRIPPER_OPEN = mjcf.GRIPPER_OPEN
-TIP_CLEARANCE = 0.036  # grasp point at least this far above the board (fingertips clear it)
+# Grasp point at least this far above the board: the open fingers reach FINGERTIP_REACH past it
+# along the approach axis and GRIPPER_OPEN to the side, so the lower fingertip clears the board
+# by TIP_MARGIN at small tilts; above TIP_CLEARANCE_MAX the fingertip may touch the board (and
+# slides on it while the fingers close). Lower is better: the pads then close nearer the
+# bottle's axis, leaving more pad for the bottle to creep along while it is turned.
+FINGERTIP_REACH = mjcf.PAD_HALF[2] + 0.002 + 0.006  # pad half-length + tip sphere offset + radius
+TIP_MARGIN = 0.002
+TIP_CLEARANCE_MAX = 0.036
 PLACE_PRESS = 0.002  # command the bottom this far into the board so it really touches
 
 
@@ -85,6 +97,12 @@ def _grasp_span_table():
         centre.append(z)
         half.append(half_len - mjcf.PAD_HALF[0] - 0.006)
     return jnp.asarray(np.array(centre, np.float32)), jnp.asarray(np.array(half, np.float32))
+
+
+def tip_clearance(tilt: jax.Array) -> jax.Array:
+    """Lowest grasp-point height above the board for an approach tilted `tilt` (rad)."""
+    reach = FINGERTIP_REACH * jnp.cos(tilt) + GRIPPER_OPEN * jnp.sin(tilt) + TIP_MARGIN
+    return jnp.minimum(reach, TIP_CLEARANCE_MAX)
 
 
 def max_episode_steps(control_dt: float) -> int:
@@ -212,7 +230,7 @@ def sample_style(rng: jax.Array) -> Style:
     return Style(
         speed=_uniform(k[0], *SPEED_RANGE),
         grasp_along=_uniform(k[1], *GRASP_ALONG),
-        grasp_tilt=_uniform(k[2], 0.0, np.radians(20.0)),
+        grasp_tilt=_uniform(k[2], *np.radians(GRASP_TILT_DEG)),
         pre_distance=_uniform(k[3], 0.07, 0.11),
         via=_uniform(k[4], jnp.array([-0.04, -0.03, -0.01]), jnp.array([0.04, 0.03, 0.025]), (3,)),
         aim_error=_uniform(k[5], jnp.array([-0.015, -0.012, -0.005]), jnp.array([0.015, 0.012, 0.01]), (3,)),
@@ -327,7 +345,7 @@ class Expert:
         along = jnp.clip(st.grasp_along, span_c[lay.bottle_type] - span_h[lay.bottle_type],
                          span_c[lay.bottle_type] + span_h[lay.bottle_type])
         grasp = centre + along * axis  # the body's z axis points at the neck
-        grasp = grasp.at[2].set(jnp.maximum(grasp[2], top + TIP_CLEARANCE))
+        grasp = grasp.at[2].set(jnp.maximum(grasp[2], top + tip_clearance(st.grasp_tilt)))
         pre = grasp - st.pre_distance * z_g
         # Turning height: the bottle's bottom (half_h + along below the grasp point once upright)
         # clears the board by lift_clearance; the sweep of the turn needs a little more.

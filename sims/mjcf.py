@@ -40,6 +40,10 @@ PAD_HALF = (0.015, 0.006, 0.022)  # finger pad box half-sizes (x, thickness y, l
 PAD_Z = 0.030  # pad centre below the finger origin
 TCP_Z = FINGER_Z + PAD_Z  # grasp centre (between the pads) in the hand frame
 GRIPPER_OPEN = 0.045  # finger travel: pad gap = 2 x joint value
+# Gripper position gain (N/m): closed ~25 mm past the bottle's surface the fingers squeeze with
+# up to the 60 N force limit (Panda: 70 N continuous), enough to hold the bottle's weight while
+# it is turned in the grasp.
+GRIPPER_KP = 2400
 FOOT_RADIUS = 0.004
 
 # Panda joint limits (rad), actuator gains and force limits (franka_emika_panda, MuJoCo Menagerie)
@@ -232,7 +236,13 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
         f'forcerange="{-ARM_FORCE[i]} {ARM_FORCE[i]}" ctrlrange="{_f(*ARM_RANGE[i])}"/>'
         for i in range(7)
     )
-    pad_pair = 'condim="4" friction="1.5 1.5 0.01 0.0001 0.0001"'
+    # Finger pads: a stiff, high-impedance contact (solimp 0.99) with fast friction dynamics
+    # (solreffriction). With MuJoCo's defaults (impedance 0.9-0.95, timeconst 0.02) a
+    # "sticking" soft friction constraint still lets the bottle creep 10-15 mm along the pads
+    # while it is turned in the grasp, far below the Coulomb limit (|f_t| < 0.5 mu f_n
+    # measured): the creep speed scales with (1 - imp) / imp and the time constant.
+    pad_pair = ('condim="4" friction="1.5 1.5 0.01 0.0001 0.0001" solimp="0.99 0.99 0.001" '
+                'solreffriction="0.008 1"')
     board_pair = 'condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"'
     feet_pairs = "\n    ".join(
         f'<pair geom1="bottle_foot{i}" geom2="support_board" {board_pair}/>' for i in range(4)
@@ -288,7 +298,7 @@ def build_xml(environment: int = 0, bottle_type: int | None = None) -> str:
     <position name="act_rail_x" joint="rail_x" kp="40000" forcerange="-2500 2500" ctrlrange="{_f(*RAIL_X_RANGE)}"/>
     <position name="act_rail_z" joint="rail_z" kp="40000" forcerange="-2500 2500" ctrlrange="{_f(*RAIL_Z_RANGE)}"/>
     {arm_acts}
-    <position name="act_gripper" joint="gripper" kp="800" kv="10" forcerange="-60 60" ctrlrange="0 {GRIPPER_OPEN}"/>
+    <position name="act_gripper" joint="gripper" kp="{GRIPPER_KP}" kv="10" forcerange="-60 60" ctrlrange="0 {GRIPPER_OPEN}"/>
   </actuator>
   <sensor>
     <force name="wrist_force" site="ft_site"/>

@@ -220,8 +220,8 @@
     <pair geom1="bottle_foot1" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="bottle_foot2" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="bottle_foot3" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
-    <pair geom1="bottle_capsule" geom2="pad_left" condim="4" friction="1.5 1.5 0.01 0.0001 0.0001"/>
-    <pair geom1="bottle_capsule" geom2="pad_right" condim="4" friction="1.5 1.5 0.01 0.0001 0.0001"/>
+    <pair geom1="bottle_capsule" geom2="pad_left" condim="4" friction="1.5 1.5 0.01 0.0001 0.0001" solimp="0.99 0.99 0.001" solreffriction="0.008 1"/>
+    <pair geom1="bottle_capsule" geom2="pad_right" condim="4" friction="1.5 1.5 0.01 0.0001 0.0001" solimp="0.99 0.99 0.001" solreffriction="0.008 1"/>
     <pair geom1="tip_left" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="tip_right" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
     <pair geom1="hand_collision" geom2="support_board" condim="3" friction="0.6 0.6 0.005 0.0001 0.0001"/>
@@ -241,7 +241,7 @@
     <position name="act_arm_5" joint="arm_5" kp="2000" kv="200" forcerange="-12 12" ctrlrange="-2.8973 2.8973"/>
     <position name="act_arm_6" joint="arm_6" kp="2000" kv="200" forcerange="-12 12" ctrlrange="-0.0175 3.7525"/>
     <position name="act_arm_7" joint="arm_7" kp="2000" kv="200" forcerange="-12 12" ctrlrange="-2.8973 2.8973"/>
-    <position name="act_gripper" joint="gripper" kp="800" kv="10" forcerange="-60 60" ctrlrange="0 0.045"/>
+    <position name="act_gripper" joint="gripper" kp="2400" kv="10" forcerange="-60 60" ctrlrange="0 0.045"/>
   </actuator>
   <sensor>
     <force name="wrist_force" site="ft_site"/>
