@@ -28,7 +28,11 @@ case $w in
   render)   run render 150 python3 benchmarks/render_throughput.py --scene real --worlds 1 64 1024 4096 --sizes 32 64 128 224 --json "$OUT/render.json" ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$OUT/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$OUT/train.json" ;;
-  expert)   run expert 150 python3 benchmarks/expert_throughput.py --batch 1024 --repeats 1 --json "$OUT/expert.json"
-            run expert_success 200 python3 benchmarks/expert_throughput.py --success 1000 --batch 1000 --json "$OUT/expert_success.json" ;;
+  # One variant per entry: each pays ~75 s of GPU compilation (measured for sim-resnet18 bf16).
+  train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --json "$OUT/train_resnet.json" ;;
+  train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --json "$OUT/train_vit.json" ;;
+  train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown --json "$OUT/train_sim.json" ;;
+  expert)   run expert 400 python3 benchmarks/expert_throughput.py --batch 1024 --repeats 1 --json "$OUT/expert.json"
+            run expert_success 400 python3 benchmarks/expert_throughput.py --success 1000 --batch 1000 --json "$OUT/expert_success.json" ;;
   *) echo "unknown benchmark $w" ;;
 esac; done

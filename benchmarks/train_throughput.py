@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.config import TrainConfig, preset
-from jaxact.models.act import backbone_features, init_params
+from jaxact.models.act import ACT, act_loss, backbone_features, init_params
 from jaxact.train import Feeder, make_train_step, resize_images, step_key
 
 
@@ -94,6 +94,47 @@ def time_step(step_fn, state, batch, rng, steps: int, warmup: int):
     return (time.perf_counter() - t0) / steps, flops, compile_s, state
 
 
+def _mean_ms(fn, *a, steps: int):
+    jax.block_until_ready(fn(*a))  # compile + warm
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        out = fn(*a)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / steps * 1e3
+
+
+def breakdown(cfg: TrainConfig, act_cfg, params, batch, rng, steps: int) -> dict:
+    """Where a step's time goes, without a profiler: the same pieces jitted on their own.
+
+    backbone_fwd: image features of the batch; backbone_fwd_bwd: plus their gradient w.r.t. the
+    backbone's params (skipped for a frozen backbone); loss_and_grad: the whole model forward +
+    backward (no optimizer). The full step minus loss_and_grad is the optimizer update, the
+    clipping and the finite-guard; loss_and_grad minus backbone_fwd_bwd is the transformer and
+    the loss.
+    """
+    model = ACT(act_cfg)
+    images = batch["images"]
+
+    def feats(p):
+        return backbone_features(act_cfg, p, resize_images(images, cfg.image_size))
+
+    out = {"backbone_fwd_ms": _mean_ms(jax.jit(feats), params, steps=steps)}
+    if not cfg.freeze_backbone:
+        def feat_loss(p):
+            return jnp.sum(feats(p).astype(jnp.float32))
+        out["backbone_fwd_bwd_ms"] = _mean_ms(jax.jit(jax.grad(feat_loss)), params, steps=steps)
+
+    def loss(p, b, r):
+        d, l_ = jax.random.split(r)
+        b = {**b, "images": resize_images(b["images"], cfg.image_size)}
+        pred, mu, logvar = model.apply({"params": p}, b, train=True, rngs={"dropout": d, "latent": l_})
+        return act_loss(pred, mu, logvar, b, cfg.kl_weight)[0]
+
+    out["loss_and_grad_ms"] = _mean_ms(jax.jit(jax.value_and_grad(loss)), params, batch, rng,
+                                       steps=steps)
+    return out
+
+
 def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
     cfg = dataclasses.replace(cfg, precision=precision,
                               image_size=cfg.image_size if cfg.image_size else 0)
@@ -124,6 +165,9 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         "mfu": (flops / dt / (peak * 1e12 * len(jax.devices()))) if peak else None,
         "peak_tflops_per_device": peak, "compile_s": compile_s,
     }
+    if args.breakdown:
+        row.update(breakdown(cfg, act_cfg, state["params"], batch, rng, args.steps))
+        row["optimizer_and_rest_ms"] = row["step_ms"] - row["loss_and_grad_ms"]
     if cfg.freeze_backbone and not args.no_cache:
         feat_fn = jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(
             im, cfg.image_size)))
@@ -159,6 +203,10 @@ def main(argv=None) -> int:
     p.add_argument("--peak-bf16", type=float, default=None, help="TFLOP/s per device (H100: 989)")
     p.add_argument("--no-cache", action="store_true", help="skip the feature-cache timing")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.add_argument("--breakdown", action="store_true",
+                   help="also time backbone fwd, backbone fwd+bwd and model fwd+bwd on their own")
+    p.add_argument("--variant", default=None,
+                   help="only the variants whose name contains this (e.g. resnet18)")
     args = p.parse_args(argv)
     on_cpu = jax.devices()[0].platform == "cpu"
     if args.steps is None:
@@ -171,6 +219,8 @@ def main(argv=None) -> int:
     precisions = ("fp32", "bf16") if args.precision == "all" else (args.precision,)
     rows = []
     for name, cfg, n_cam, hw in variants(args.quick, args.config):
+        if args.variant and args.variant not in name:
+            continue
         for prec in precisions:
             row = bench_one(name, cfg, n_cam, hw, prec, args)
             rows.append(row)
@@ -184,6 +234,11 @@ def main(argv=None) -> int:
         print(f"{r['variant']} | {r['precision']} | {r['global_batch']} | {r['step_ms']:.1f} | "
               f"{r['samples_per_s']:.1f} | {r['gflops_per_step']:.1f} | "
               f"{r['achieved_tflops']:.3f} | {mfu} | {cached}")
+        if "loss_and_grad_ms" in r:
+            print("    breakdown ms: " + ", ".join(
+                f"{k[:-3]} {r[k]:.1f}" for k in ("backbone_fwd_ms", "backbone_fwd_bwd_ms",
+                                                "loss_and_grad_ms", "optimizer_and_rest_ms")
+                if k in r))
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
