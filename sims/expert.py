@@ -13,8 +13,9 @@ policy never sees any of this. Strategy, per phase of a small state machine (`PH
   wait -> approach -> descend -> close -> lift -> upright -> place -> release -> backoff -> home
   -> done
 
-The fallen bottle is grasped across its axis, from above (tilted a little towards the robot),
-with the hand's x axis along the bottle pointing towards -X. Lifted clear of the board, it is
+The fallen bottle is grasped across its axis, from above (tilted up to 12 deg towards the
+robot), as low as the open fingertips allow (`tip_clearance`), with the hand's x axis along the
+bottle pointing towards -X. Lifted clear of the board, it is
 brought upright by rotating it *in the grasp*: the wrist turns the hand until its approach
 axis is horizontal and the bottle axis vertical, neck up (the neck ends up pointing where the
 hand's x axis points, so the approach finishes pointing along the neck's original heading,
@@ -23,6 +24,17 @@ tilted `approach_yaw` into the shelf). It is then lowered until its bottom touch
 before returning home. The Z rail rises a few cm while the bottle is turned and comes back down
 at the end; the X rail mostly stays put (as in the paper's data) but sometimes re-centres the
 carriage on the bottle during the approach.
+
+Holding the bottle while it is turned is the hard part: the pads close on the bottle's side
+off its axis (the fingertips must clear the board: 3-8 mm off for the small bottle), and while
+the hand turns, the bottle creeps along the pads towards the fingertips. Once its axis is ~17 mm
+off the pad centres the rubric no longer counts it as grasped, so it is never "upright while
+grasped" (the cause of every failure of the earlier expert, 9-14% of layouts). The creep is the soft
+friction constraint's drift, not Coulomb sliding (measured |f_t| < 0.5 mu f_n while it creeps):
+stiff pad contacts (`sims.mjcf`: solimp 0.99, solreffriction 0.008), a firmer squeeze (gripper
+gain 2400), a grasp nearer the axis (tilt-aware `tip_clearance`, at most 12 deg of tilt) and a
+slower turn (2.0 s nominal) cut the creep from 4-14 mm (median 6) to 1-4 mm (median 1.4) on
+24 + 24 random layouts; a retry (regrasp from the approach) remains for a bottle that drops.
 
 Commands come from Cartesian grasp-point targets: each phase interpolates from where the
 previous phase left the command to its target with a minimum-jerk profile (position) and a
