@@ -15,15 +15,15 @@ policy never sees any of this. Strategy, per phase of a small state machine (`PH
 
 The fallen bottle is grasped across its axis, from above (tilted up to 12 deg towards the
 robot), as low as the open fingertips allow (`tip_clearance`), with the hand's x axis along the
-bottle pointing towards -X. Lifted clear of the board, it is
-brought upright by rotating it *in the grasp*: the wrist turns the hand until its approach
-axis is horizontal and the bottle axis vertical, neck up (the neck ends up pointing where the
-hand's x axis points, so the approach finishes pointing along the neck's original heading,
-tilted `approach_yaw` into the shelf). It is then lowered until its bottom touches the board
-(closed loop on the live bottle pose), released, and the hand backs off along its approach axis
-before returning home. The Z rail rises a few cm while the bottle is turned and comes back down
-at the end; the X rail mostly stays put (as in the paper's data) but sometimes re-centres the
-carriage on the bottle during the approach.
+bottle pointing towards -X. Lifted clear of the board, it is brought upright by rotating it *in
+the grasp*: the wrist turns the hand until its approach axis is horizontal and the bottle axis
+vertical, neck up (the neck ends up pointing where the hand's x axis points, so the approach
+finishes pointing along the neck's original heading, tilted `approach_yaw` into the shelf). It
+is then lowered until its bottom touches the board (closed loop on the live bottle pose),
+released, and the hand backs off along its approach axis before returning home. The Z rail
+rises a few cm while the bottle is turned and comes back down at the end; the X rail mostly
+stays put (as in the paper's data) but sometimes re-centres the carriage on the bottle during
+the approach.
 
 Holding the bottle while it is turned is the hard part: the pads close on the bottle's side
 off its axis (the fingertips must clear the board: 3-8 mm off for the small bottle), and while
@@ -88,12 +88,13 @@ GRIP_SQUEEZE = (0.024, 0.032)
 GRASP_TILT_DEG = (0.0, 12.0)
 
 GRIPPER_OPEN = mjcf.GRIPPER_OPEN
-# Grasp point at least this far above the board: the open fingers reach FINGERTIP_REACH past it
-# along the approach axis and GRIPPER_OPEN to the side, so the lower fingertip clears the board
+# Grasp point at least this far above the board: the open fingertips reach FINGERTIP_REACH past
+# it along the approach axis and FINGERTIP_SIDE to either side, so the lower one clears the board
 # by TIP_MARGIN at small tilts; above TIP_CLEARANCE_MAX the fingertip may touch the board (and
 # slides on it while the fingers close). Lower is better: the pads then close nearer the
 # bottle's axis, leaving more pad for the bottle to creep along while it is turned.
 FINGERTIP_REACH = mjcf.PAD_HALF[2] + 0.002 + 0.006  # pad half-length + tip sphere offset + radius
+FINGERTIP_SIDE = GRIPPER_OPEN + mjcf.PAD_HALF[1]  # open finger travel + the tip's offset on the pad
 TIP_MARGIN = 0.002
 TIP_CLEARANCE_MAX = 0.036
 PLACE_PRESS = 0.002  # command the bottom this far into the board so it really touches
@@ -113,7 +114,7 @@ def _grasp_span_table():
 
 def tip_clearance(tilt: jax.Array) -> jax.Array:
     """Lowest grasp-point height above the board for an approach tilted `tilt` (rad)."""
-    reach = FINGERTIP_REACH * jnp.cos(tilt) + GRIPPER_OPEN * jnp.sin(tilt) + TIP_MARGIN
+    reach = FINGERTIP_REACH * jnp.cos(tilt) + FINGERTIP_SIDE * jnp.sin(tilt) + TIP_MARGIN
     return jnp.minimum(reach, TIP_CLEARANCE_MAX)
 
 

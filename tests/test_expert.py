@@ -133,3 +133,34 @@ def test_quaternion_helpers_round_trip():
     q1 = jnp.array([np.cos(0.5), 0, 0, np.sin(0.5)])  # 1 rad about z
     mid = np.asarray(ex.slerp(q0, q1, 0.5))
     np.testing.assert_allclose(mid, [np.cos(0.25), 0, 0, np.sin(0.25)], atol=1e-6)
+
+
+def test_tip_clearance_keeps_the_open_fingertips_off_the_board(env):
+    """The grasp-height floor against the real finger geometry (MuJoCo kinematics of the open
+    hand): at small tilts the lowest fingertip point sits TIP_MARGIN above the board, the floor
+    grows with the tilt and is capped at TIP_CLEARANCE_MAX."""
+    import mujoco
+
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = env._home  # gripper open
+    mujoco.mj_kinematics(m, d)
+    tcp, rot = d.site_xpos[env.tcp_site_id], d.site_xmat[env.tcp_site_id].reshape(3, 3)
+    tips = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in ("tip_left", "tip_right")]
+    offsets = [rot.T @ (d.geom_xpos[g] - tcp) for g in tips]  # in the hand frame
+    radius = float(m.geom_size[tips[0], 0])
+    floors = []
+    for deg in (0.0, 2.0, 4.0, 8.0, 12.0):
+        tilt = np.radians(deg)
+        # Grasp frame: x along the bottle (world -X), approach z down tilted towards +Y.
+        z = np.array([0.0, np.sin(tilt), -np.cos(tilt)])
+        x = np.array([-1.0, 0.0, 0.0])
+        hand = np.stack([x, np.cross(z, x), z], axis=1)
+        lowest = min((hand @ o)[2] for o in offsets) - radius  # below the grasp point
+        floor = float(ex.tip_clearance(jnp.float32(tilt)))
+        floors.append(floor)
+        if floor < ex.TIP_CLEARANCE_MAX - 1e-6:
+            np.testing.assert_allclose(floor + lowest, ex.TIP_MARGIN, atol=5e-4, err_msg=f"{deg} deg")
+        else:
+            assert floor == pytest.approx(ex.TIP_CLEARANCE_MAX)  # the fingertip may touch the board
+    assert np.all(np.diff(floors) >= 0) and floors[0] < floors[-1]
