@@ -238,10 +238,12 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
         keys = episode_keys_for(seed, attempts, batch)
         traj = jax.device_get(run_episodes(env, bot, keys, lay, steps))
         lay_np = jax.device_get(lay)
+        examined = 0  # the episodes of this batch looked at: the rest of a last batch is unused
         for j in range(batch):
             idx = attempts + j
             if idx >= max_attempts or len(kept) >= episodes:
                 break
+            examined += 1
             done = np.asarray(traj.done[j])
             finished = bool(done.any())
             length = int(np.argmax(done)) + 1 + TAIL_STEPS if finished else steps
@@ -267,7 +269,7 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
                 ep["images"] = {c: np.ascontiguousarray(frames[:, i]) for i, c in enumerate(cameras)}
             kept.append(ep)
             bar.update(1)
-        attempts = min(attempts + batch, max_attempts)
+        attempts += examined
         bar.set_postfix(attempts=attempts, failed=attempts - len(kept))
     bar.close()
     summary = {

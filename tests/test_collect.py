@@ -41,6 +41,10 @@ def test_dataset_validates_and_has_the_expected_content(two_runs):
     assert c["kept"] == 2 and c["attempts"] >= 2
     assert 0.0 <= c["failure_rate"] < 1.0
     assert c["failure_rate"] == pytest.approx(c["failed"] / c["attempts"])
+    # Every attempt counted was scored (no unused remainder of the last batch counted as a
+    # failure), and every failure is listed.
+    assert sum(c["final_stage_counts"].values()) == c["attempts"]
+    assert len(c["failures"]) == c["failed"] == c["attempts"] - c["kept"]
     for i in range(ds.num_episodes):
         ep = ds.episode(i)
         m = ds.meta["episodes"][i]["meta"]
