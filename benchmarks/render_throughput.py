@@ -184,18 +184,20 @@ def bench_synthetic(worlds, sizes, repeats, png, seed=0):
     return rows
 
 
-def _max_tile_load(scene, mx, data_all, cams, size, worlds):
-    def load(d):
-        out = {}
-        for c in cams:
-            per = render.tile_load(scene, d.geom_xpos, d.geom_xmat, mx.geom_size, mx.geom_rgba,
-                                   d.cam_xpos[c], d.cam_xmat[c], mx.cam_fovy[c], size, size)
-            for k, v in per.items():
-                out[k] = jnp.maximum(out.get(k, 0), v.max())
-        return out
+def _tile_load_one(scene, mx, d, cams, size):
+    """Per type, the most geoms overlapping one tile over the cameras of one world."""
+    out = {}
+    for c in cams:
+        per = render.tile_load(scene, d.geom_xpos, d.geom_xmat, mx.geom_size, mx.geom_rgba,
+                               d.cam_xpos[c], d.cam_xmat[c], mx.cam_fovy[c], size, size)
+        for k, v in per.items():
+            out[k] = jnp.maximum(out.get(k, 0), v.max())
+    return out
 
+
+def _max_tile_load(scene, mx, data_all, cams, size, worlds):
     data = jax.tree_util.tree_map(lambda x: x[:worlds], data_all)
-    res = jax.jit(jax.vmap(load))(data)
+    res = jax.jit(jax.vmap(lambda d: _tile_load_one(scene, mx, d, cams, size)))(data)
     return {k: int(v.max()) for k, v in res.items()}
 
 
@@ -238,17 +240,9 @@ def bench_real(worlds, sizes, repeats, png):
 
 
 def _max_tile_load_models(scene, models, datas, cams, size, worlds):
-    def load(mx, d):
-        out = {}
-        for c in cams:
-            per = render.tile_load(scene, d.geom_xpos, d.geom_xmat, mx.geom_size, mx.geom_rgba,
-                                   d.cam_xpos[c], d.cam_xmat[c], mx.cam_fovy[c], size, size)
-            for k, v in per.items():
-                out[k] = jnp.maximum(out.get(k, 0), v.max())
-        return out
-
     m, d = jax.tree_util.tree_map(lambda x: x[:worlds], (models, datas))
-    return {k: int(v.max()) for k, v in jax.jit(jax.vmap(load))(m, d).items()}
+    load = jax.jit(jax.vmap(lambda mx, dd: _tile_load_one(scene, mx, dd, cams, size)))
+    return {k: int(v.max()) for k, v in load(m, d).items()}
 
 
 def main(argv=None):
