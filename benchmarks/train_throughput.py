@@ -33,8 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.config import TrainConfig, preset
-from jaxact.models.act import ACT, act_loss, backbone_features, init_params
-from jaxact.train import Feeder, make_train_step, resize_images, step_key
+from jaxact.models.act import backbone_features, init_params
+from jaxact.train import Feeder, make_loss_fn, make_train_step, resize_images, step_key
 
 
 def variants(quick: bool, which: str):
@@ -103,35 +103,30 @@ def _mean_ms(fn, *a, steps: int):
     return (time.perf_counter() - t0) / steps * 1e3
 
 
+def _features_fn(cfg: TrainConfig, act_cfg):
+    """Jitted (params, images) -> backbone features, as the feature cache computes them."""
+    return jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(im, cfg.image_size)))
+
+
 def breakdown(cfg: TrainConfig, act_cfg, params, batch, rng, steps: int) -> dict:
     """Where a step's time goes, without a profiler: the same pieces jitted on their own.
 
     backbone_fwd: image features of the batch; backbone_fwd_bwd: plus their gradient w.r.t. the
-    backbone's params (skipped for a frozen backbone); loss_and_grad: the whole model forward +
-    backward (no optimizer). The full step minus loss_and_grad is the optimizer update, the
-    clipping and the finite-guard; loss_and_grad minus backbone_fwd_bwd is the transformer and
-    the loss.
+    backbone's params (skipped for a frozen backbone); loss_and_grad: the training loss
+    (`jaxact.train.make_loss_fn`) forward + backward, no optimizer. The full step minus
+    loss_and_grad is the optimizer update, the clipping and the finite-guard; loss_and_grad
+    minus backbone_fwd_bwd is the transformer and the loss.
     """
-    model = ACT(act_cfg)
     images = batch["images"]
-
-    def feats(p):
-        return backbone_features(act_cfg, p, resize_images(images, cfg.image_size))
-
-    out = {"backbone_fwd_ms": _mean_ms(jax.jit(feats), params, steps=steps)}
+    feats = _features_fn(cfg, act_cfg)
+    out = {"backbone_fwd_ms": _mean_ms(feats, params, images, steps=steps)}
     if not cfg.freeze_backbone:
         def feat_loss(p):
-            return jnp.sum(feats(p).astype(jnp.float32))
+            return jnp.sum(feats(p, images).astype(jnp.float32))
         out["backbone_fwd_bwd_ms"] = _mean_ms(jax.jit(jax.grad(feat_loss)), params, steps=steps)
-
-    def loss(p, b, r):
-        d, l_ = jax.random.split(r)
-        b = {**b, "images": resize_images(b["images"], cfg.image_size)}
-        pred, mu, logvar = model.apply({"params": p}, b, train=True, rngs={"dropout": d, "latent": l_})
-        return act_loss(pred, mu, logvar, b, cfg.kl_weight)[0]
-
-    out["loss_and_grad_ms"] = _mean_ms(jax.jit(jax.value_and_grad(loss)), params, batch, rng,
-                                       steps=steps)
+    loss_fn = make_loss_fn(act_cfg, cfg.kl_weight, cfg.image_size)
+    grad_fn = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    out["loss_and_grad_ms"] = _mean_ms(grad_fn, params, batch, rng, steps=steps)
     return out
 
 
@@ -169,8 +164,7 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         row.update(breakdown(cfg, act_cfg, state["params"], batch, rng, args.steps))
         row["optimizer_and_rest_ms"] = row["step_ms"] - row["loss_and_grad_ms"]
     if cfg.freeze_backbone and not args.no_cache:
-        feat_fn = jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(
-            im, cfg.image_size)))
+        feat_fn = _features_fn(cfg, act_cfg)
         t0 = time.perf_counter()
         feats = jax.block_until_ready(feat_fn(state["params"], batch["images"]))
         t_first = time.perf_counter() - t0

@@ -118,16 +118,10 @@ def resize_images(images, size: int):
 MODEL_KEYS = ("images", "state", "ft", "actions", "action_mask")
 
 
-@functools.lru_cache(maxsize=16)
-def make_train_step(act_cfg: ACTConfig, grad_clip: float, weight_decay: float,
-                    kl_weight: float, image_size: int):
-    """(step_fn, optimizer). step_fn(state, batch, base_rng, lr) -> (state, metrics).
-
-    `batch` holds "features" instead of "images" when backbone features are cached. A
-    non-finite loss or gradient leaves the state unchanged (metrics["finite"] False), so the
-    last good state is never overwritten. Cached per configuration: runs in one process share
-    one compiled step.
-    """
+def make_loss_fn(act_cfg: ACTConfig, kl_weight: float, image_size: int):
+    """loss_fn(params, batch, rng) -> (loss, metrics): the training loss (dropout and the CVAE
+    latent drawn from rng). `batch` holds "features" instead of "images" when backbone
+    features are cached."""
     model = ACT(act_cfg)
 
     def loss_fn(params, batch, rng):
@@ -138,6 +132,21 @@ def make_train_step(act_cfg: ACTConfig, grad_clip: float, weight_decay: float,
         pred, mu, logvar = model.apply({"params": params}, batch, train=True, features=features,
                                        rngs={"dropout": d, "latent": l})
         return act_loss(pred, mu, logvar, batch, kl_weight)
+
+    return loss_fn
+
+
+@functools.lru_cache(maxsize=16)
+def make_train_step(act_cfg: ACTConfig, grad_clip: float, weight_decay: float,
+                    kl_weight: float, image_size: int):
+    """(step_fn, optimizer). step_fn(state, batch, base_rng, lr) -> (state, metrics).
+
+    `batch` holds "features" instead of "images" when backbone features are cached. A
+    non-finite loss or gradient leaves the state unchanged (metrics["finite"] False), so the
+    last good state is never overwritten. Cached per configuration: runs in one process share
+    one compiled step.
+    """
+    loss_fn = make_loss_fn(act_cfg, kl_weight, image_size)
 
     def optimizer(params):
         return make_optimizer(grad_clip, weight_decay, act_cfg.freeze_backbone, params)
