@@ -344,28 +344,26 @@ _P_RGB = slice(15, 18)
 _NO_HIT = np.int32(np.iinfo(np.int32).max)
 
 
-def _candidate_params(ids, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat):
-    """(n, 18) ray parameters of one type's geoms, (n,) visibility, and the geoms' poses."""
+def _type_candidates(kind, ids, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat,
+                     u_tiles, v_tiles):
+    """One type's geoms: (n, 18) ray parameters, (nty, ntx, n) tile overlap, (n,) nearest depth.
+
+    Parameters: M = R^T C maps camera-frame directions into the geom frame, o = camera position
+    in the geom frame (a pixel's local ray is o + t * M @ (u, v, -1)), then size and rgb.
+    """
     idx = jnp.asarray(ids, jnp.int32)
     pos, rot = geom_xpos[idx], geom_xmat[idx]
     size, rgba = geom_size[idx], geom_rgba[idx]
     n = len(ids)
-    # M = R^T C maps camera-frame directions into the geom frame, o = camera position in the
-    # geom frame; so a pixel's local ray is o + t * M @ (u, v, -1).
     m = jnp.einsum("nki,kj->nij", rot, cam_mat)
     o = jnp.einsum("nki,nk->ni", rot, cam_pos[None] - pos)
     params = jnp.concatenate([m.reshape(n, 9), o, size, rgba[:, :3]], -1)
-    return params, rgba[:, 3] > 0.0, (pos, rot, size)  # MuJoCo does not draw alpha-0 geoms
-
-
-def _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles):
-    """(nty, ntx, n) bool tile overlap and (n,) nearest-corner depth of one type's geoms."""
-    n = visible.shape[0]
-    nty, ntx = v_tiles.shape[0], u_tiles.shape[0]
+    visible = rgba[:, 3] > 0.0  # MuJoCo does not draw alpha-0 geoms
     if kind == "plane":
-        return jnp.broadcast_to(visible, (nty, ntx, n)), jnp.zeros((n,), jnp.float32)
-    rects = _screen_rects(kind, *pose, cam_pos, cam_mat)
-    return _tile_overlap(rects, u_tiles, v_tiles) & visible, rects[4]
+        nty, ntx = v_tiles.shape[0], u_tiles.shape[0]
+        return params, jnp.broadcast_to(visible, (nty, ntx, n)), jnp.zeros((n,), jnp.float32)
+    rects = _screen_rects(kind, pos, rot, size, cam_pos, cam_mat)
+    return params, _tile_overlap(rects, u_tiles, v_tiles) & visible, rects[4]
 
 
 def _ray(u, v, c):
@@ -473,9 +471,8 @@ def render(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, ca
     for kind, ids, budget in zip(TYPES, scene.ids, scene.budget):
         if not ids:
             continue
-        params, visible, pose = _candidate_params(ids, geom_xpos, geom_xmat, geom_size,
-                                                  geom_rgba, cam_pos, cam_mat)
-        overlap, near = _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles)
+        params, overlap, near = _type_candidates(kind, ids, geom_xpos, geom_xmat, geom_size,
+                                                 geom_rgba, cam_pos, cam_mat, u_tiles, v_tiles)
         if budget:
             top, slot_ids = jax.lax.top_k(jnp.where(overlap, -near, -jnp.inf), budget)
             valid = top > -jnp.inf  # (nty, ntx, K)
@@ -572,16 +569,11 @@ def tile_load(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos,
     f32 = jnp.float32
     geom_xmat = jnp.asarray(geom_xmat, f32).reshape(-1, 3, 3)
     u_tiles, v_tiles = _pixel_coords(int(height), int(width), scene.tile, jnp.asarray(fovy_deg, f32))
-    out = {}
-    cam_pos, cam_mat = jnp.asarray(cam_pos, f32), jnp.asarray(cam_mat, f32).reshape(3, 3)
-    for kind, ids in zip(TYPES, scene.ids):
-        if ids:
-            _, visible, pose = _candidate_params(
-                ids, jnp.asarray(geom_xpos, f32), geom_xmat, jnp.asarray(geom_size, f32),
-                jnp.asarray(geom_rgba, f32), cam_pos, cam_mat)
-            overlap, _ = _overlap(kind, visible, pose, cam_pos, cam_mat, u_tiles, v_tiles)
-            out[kind] = overlap.sum(-1)
-    return out
+    arrays = (jnp.asarray(geom_xpos, f32), geom_xmat, jnp.asarray(geom_size, f32),
+              jnp.asarray(geom_rgba, f32), jnp.asarray(cam_pos, f32),
+              jnp.asarray(cam_mat, f32).reshape(3, 3))
+    return {kind: _type_candidates(kind, ids, *arrays, u_tiles, v_tiles)[1].sum(-1)
+            for kind, ids in zip(TYPES, scene.ids) if ids}
 
 
 # --------------------------------------------------------------------------------------------
