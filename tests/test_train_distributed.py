@@ -13,10 +13,7 @@ from pathlib import Path
 
 import pytest
 
-import jaxact.datasets as jd
 from jaxact import _xla
-from jaxact.datasets.synthetic import make_episodes
-from jaxact.spec import GHOST
 
 ARGS = ("--preset quickstart --steps 4 --batch-size 8 --chunk 8 --hidden 32 --ff 64 --heads 4 "
         "--enc-layers 1 --dec-layers 2 --cvae-layers 1 --latent 8 --dropout 0 --lr 1e-3 "
@@ -41,16 +38,8 @@ def _env(**extra):
     return env
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    path = tmp_path_factory.mktemp("dist_data") / "ds"
-    jd.write_dataset(path, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=0),
-                     GHOST, source="synthetic (tests/test_train_distributed.py)")
-    return path
-
-
-def test_two_processes_match_one(dataset, tmp_path):
-    cmd = [sys.executable, "-m", "jaxact.train", *ARGS, "--dataset", str(dataset)]
+def test_two_processes_match_one(train_dataset, tmp_path):
+    cmd = [sys.executable, "-m", "jaxact.train", *ARGS, "--dataset", str(train_dataset)]
     port = _free_port()
     procs = [
         subprocess.Popen(cmd + ["--out", str(tmp_path / "two")], stdout=subprocess.PIPE,

@@ -24,7 +24,6 @@ import pytest
 import jaxact.datasets as jd
 from jaxact import _xla, checkpoint
 from jaxact.config import preset
-from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 from jaxact.train import EXIT_NONFINITE, Feeder, init_state, make_train_step, run, step_key
 
@@ -57,16 +56,8 @@ def _losses(out: Path) -> dict[int, float]:
 
 
 @pytest.fixture(scope="session")
-def dataset(tmp_path_factory):
-    path = tmp_path_factory.mktemp("train_data") / "ds"
-    jd.write_dataset(path, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=0),
-                     GHOST, source="synthetic (tests/test_train_run.py)")
-    return path
-
-
-@pytest.fixture(scope="session")
-def base_cfg(dataset):
-    return preset("quickstart", dataset=str(dataset), **TINY)
+def base_cfg(train_dataset):
+    return preset("quickstart", dataset=str(train_dataset), **TINY)
 
 
 @pytest.fixture(scope="session")
