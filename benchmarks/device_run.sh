@@ -26,13 +26,16 @@ case $w in
             run sim_it4 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --iterations 4 --json "$OUT/sim_it4.json"
             XLA_FLAGS=--xla_gpu_triton_gemm_any=true run sim_triton 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --json "$OUT/sim_triton.json" ;;
   render)   run render 150 python3 benchmarks/render_throughput.py --scene real --worlds 1 64 1024 4096 --sizes 32 64 128 224 --json "$OUT/render.json" ;;
+  render_unroll)  # candidate slots per loop iteration of the hit search, 64x64, env budgets
+            for u in 1 2 4 8; do run render_u$u 100 python3 benchmarks/render_throughput.py --scene real --worlds 4096 --sizes 64 --repeats 5 --unroll $u --json "$OUT/render_u$u.json"; done ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$OUT/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$OUT/train.json" ;;
   # One variant per entry: each pays ~75 s of GPU compilation (measured for sim-resnet18 bf16).
   train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --json "$OUT/train_resnet.json" ;;
   train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --json "$OUT/train_vit.json" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown --json "$OUT/train_sim.json" ;;
-  expert)   run expert 400 python3 benchmarks/expert_throughput.py --batch 1024 --repeats 1 --json "$OUT/expert.json"
-            run expert_success 400 python3 benchmarks/expert_throughput.py --success 1000 --batch 1000 --json "$OUT/expert_success.json" ;;
+  # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the one
+  # compilation, the OOD split's is the compiled rollout (the demonstration throughput).
+  expert)   run expert 400 python3 benchmarks/expert_throughput.py --success 1024 --batch 1024 --json "$OUT/expert.json" ;;
   *) echo "unknown benchmark $w" ;;
 esac; done
