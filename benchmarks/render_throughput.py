@@ -18,6 +18,8 @@ undercount the per-candidate work (see ARCHITECTURE.md for the hand count).
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
 import math
 import platform
@@ -201,7 +203,7 @@ def _max_tile_load(scene, mx, data_all, cams, size, worlds):
     return {k: int(v.max()) for k, v in res.items()}
 
 
-def bench_real(worlds, sizes, repeats, png):
+def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,)):
     """The env's own scene: sims.make('bottle_recovery'), different layouts per world."""
     if not hasattr(sims, "make"):
         raise SystemExit("--scene real needs sims.make (sims/env.py), which is not available")
@@ -218,17 +220,22 @@ def bench_real(worlds, sizes, repeats, png):
     layouts = jax.vmap(lambda k: env.sample_layout(k, split="id", environment="A"))(keys)
     states = jax.jit(jax.vmap(env.reset))(keys, layouts)
     models = jax.vmap(env.world_model)(states.layout)
-    for size in sizes:
-        load = _max_tile_load_models(scene, models, states.data, cams, size, min(16, nmax))
-        print(f"  {size}^2 max geoms per tile over {min(16, nmax)} worlds: {load}", flush=True)
-        fn = jax.jit(jax.vmap(lambda m, d: render.render_cameras(scene, m, d, cams, size, size)))
+    # Tuning sweeps (--tile, --unroll): every combination is its own compiled renderer.
+    for tile, unroll, size in itertools.product(tiles, unrolls, sizes):
+        sc = dataclasses.replace(env.render_scene, tile=tile) if tile else env.render_scene
+        render._SCAN_UNROLL = unroll or render._SCAN_UNROLL
+        load = _max_tile_load_models(sc, models, states.data, cams, size, min(16, nmax))
+        print(f"  {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}: max geoms per tile over "
+              f"{min(16, nmax)} worlds: {load}", flush=True)
+        fn = jax.jit(jax.vmap(lambda m, d, sc=sc: render.render_cameras(sc, m, d, cams, size, size)))
         for nw in worlds:
             m, d = jax.tree_util.tree_map(lambda x: x[:nw], (models, states.data))
             try:
                 t0 = time.perf_counter()
                 best, out = _time(fn, m, d, repeats=repeats)
                 first = time.perf_counter() - t0
-                row = dict(worlds=nw, size=size, frames_per_s=nw * len(cams) / best,
+                row = dict(worlds=nw, size=size, tile=sc.tile, unroll=render._SCAN_UNROLL,
+                           frames_per_s=nw * len(cams) / best,
                            s_per_call=best, compile_and_first_s=first)
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))
@@ -254,11 +261,16 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--png", default=None, help="save world 0's cameras at the largest size here")
     p.add_argument("--json", default=None, help="write the rows as JSON here")
-    p.add_argument("--unroll", type=int, default=None,
-                   help="candidate slots per loop iteration of the hit search (tuning knob)")
+    p.add_argument("--unroll", type=int, nargs="*", default=None,
+                   help="candidate slots per loop iteration of the hit search (tuning knob; "
+                        "several values: a sweep, real scene only)")
+    p.add_argument("--tile", type=int, nargs="*", default=None,
+                   help="real scene: override the env scene's tile size (sweep; budgets kept)")
     a = p.parse_args(argv)
+    if a.unroll and (len(a.unroll) > 1 or a.tile) and a.scene != "real":
+        raise SystemExit("--unroll sweeps and --tile are for --scene real")
     if a.unroll:
-        render._SCAN_UNROLL = a.unroll
+        render._SCAN_UNROLL = a.unroll[0]
     worlds = tuple(a.worlds or ((1, 64) if a.quick else (1, 64, 1024, 4096)))
     sizes = tuple(a.sizes or ((32, 64) if a.quick else (32, 64, 128, 224)))
     repeats = a.repeats or (3 if a.quick else 10)
@@ -266,7 +278,8 @@ def main(argv=None):
     print(f"jax {jax.__version__} on {dev.platform} ({dev.device_kind}); host {platform.node()} "
           f"{platform.processor() or platform.machine()}; python {sys.version.split()[0]}", flush=True)
     if a.scene == "real":
-        rows = bench_real(worlds, sizes, repeats, a.png)
+        rows = bench_real(worlds, sizes, repeats, a.png, tuple(a.tile or (None,)),
+                          tuple(a.unroll or (None,)))
     else:
         rows = bench_synthetic(worlds, sizes, repeats, a.png)
     if a.json:

@@ -378,22 +378,35 @@ def _ray(u, v, c):
 def _nearest_hits(kind, best, params, slot_ids, valid, first_index, index_bits, u, v):
     """Fold one type's per-tile candidates into the packed per-pixel carry `best`."""
     hit, low = _HIT[kind], (1 << index_bits) - 1
+    unroll = max(1, int(_SCAN_UNROLL))
+    k = slot_ids.shape[2]
+    pad = -k % unroll
+    if pad:  # whole groups of `unroll` slots; padded slots are invalid
+        slot_ids = jnp.pad(slot_ids, ((0, 0), (0, 0), (0, pad)))
+        valid = jnp.pad(valid, ((0, 0), (0, 0), (0, pad)))
 
-    def test_slot(best, x):
-        g, c, ok = x  # (nty, ntx): candidate's type-local index, its parameters, validity
-        oo, d, ss = _ray(u, v, c[:, :, None, None, :])
+    def test_slot(best, s):
+        g = slot_ids[:, :, s]  # (nty, ntx): candidate's type-local index
+        ok = valid[:, :, s]
+        oo, d, ss = _ray(u, v, params[g][:, :, None, None, :])
         t = hit(oo, d, ss)
         bits = jax.lax.bitcast_convert_type(t, jnp.int32)
         packed = (bits & ~low) | (g + first_index)[:, :, None, None]
         packed = jnp.where(ok[:, :, None, None] & (t < jnp.inf), packed, _NO_HIT)
-        return jnp.minimum(best, packed), None
+        return jnp.minimum(best, packed)
 
-    # A loop over candidate slots, not an unrolled chain: unrolled, XLA fuses the whole chain
-    # into each consumer (gather, normal, colour) and recomputes it there, or materialises
-    # every candidate's divides/square roots (measured 4x slower on CPU).
-    xs = (jnp.moveaxis(slot_ids, 2, 0), jnp.moveaxis(params[slot_ids], 2, 0),
-          jnp.moveaxis(valid, 2, 0))
-    return jax.lax.scan(test_slot, best, xs, unroll=_SCAN_UNROLL)[0]
+    def group(i, best):
+        for j in range(unroll):
+            best = test_slot(best, i * unroll + j)
+        return best
+
+    # Run only as many slots as the busiest tile has valid candidates (top_k puts them first;
+    # under vmap over worlds, the busiest tile of the batch): a budget sized for the worst
+    # layout costs nothing where fewer geoms overlap. A loop, not an unrolled chain: unrolled,
+    # XLA fuses the whole chain into each consumer (gather, normal, colour) and recomputes it
+    # there, or materialises every candidate's divides/square roots (measured 4x slower on CPU).
+    used = jnp.max(jnp.where(valid, jnp.arange(1, k + pad + 1, dtype=jnp.int32), 0))
+    return jax.lax.fori_loop(0, (used + unroll - 1) // unroll, group, best)
 
 
 def _winner_surface(kinds, kind_of, params, best, index_bits, u, v, full):
