@@ -26,8 +26,14 @@ case $w in
             run sim_it4 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --iterations 4 --json "$OUT/sim_it4.json"
             XLA_FLAGS=--xla_gpu_triton_gemm_any=true run sim_triton 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --json "$OUT/sim_triton.json" ;;
   render)   run render 150 python3 benchmarks/render_throughput.py --scene real --worlds 1 64 1024 4096 --sizes 32 64 128 224 --json "$OUT/render.json" ;;
-  render_unroll)  # candidate slots per loop iteration of the hit search, 64x64, env budgets
-            for u in 1 2 4 8; do run render_u$u 100 python3 benchmarks/render_throughput.py --scene real --worlds 4096 --sizes 64 --repeats 5 --unroll $u --json "$OUT/render_u$u.json"; done ;;
+  # The renderer against a baseline in the same run (carry benchmarks/baseline: the previous
+  # sims/render.py, swapped in for the second run), unroll sweep, env budgets, 64x64.
+  render_ab) run render_new 200 python3 benchmarks/render_throughput.py --scene real --worlds 4096 1024 --sizes 64 --repeats 5 --unroll 1 4 8 --json "$OUT/render_new.json"
+            if [ -f benchmarks/baseline/render_6ff8583.py ]; then
+              cp sims/render.py /tmp/render_new.py; cp benchmarks/baseline/render_6ff8583.py sims/render.py
+              run render_base 130 python3 benchmarks/render_throughput.py --scene real --worlds 4096 1024 --sizes 64 --repeats 5 --unroll 1 4 --json "$OUT/render_base.json"
+              cp /tmp/render_new.py sims/render.py
+            fi ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$OUT/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$OUT/train.json" ;;
   # One variant per entry: each pays ~75 s of GPU compilation (measured for sim-resnet18 bf16).
