@@ -50,7 +50,7 @@ item() {  # one benchmark entry; D is its output folder
   # render_ab = render_new + render_base: the renderer against the previous one
   # (benchmarks/baseline/, carried) in the same call; the baseline runs from a copy of the tree
   # with its sims/render.py swapped in.
-  render_new) run render_new 200 python3 benchmarks/render_throughput.py --scene real --worlds 4096 1024 --sizes 64 --repeats 5 --unroll 1 4 8 --json "$D/render_new.json" ;;
+  render_new) run render_new 200 python3 benchmarks/render_throughput.py --scene real --worlds 4096 1024 --sizes 64 --repeats 5 --unroll 1 4 8 --profile /tmp/prof_$PHASE/render --json "$D/render_new.json" ;;
   render_base) if [ -f benchmarks/baseline/render_6ff8583.py ]; then
               local base=/tmp/base_tree  # the same path in both phases (cache keys)
               rm -rf "$base"; mkdir -p "$base"
@@ -59,8 +59,8 @@ item() {  # one benchmark entry; D is its output folder
             else echo "render_base: benchmarks/baseline/render_6ff8583.py not carried"; fi ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$D/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$D/train.json" ;;
-  train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet.json" ;;
-  train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --peak-fp32 67 --peak-bf16 989 --json "$D/train_vit.json" ;;
+  train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet.json" ;;
+  train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_vit.json" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown --peak-fp32 67 --peak-bf16 989 --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.

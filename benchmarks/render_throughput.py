@@ -177,6 +177,12 @@ def bench_synthetic(worlds, sizes, repeats, png, seed=0):
                 row = dict(worlds=nw, size=size, frames_per_s=fps, s_per_call=best,
                            compile_and_first_s=first, xla_flops_per_frame_loop_bodies_once=flops,
                            xla_bytes_per_frame_loop_bodies_once=nbytes)
+                if profile_dir and nw == worlds[0]:
+                    from profile_summary import profile
+                    row["profile"] = profile(
+                        lambda: fn(m, d), f"{profile_dir}/t{sc.tile}_u{render._SCAN_UNROLL}_{size}",
+                        title=f"{nw} worlds {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}",
+                        hlo_text=fn.lower(m, d).compile().as_text())["rows"][:15]
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))
             except Exception as e:  # noqa: BLE001  (an OOM at 4096 x 224^2 is a result too)
@@ -203,7 +209,7 @@ def _max_tile_load(scene, mx, data_all, cams, size, worlds):
     return {k: int(v.max()) for k, v in res.items()}
 
 
-def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,)):
+def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,), profile_dir=None):
     """The env's own scene: sims.make('bottle_recovery'), different layouts per world."""
     if not hasattr(sims, "make"):
         raise SystemExit("--scene real needs sims.make (sims/env.py), which is not available")
@@ -237,6 +243,12 @@ def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,)):
                 row = dict(worlds=nw, size=size, tile=sc.tile, unroll=render._SCAN_UNROLL,
                            frames_per_s=nw * len(cams) / best,
                            s_per_call=best, compile_and_first_s=first)
+                if profile_dir and nw == worlds[0]:
+                    from profile_summary import profile
+                    row["profile"] = profile(
+                        lambda: fn(m, d), f"{profile_dir}/t{sc.tile}_u{render._SCAN_UNROLL}_{size}",
+                        title=f"{nw} worlds {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}",
+                        hlo_text=fn.lower(m, d).compile().as_text())["rows"][:15]
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))
             except Exception as e:  # noqa: BLE001
@@ -264,6 +276,8 @@ def main(argv=None):
     p.add_argument("--unroll", type=int, nargs="*", default=None,
                    help="candidate slots per loop iteration of the hit search (tuning knob; "
                         "several values: a sweep, real scene only)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="real scene: profile the first world count of each setting (trace in DIR)")
     p.add_argument("--tile", type=int, nargs="*", default=None,
                    help="real scene: override the env scene's tile size (sweep; budgets kept)")
     a = p.parse_args(argv)
@@ -279,7 +293,7 @@ def main(argv=None):
           f"{platform.processor() or platform.machine()}; python {sys.version.split()[0]}", flush=True)
     if a.scene == "real":
         rows = bench_real(worlds, sizes, repeats, a.png, tuple(a.tile or (None,)),
-                          tuple(a.unroll or (None,)))
+                          tuple(a.unroll or (None,)), a.profile)
     else:
         rows = bench_synthetic(worlds, sizes, repeats, a.png)
     if a.json:

@@ -160,6 +160,21 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         "mfu": (flops / dt / (peak * 1e12 * len(jax.devices()))) if peak else None,
         "peak_tflops_per_device": peak, "compile_s": compile_s,
     }
+    if args.profile:
+        from profile_summary import profile
+        holder = {"state": state}  # the step donates its state: thread it through the calls
+        lr = np.float32(1e-4)
+
+        def one_step():
+            holder["state"], m = step_fn(holder["state"], batch, rng, lr)
+            return m
+
+        hlo = step_fn.lower(state, batch, rng, lr).compile().as_text()
+        row["profile"] = profile(one_step, f"{args.profile}/{name}_{precision}", title=
+                                 f"{name} {precision}", hlo_text=hlo)
+        row["profile"] = {k: row["profile"][k] for k in ("by_primitive", "by_scope", "rows")}
+        row["profile"]["rows"] = row["profile"]["rows"][:15]
+        state = holder["state"]
     if args.breakdown:
         row.update(breakdown(cfg, act_cfg, state["params"], batch, rng, args.steps))
         row["optimizer_and_rest_ms"] = row["step_ms"] - row["loss_and_grad_ms"]
@@ -197,6 +212,8 @@ def main(argv=None) -> int:
     p.add_argument("--peak-bf16", type=float, default=None, help="TFLOP/s per device (H100: 989)")
     p.add_argument("--no-cache", action="store_true", help="skip the feature-cache timing")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace 3 train steps per variant and print the kernels' time shares")
     p.add_argument("--breakdown", action="store_true",
                    help="also time backbone fwd, backbone fwd+bwd and model fwd+bwd on their own")
     p.add_argument("--variant", default=None,
