@@ -43,6 +43,9 @@ item() {  # one benchmark entry; D is its output folder
   local w=$1
   case $w in
   sim)      run sim 240 python3 benchmarks/sim_throughput.py --worlds 4096 16384 1024 64 1 --steps 50 --json "$D/sim.json" ;;
+  # The same in two processes (their compilations run side by side in the warm phase).
+  sim_big)  run sim_big 150 python3 benchmarks/sim_throughput.py --worlds 4096 16384 --steps 50 --json "$D/sim_big.json" ;;
+  sim_small) run sim_small 150 python3 benchmarks/sim_throughput.py --worlds 1024 64 1 --steps 50 --json "$D/sim_small.json" ;;
   sim_ablate)  # where the time goes: solver iterations 4 vs the shipped 10; Triton GEMMs
             run sim_it4 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --iterations 4 --json "$D/sim_it4.json"
             XLA_FLAGS=--xla_gpu_triton_gemm_any=true run sim_triton 90 python3 benchmarks/sim_throughput.py --worlds 4096 --steps 50 --image-size 0 --json "$D/sim_triton.json" ;;
@@ -60,6 +63,8 @@ item() {  # one benchmark entry; D is its output folder
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$D/pipeline.json" ;;
   train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$D/train.json" ;;
   train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet.json" ;;
+  train_resnet_bf16) run train_resnet_bf16 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision bf16 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet_bf16.json" ;;
+  train_resnet_fp32) run train_resnet_fp32 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision fp32 --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet_fp32.json" ;;
   train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_vit.json" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown --peak-fp32 67 --peak-bf16 989 --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
