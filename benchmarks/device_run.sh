@@ -11,6 +11,8 @@
 #      share the GPU) — the point is to fill JAX's persistent compilation cache in parallel;
 #   2. timed: the benchmarks one after the other, alone on the GPU; their compilations are now
 #      cache hits, so a "compile" figure from this phase is a cache load, not a compile.
+# TIMED="name ..." restricts phase 2 to those entries, e.g. to warm everything in one call and time
+# the rest in the next call on the same (still warm) machine, whose cache they then hit.
 # Logs and JSON go to $WORK (default /tmp/bench_out) and are packed into $OUT/results.tgz (the
 # device tool returns at most 8 files).
 set -u
@@ -83,6 +85,8 @@ if [ "$WARM_S" -gt 0 ]; then
   wait; echo "=== warm phase done ($(date +%T)); cache: $(du -sh "$JAX_COMPILATION_CACHE_DIR" | cut -f1)"
 fi
 PHASE=timed; D="$WORK"
-for it in $what; do w=${it%%:*}; limit_override=; [ "$w" != "$it" ] && limit_override=${it#*:}
+timed=${TIMED:-$what}  # TIMED="a b": time only these (the rest were only compiled into the cache)
+timed=${timed//render_ab/render_new render_base}
+for it in $timed; do w=${it%%:*}; limit_override=; [ "$w" != "$it" ] && limit_override=${it#*:}
   item "$w"; pack  # after each: a call cut at its limit still returns what finished
 done
