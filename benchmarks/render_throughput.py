@@ -177,12 +177,6 @@ def bench_synthetic(worlds, sizes, repeats, png, seed=0):
                 row = dict(worlds=nw, size=size, frames_per_s=fps, s_per_call=best,
                            compile_and_first_s=first, xla_flops_per_frame_loop_bodies_once=flops,
                            xla_bytes_per_frame_loop_bodies_once=nbytes)
-                if profile_dir and nw == worlds[0]:
-                    from profile_summary import profile
-                    row["profile"] = profile(
-                        lambda: fn(m, d), f"{profile_dir}/t{sc.tile}_u{render._SCAN_UNROLL}_{size}",
-                        title=f"{nw} worlds {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}",
-                        hlo_text=fn.lower(m, d).compile().as_text())["rows"][:15]
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))
             except Exception as e:  # noqa: BLE001  (an OOM at 4096 x 224^2 is a result too)
@@ -229,10 +223,10 @@ def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,), prof
     # Tuning sweeps (--tile, --unroll): every combination is its own compiled renderer.
     for tile, unroll, size in itertools.product(tiles, unrolls, sizes):
         sc = dataclasses.replace(env.render_scene, tile=tile) if tile else env.render_scene
-        render._SCAN_UNROLL = unroll or render._SCAN_UNROLL
+        render._SCAN_UNROLL = unroll  # None: the renderer's per-backend default
         load = _max_tile_load_models(sc, models, states.data, cams, size, min(16, nmax))
-        print(f"  {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}: max geoms per tile over "
-              f"{min(16, nmax)} worlds: {load}", flush=True)
+        print(f"  {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL or 'default'}: max geoms per "
+              f"tile over {min(16, nmax)} worlds: {load}", flush=True)
         fn = jax.jit(jax.vmap(lambda m, d, sc=sc: render.render_cameras(sc, m, d, cams, size, size)))
         for nw in worlds:
             m, d = jax.tree_util.tree_map(lambda x: x[:nw], (models, states.data))
@@ -245,9 +239,10 @@ def bench_real(worlds, sizes, repeats, png, tiles=(None,), unrolls=(None,), prof
                            s_per_call=best, compile_and_first_s=first)
                 if profile_dir and nw == worlds[0]:
                     from profile_summary import profile
+                    tag = f"tile {sc.tile} unroll {render._SCAN_UNROLL or 'default'}"
                     row["profile"] = profile(
-                        lambda: fn(m, d), f"{profile_dir}/t{sc.tile}_u{render._SCAN_UNROLL}_{size}",
-                        title=f"{nw} worlds {size}^2 tile {sc.tile} unroll {render._SCAN_UNROLL}",
+                        lambda: fn(m, d), f"{profile_dir}/{tag.replace(' ', '_')}_{size}",
+                        title=f"{nw} worlds {size}^2 {tag}",
                         hlo_text=fn.lower(m, d).compile().as_text())["rows"][:15]
                 if png and nw == worlds[0] and size == max(sizes):
                     render.save_png(png, np.asarray(out[0]))

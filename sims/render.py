@@ -60,7 +60,9 @@ MUJOCO_DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 
 _NEAR = 1e-3  # metres of z-depth; hits and boxes nearer than this are clipped
 _TINY = 1e-12
-_SCAN_UNROLL = 1  # candidate slots per loop iteration (a tuning knob for accelerators)
+# Candidate slots per iteration of the hit-search loop; None = per backend: 8 on GPU (H100, 64²,
+# 4096 worlds: 662k frames/s vs 617k at 1, benchmarks/RESULTS.md), 1 on CPU (no gain there).
+_SCAN_UNROLL = None
 _CORNER_SIGNS = np.array(
     [[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32
 )
@@ -378,7 +380,7 @@ def _ray(u, v, c):
 def _nearest_hits(kind, best, params, slot_ids, valid, first_index, index_bits, u, v):
     """Fold one type's per-tile candidates into the packed per-pixel carry `best`."""
     hit, low = _HIT[kind], (1 << index_bits) - 1
-    unroll = max(1, int(_SCAN_UNROLL))
+    unroll = _SCAN_UNROLL or (8 if jax.default_backend() == "gpu" else 1)
     k = slot_ids.shape[2]
     pad = -k % unroll
     if pad:  # whole groups of `unroll` slots; padded slots are invalid
