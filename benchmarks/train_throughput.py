@@ -8,10 +8,14 @@ function `python -m jaxact.train` runs), on device-resident random batches of th
 shape (the data pipeline is not in the loop), sharded over every local device. Each variant is
 compiled, warmed up, then timed over --steps steps (block_until_ready on the last one).
 
-FLOPs: XLA's own count for the compiled step (`compiled.cost_analysis()["flops"]`: the executed
-HLO, so a frozen backbone's missing backward pass is not counted). MFU = FLOPs per step / step
-time / peak. Peaks default to the H100 SXM dense figures: 989 TFLOP/s bf16, 67 TFLOP/s fp32
-(non-tensor-core FP32; TF32 tensor cores would be 494) — override with --peak-bf16/--peak-fp32.
+FLOPs (model FLOPs): XLA's count over the step as written — the lowered, unoptimised HLO, every
+dot and convolution at 2 FLOPs per multiply-add (a frozen backbone has no backward pass, so none
+is counted). It does not depend on the backend, so `--flops-only` counts the GPU configs on a CPU.
+The compiled module's own count is reported apart (`xla_compiled_gflops_per_step`) and is no
+model count: on the GPU it leaves out the GEMMs and convolutions XLA hands to cuBLAS/cuDNN.
+MFU = model FLOPs per step / step time / peak. Peaks default to the H100 SXM dense figures:
+989 TFLOP/s bf16, 67 TFLOP/s fp32 (non-tensor-core FP32; XLA's default precision runs fp32 dots
+and convolutions as TF32 on tensor cores, peak 494) — override with --peak-bf16/--peak-fp32.
 On CPU no peak is assumed (MFU is printed only when --peak-* is given).
 
 Feature cache (--cache-backbone-features in train.py): for the frozen ViT variants the step is
@@ -79,11 +83,10 @@ def random_batch(cfg: TrainConfig, n_cam: int, hw, seed=0):
 def time_step(step_fn, state, batch, rng, steps: int, warmup: int):
     lr = np.float32(1e-4)
     t0 = time.perf_counter()
-    compiled = step_fn.lower(state, batch, rng, lr).compile()
+    lowered = step_fn.lower(state, batch, rng, lr)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    flops = {"model": _flops(lowered), "xla_compiled": _flops(compiled)}
     for _ in range(warmup):
         state, m = step_fn(state, batch, rng, lr)
     jax.block_until_ready(m)
@@ -92,6 +95,21 @@ def time_step(step_fn, state, batch, rng, steps: int, warmup: int):
         state, m = step_fn(state, batch, rng, lr)
     jax.block_until_ready(m)
     return (time.perf_counter() - t0) / steps, flops, compile_s, state
+
+
+def _flops(stage) -> float:
+    cost = stage.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+
+def step_flops(step_fn, state, batch, rng) -> float:
+    """Model FLOPs of one train step: XLA's count over the step as written (the lowered,
+    unoptimised HLO: every dot and convolution at 2 FLOPs per multiply-add, elementwise ops at
+    one per element). Backend-independent, so a CPU can count what a GPU runs. (The compiled
+    module's count is not a model count: on the GPU it omits the GEMMs and convolutions that XLA
+    hands to cuBLAS/cuDNN as library calls.)"""
+    return _flops(step_fn.lower(state, batch, rng, np.float32(1e-4)))
 
 
 def _mean_ms(fn, *a, steps: int):
@@ -146,8 +164,11 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
     rng = jax.device_put(jax.random.PRNGKey(0), feed.replicated)
     host = random_batch(cfg, n_cam, hw)
     batch = feed(host)
-    dt, flops, compile_s, state = time_step(step_fn, state, batch, rng, args.steps, args.warmup)
     peak = {"fp32": args.peak_fp32, "bf16": args.peak_bf16}[precision]
+    if args.flops_only:
+        return _flops_row(name, cfg, precision, step_fn, state, batch, rng, feed, act_cfg)
+    dt, fl, compile_s, state = time_step(step_fn, state, batch, rng, args.steps, args.warmup)
+    flops = fl["model"]
     row = {
         "variant": name, "precision": precision, "backbone": cfg.backbone,
         "frozen_backbone": cfg.freeze_backbone, "global_batch": cfg.batch_size,
@@ -156,7 +177,8 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         "cvae_layers": cfg.cvae_layers, "chunk": cfg.chunk, "latent": cfg.latent,
         "devices": len(jax.devices()), "device_kind": jax.devices()[0].device_kind,
         "step_ms": dt * 1e3, "samples_per_s": cfg.batch_size / dt,
-        "gflops_per_step": flops / 1e9, "achieved_tflops": flops / dt / 1e12,
+        "gflops_per_step": flops / 1e9, "xla_compiled_gflops_per_step": fl["xla_compiled"] / 1e9,
+        "achieved_tflops": flops / dt / 1e12,
         "mfu": (flops / dt / (peak * 1e12 * len(jax.devices()))) if peak else None,
         "peak_tflops_per_device": peak, "compile_s": compile_s,
     }
@@ -190,14 +212,28 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         feat_dt = (time.perf_counter() - t0) / args.steps
         fbatch = {k: v for k, v in batch.items() if k != "images"}
         fbatch["features"] = jax.device_put(feats, feed.sharding)
-        dt_c, flops_c, _, _ = time_step(step_fn, state, fbatch, rng, args.steps, args.warmup)
+        dt_c, fl_c, _, _ = time_step(step_fn, state, fbatch, rng, args.steps, args.warmup)
         row.update({
             "cached_step_ms": dt_c * 1e3, "cached_samples_per_s": cfg.batch_size / dt_c,
-            "cached_gflops_per_step": flops_c / 1e9, "cache_speedup": dt / dt_c,
+            "cached_gflops_per_step": fl_c["model"] / 1e9, "cache_speedup": dt / dt_c,
             "feature_compute_ms_per_batch": feat_dt * 1e3,
             "feature_first_call_s": t_first,
             "feature_bytes_per_frame": int(np.prod(feats.shape[1:])) * feats.dtype.itemsize,
         })
+    return row
+
+
+def _flops_row(name, cfg, precision, step_fn, state, batch, rng, feed, act_cfg) -> dict:
+    """--flops-only: the model FLOPs of the step (and of the cached-features step), no run."""
+    row = {"variant": name, "precision": precision, "global_batch": cfg.batch_size,
+           "gflops_per_step": step_flops(step_fn, state, batch, rng) / 1e9}
+    if cfg.freeze_backbone:
+        feats = jax.eval_shape(_features_fn(cfg, act_cfg), state["params"], batch["images"])
+        fbatch = {k: v for k, v in batch.items() if k != "images"}
+        fbatch["features"] = jax.device_put(jnp.zeros(feats.shape, feats.dtype), feed.sharding)
+        row["cached_gflops_per_step"] = step_flops(step_fn, state, fbatch, rng) / 1e9
+        row["backbone_fwd_gflops"] = _flops(_features_fn(cfg, act_cfg).lower(
+            state["params"], batch["images"])) / 1e9
     return row
 
 
@@ -212,6 +248,9 @@ def main(argv=None) -> int:
     p.add_argument("--peak-bf16", type=float, default=None, help="TFLOP/s per device (H100: 989)")
     p.add_argument("--no-cache", action="store_true", help="skip the feature-cache timing")
     p.add_argument("--json", default=None, help="also write the rows to this JSON file")
+    p.add_argument("--flops-only", action="store_true",
+                   help="only count each variant's model FLOPs per step (lowering, no compile: "
+                        "a CPU can count the GPU configs)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="also trace 3 train steps per variant and print the kernels' time shares")
     p.add_argument("--breakdown", action="store_true",
@@ -236,6 +275,11 @@ def main(argv=None) -> int:
             row = bench_one(name, cfg, n_cam, hw, prec, args)
             rows.append(row)
             print(json.dumps(row), flush=True)
+    if args.flops_only:
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(rows, f, indent=1)
+        return 0
     print("\nvariant | prec | batch | step ms | samples/s | GFLOP/step | TFLOP/s | MFU | "
           "cached step ms | cache speedup")
     for r in rows:
