@@ -94,7 +94,7 @@ def time_step(step_fn, state, batch, rng, steps: int, warmup: int):
     for _ in range(steps):
         state, m = step_fn(state, batch, rng, lr)
     jax.block_until_ready(m)
-    return (time.perf_counter() - t0) / steps, flops, compile_s, state
+    return (time.perf_counter() - t0) / steps, flops, compile_s, state, compiled
 
 
 def _flops(stage) -> float:
@@ -167,7 +167,8 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
     peak = {"fp32": args.peak_fp32, "bf16": args.peak_bf16}[precision]
     if args.flops_only:
         return _flops_row(name, cfg, precision, step_fn, state, batch, rng, feed, act_cfg)
-    dt, fl, compile_s, state = time_step(step_fn, state, batch, rng, args.steps, args.warmup)
+    dt, fl, compile_s, state, compiled = time_step(step_fn, state, batch, rng, args.steps,
+                                                   args.warmup)
     flops = fl["model"]
     row = {
         "variant": name, "precision": precision, "backbone": cfg.backbone,
@@ -191,9 +192,8 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
             holder["state"], m = step_fn(holder["state"], batch, rng, lr)
             return m
 
-        hlo = step_fn.lower(state, batch, rng, lr).compile().as_text()
         row["profile"] = profile(one_step, f"{args.profile}/{name}_{precision}", title=
-                                 f"{name} {precision}", hlo_text=hlo)
+                                 f"{name} {precision}", hlo_text=compiled.as_text())
         row["profile"] = {k: row["profile"][k] for k in ("by_primitive", "by_scope", "rows")}
         row["profile"]["rows"] = row["profile"]["rows"][:15]
         state = holder["state"]
@@ -212,7 +212,7 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
         feat_dt = (time.perf_counter() - t0) / args.steps
         fbatch = {k: v for k, v in batch.items() if k != "images"}
         fbatch["features"] = jax.device_put(feats, feed.sharding)
-        dt_c, fl_c, _, _ = time_step(step_fn, state, fbatch, rng, args.steps, args.warmup)
+        dt_c, fl_c, _, _, _ = time_step(step_fn, state, fbatch, rng, args.steps, args.warmup)
         row.update({
             "cached_step_ms": dt_c * 1e3, "cached_samples_per_s": cfg.batch_size / dt_c,
             "cached_gflops_per_step": fl_c["model"] / 1e9, "cache_speedup": dt / dt_c,
@@ -275,10 +275,10 @@ def main(argv=None) -> int:
             row = bench_one(name, cfg, n_cam, hw, prec, args)
             rows.append(row)
             print(json.dumps(row), flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
     if args.flops_only:
-        if args.json:
-            with open(args.json, "w") as f:
-                json.dump(rows, f, indent=1)
         return 0
     print("\nvariant | prec | batch | step ms | samples/s | GFLOP/step | TFLOP/s | MFU | "
           "cached step ms | cache speedup")
@@ -294,9 +294,6 @@ def main(argv=None) -> int:
                 f"{k[:-3]} {r[k]:.1f}" for k in ("backbone_fwd_ms", "backbone_fwd_bwd_ms",
                                                 "loss_and_grad_ms", "optimizer_and_rest_ms")
                 if k in r))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
     return 0
 
 
