@@ -6,7 +6,6 @@ Every in-process run uses one tiny configuration, so they share one compiled tra
 """
 
 import dataclasses
-import gc
 import json
 import os
 import shutil
@@ -152,12 +151,6 @@ def test_sigkill_then_resume_reproduces_the_losses(killed_on_8_devices, uninterr
         np.testing.assert_allclose(resumed[step], one[step], rtol=1e-4, err_msg=f"step {step}")
 
 
-# Orbax reads a step's shards in concurrent coroutines; when one shard of the truncated step
-# fails, it abandons the others, and Python reports them (GeneratorExit) when they are
-# garbage-collected — before, inside whichever later test that happened (CI showed 22–167 such
-# warnings under test_nonfinite_loss...). The checkpointer now closes the failed manager, and
-# the test collects them here, where they belong; they are orbax's, not a failure of the fallback.
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_latest_checkpoint_falls_back_to_the_previous(uninterrupted, base_cfg, tmp_path):
     src, _ = uninterrupted
     run_dir = tmp_path / "corrupt"
@@ -172,7 +165,6 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(uninterrupted, bas
                  log=messages.append)
     assert any("corrupt" in m and "/8" in m for m in messages), messages
     assert result.start_step == 6 and result.end_step == 8
-    gc.collect()  # the abandoned shard reads of the corrupt step (see above)
     assert list((run_dir / "corrupt_checkpoints").iterdir())
     resumed, one = _losses(run_dir), _losses(src)
     for step in (6, 7):
