@@ -155,6 +155,7 @@ class Checkpointer:
         if jax.process_index() == 0 and src.exists():
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(src), str(dest))
+        self._mgr.close()  # the failed restore's manager (and what it still holds) goes now
         self._mgr = self._manager()  # forget the step
 
     def close(self) -> None:
