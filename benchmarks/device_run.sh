@@ -13,7 +13,7 @@
 #      cache hits, so a "compile" figure from this phase is a cache load, not a compile.
 # TIMED="name ..." restricts phase 2 to those entries, e.g. to warm everything in one call and time
 # the rest in the next call on the same (still warm) machine, whose cache they then hit.
-# Logs and JSON go to $WORK (default /tmp/bench_out) and are packed into $OUT/results.tgz (the
+# Logs and JSON go to $WORK (default /tmp/bench_work) and are packed into $OUT/results.tgz (the
 # device tool returns at most 8 files).
 set -u
 OUT=${OUT:-/tmp/bench_out}; WORK=${WORK:-/tmp/bench_work}; mkdir -p "$OUT" "$WORK"
@@ -29,6 +29,7 @@ fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$WORK/gpu.txt"
 python3 -c "import jax, flax, optax, orbax.checkpoint, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$WORK/gpu.txt"
 what=${*:-sim render pipeline train}
+PEAKS="--peak-fp32 67 --peak-bf16 989"  # H100 dense TFLOP/s for the MFU columns
 what=${what//render_ab/render_new render_base}  # the renderer and its baseline (same call)
 
 run() {  # name default_limit_s cmd...   (in $D, the phase's output folder)
@@ -63,12 +64,11 @@ item() {  # one benchmark entry; D is its output folder
               (cd "$base" && PYTHONPATH="/tmp/site:$base" run render_base 130 python3 benchmarks/render_throughput.py --scene real --worlds 4096 1024 --sizes 64 --repeats 5 --unroll 1 4 --json "$D/render_base.json")
             else echo "render_base: benchmarks/baseline/render_6ff8583.py not carried"; fi ;;
   pipeline) run pipeline 120 python3 benchmarks/pipeline_throughput.py --json "$D/pipeline.json" ;;
-  train)    run train 240 python3 benchmarks/train_throughput.py --peak-fp32 67 --peak-bf16 989 --json "$D/train.json" ;;
-  train_resnet) run train_resnet 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet.json" ;;
-  train_resnet_bf16) run train_resnet_bf16 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision bf16 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet_bf16.json" ;;
-  train_resnet_fp32) run train_resnet_fp32 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision fp32 --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_resnet_fp32.json" ;;
-  train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train --peak-fp32 67 --peak-bf16 989 --json "$D/train_vit.json" ;;
-  train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown --peak-fp32 67 --peak-bf16 989 --json "$D/train_sim.json" ;;
+  train)    run train 240 python3 benchmarks/train_throughput.py $PEAKS --json "$D/train.json" ;;
+  train_resnet_bf16) run train_resnet_bf16 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision bf16 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_bf16.json" ;;
+  train_resnet_fp32) run train_resnet_fp32 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision fp32 --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_fp32.json" ;;
+  train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_vit.json" ;;
+  train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.
   expert)   run expert 400 python3 benchmarks/expert_throughput.py --success 1024 --batch 1024 --json "$D/expert.json" ;;
