@@ -1,4 +1,4 @@
-"""State/action encodings of the rail joints (seed paper §III), as pure jax.numpy functions.
+"""State/action encodings of the rail joints (seed paper §III), as pure array functions.
 
 Every encoding is two small facts about the rail dims r (the other dims stay absolute):
   - what the policy sees of the state, and
@@ -15,31 +15,49 @@ Every encoding is two small facts about the rail dims r (the other dims stay abs
 policies): no proprioception at all, chunk-relative rail actions.
 
 Shapes: state, state0: (..., D); actions: (..., H, D) with the same leading dims as state.
-All functions are jit- and vmap-able; shape checks run on static shapes at trace time.
+All functions are jit- and vmap-able; shape checks run on static shapes at trace time. Every
+function takes `xp` (jax.numpy by default, or numpy): the numpy-only robot policy runs the same
+definitions. This module imports no jax at import time for that reason.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
 
-import jax.numpy as jnp
-
-ArrayFn = Callable[..., jnp.ndarray]
+import numpy as np
 
 
-def _rail_mask(rail_dims: tuple[int, ...], dim: int) -> jnp.ndarray:
+def default_xp():
+    """jax.numpy, imported on first use (numpy callers never import jax)."""
+    import jax.numpy as jnp
+
+    return jnp
+
+
+def check_rail_dims(rail_dims, dim: int | None = None, where: str = "rail dims") -> tuple[int, ...]:
+    """Distinct non-negative ints (and < dim when dim is given), as a tuple."""
+    dims = tuple(int(d) for d in rail_dims)
+    if any(d < 0 for d in dims):
+        raise ValueError(f"{where} must be non-negative indices, got {dims}")
+    if len(set(dims)) != len(dims):
+        raise ValueError(f"{where} must be distinct, got {dims}")
+    if dim is not None:
+        bad = [d for d in dims if d >= dim]
+        if bad:
+            raise ValueError(
+                f"{where} {bad} out of range for a {dim}-D state: expected indices in [0, {dim})"
+            )
+    return dims
+
+
+def _rail_mask(rail_dims: tuple[int, ...], dim: int, xp):
     """A boolean (D,) mask of the rail dims. Encodings select with it (jnp.where) rather than
     multiply, so the other dims pass through bit for bit (XLA flushes subnormals in arithmetic)."""
-    bad = [d for d in rail_dims if not 0 <= d < dim]
-    if bad:
-        raise ValueError(
-            f"rail dims {bad} out of range for a {dim}-D state: expected indices in [0, {dim})"
-        )
+    check_rail_dims(rail_dims, dim)
     mask = [False] * dim
     for d in rail_dims:
         mask[d] = True
-    return jnp.asarray(mask)
+    return xp.asarray(mask)
 
 
 def _check_state_pair(state, state0) -> None:
@@ -75,43 +93,46 @@ class Encoding:
     state_origin: str  # "none" | "episode": subtract s_0 from the rail state
     action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
 
-    def encode_state(self, state, state0):
-        state, state0 = jnp.asarray(state), jnp.asarray(state0)
+    def encode_state(self, state, state0, xp=None):
+        xp = xp or default_xp()
+        state, state0 = xp.asarray(state), xp.asarray(state0)
         _check_state_pair(state, state0)
-        rails = _rail_mask(self.rail_dims, state.shape[-1])
+        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
         if self.zero_state == "all":
-            return jnp.zeros_like(state)
+            return xp.zeros_like(state)
         if self.zero_state == "rails":
-            return jnp.where(rails, jnp.zeros_like(state), state)
+            return xp.where(rails, xp.zeros_like(state), state)
         if self.state_origin == "episode":
-            return jnp.where(rails, state - state0, state)
+            return xp.where(rails, state - state0, state)
         return state
 
-    def reference(self, state, state0):
+    def reference(self, state, state0, xp=None):
         """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
-        state, state0 = jnp.asarray(state), jnp.asarray(state0)
+        xp = xp or default_xp()
+        state, state0 = xp.asarray(state), xp.asarray(state0)
         _check_state_pair(state, state0)
-        rails = _rail_mask(self.rail_dims, state.shape[-1])
+        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
         if self.action_reference == "episode":
-            return jnp.where(rails, state0, 0)
+            return xp.where(rails, state0, xp.zeros_like(state0))
         if self.action_reference == "current":
-            return jnp.where(rails, state, 0)
-        return jnp.zeros_like(state)
+            return xp.where(rails, state, xp.zeros_like(state))
+        return xp.zeros_like(state)
 
-    def _shift_actions(self, actions, state, state0, sign):
-        actions, state = jnp.asarray(actions), jnp.asarray(state)
+    def _shift_actions(self, actions, state, state0, sign, xp):
+        xp = xp or default_xp()
+        actions, state = xp.asarray(actions), xp.asarray(state)
         _check_actions(actions, state)
         if self.action_reference == "none":
             return actions
-        rails = _rail_mask(self.rail_dims, state.shape[-1])
-        shifted = actions + sign * self.reference(state, state0)[..., None, :]
-        return jnp.where(rails, shifted, actions)
+        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
+        shifted = actions + sign * self.reference(state, state0, xp)[..., None, :]
+        return xp.where(rails, shifted, actions).astype(actions.dtype)
 
-    def encode_actions(self, actions, state, state0):
-        return self._shift_actions(actions, state, state0, -1)
+    def encode_actions(self, actions, state, state0, xp=None):
+        return self._shift_actions(actions, state, state0, -1, xp)
 
-    def decode_actions(self, actions_encoded, state, state0):
-        return self._shift_actions(actions_encoded, state, state0, +1)
+    def decode_actions(self, actions_encoded, state, state0, xp=None):
+        return self._shift_actions(actions_encoded, state, state0, +1, xp)
 
 
 _REGISTRY: dict[str, dict[str, str]] = {
@@ -129,20 +150,16 @@ def names() -> tuple[str, ...]:
 def get(name: str, rail_dims=(0, 1)) -> Encoding:
     if name not in _REGISTRY:
         raise ValueError(f"unknown encoding {name!r}: expected one of {list(_REGISTRY)}")
-    dims = tuple(int(d) for d in rail_dims)
-    if any(d < 0 for d in dims):
-        raise ValueError(f"rail dims must be non-negative indices, got {dims}")
-    if len(set(dims)) != len(dims):
-        raise ValueError(f"rail dims must be distinct, got {dims}")
-    return Encoding(name=name, rail_dims=dims, **_REGISTRY[name])
+    return Encoding(name=name, rail_dims=check_rail_dims(rail_dims), **_REGISTRY[name])
 
 
-def zero_ft(ft, ft0):
+def zero_ft(ft, ft0, xp=None):
     """F/T calibrated to zero at the episode's start (every encoding): ft - ft0."""
-    ft, ft0 = jnp.asarray(ft), jnp.asarray(ft0)
+    xp = xp or default_xp()
+    ft, ft0 = xp.asarray(ft), xp.asarray(ft0)
     ok = ft.shape[-1:] == (6,) and ft0.shape[-1:] == (6,)
     try:
-        ok = ok and jnp.broadcast_shapes(ft.shape, ft0.shape) == ft.shape
+        ok = ok and tuple(np.broadcast_shapes(ft.shape, ft0.shape)) == tuple(ft.shape)
     except ValueError:
         ok = False
     if not ok:

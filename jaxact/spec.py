@@ -21,9 +21,19 @@ class RobotSpec:
     cameras: tuple[str, ...]
     fps: float
     has_ft: bool = True
+    # (lower, upper) of every joint's position target, in joint_names order; None = unknown
+    # (the policy's safety envelope then falls back to the range seen in the training data).
+    joint_limits: tuple[tuple[float, float], ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "joint_names", tuple(self.joint_names))
+        if self.joint_limits is not None:
+            limits = tuple((float(lo), float(hi)) for lo, hi in self.joint_limits)
+            if len(limits) != len(self.joint_names) or any(lo > hi for lo, hi in limits):
+                raise ValueError(
+                    f"RobotSpec: joint_limits must give (lower <= upper) for each of the "
+                    f"{len(self.joint_names)} joints, got {self.joint_limits}")
+            object.__setattr__(self, "joint_limits", limits)
         object.__setattr__(self, "rail_dims", tuple(int(d) for d in self.rail_dims))
         object.__setattr__(self, "cameras", tuple(self.cameras))
         if len(set(self.joint_names)) != len(self.joint_names):
@@ -57,6 +67,7 @@ class RobotSpec:
             "cameras": list(self.cameras),
             "fps": self.fps,
             "has_ft": self.has_ft,
+            "joint_limits": None if self.joint_limits is None else [list(p) for p in self.joint_limits],
         }
 
     @classmethod
@@ -70,6 +81,7 @@ class RobotSpec:
             cameras=tuple(d["cameras"]),
             fps=float(d["fps"]),
             has_ft=bool(d.get("has_ft", True)),
+            joint_limits=d.get("joint_limits"),
         )
 
     def to_json(self) -> str:
@@ -99,4 +111,18 @@ GHOST = RobotSpec(
     cameras=("head_left", "head_right", "wrist"),
     fps=50.0,
     has_ft=True,
+    # The simulated robot's actuator ranges (sims.mjcf builds its MJCF from these): rails in m,
+    # arm in rad (Franka Panda limits), gripper finger travel in m.
+    joint_limits=(
+        (-0.25, 3.85),
+        (0.0, 2.0),
+        (-2.8973, 2.8973),
+        (-1.7628, 1.7628),
+        (-2.8973, 2.8973),
+        (-3.0718, -0.0698),
+        (-2.8973, 2.8973),
+        (-0.0175, 3.7525),
+        (-2.8973, 2.8973),
+        (0.0, 0.045),
+    ),
 )

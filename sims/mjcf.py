@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import math
 
+from jaxact.spec import GHOST
 from sims import world
 
 ARM_BASE_Y = 0.12  # arm base on the lift, towards the shelves
@@ -39,7 +40,7 @@ FINGER_Z = 0.0584  # finger bodies below the hand origin (Panda)
 PAD_HALF = (0.015, 0.006, 0.022)  # finger pad box half-sizes (x, thickness y, length z)
 PAD_Z = 0.030  # pad centre below the finger origin
 TCP_Z = FINGER_Z + PAD_Z  # grasp centre (between the pads) in the hand frame
-GRIPPER_OPEN = 0.045  # finger travel: pad gap = 2 x joint value
+GRIPPER_OPEN = GHOST.joint_limits[9][1]  # finger travel: pad gap = 2 x joint value
 # Gripper position gain (N/m): closed ~25 mm past the bottle's surface the fingers squeeze with
 # up to the 60 N force limit (Panda: 70 N continuous), enough to hold the bottle's weight while
 # it is turned in the grasp.
@@ -47,14 +48,13 @@ GRIPPER_KP = 2400
 FOOT_RADIUS = 0.004
 
 # Panda joint limits (rad), actuator gains and force limits (franka_emika_panda, MuJoCo Menagerie)
-ARM_RANGE = ((-2.8973, 2.8973), (-1.7628, 1.7628), (-2.8973, 2.8973), (-3.0718, -0.0698),
-             (-2.8973, 2.8973), (-0.0175, 3.7525), (-2.8973, 2.8973))
+ARM_RANGE = GHOST.joint_limits[2:9]  # the robot's facts live in jaxact.spec
 ARM_KP = (4500, 4500, 3500, 3500, 2000, 2000, 2000)
 ARM_KV = (450, 450, 350, 350, 200, 200, 200)
 ARM_FORCE = (87, 87, 87, 87, 12, 12, 12)
 ARM_MASS = (3.06, 2.34, 2.36, 2.38, 2.43, 3.50, 1.47, 0.45)  # link1..link7, hand
-RAIL_X_RANGE = (-0.25, 3.85)
-RAIL_Z_RANGE = (0.0, 2.0)
+RAIL_X_RANGE = GHOST.joint_limits[0]
+RAIL_Z_RANGE = GHOST.joint_limits[1]
 
 
 def _f(*v: float) -> str:

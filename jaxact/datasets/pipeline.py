@@ -6,13 +6,17 @@ with a mask) and the images (or the sim arrays a `render_fn` draws them from) st
 memory-mapped arrays. Device part (one jitted function): the encoding, the F/T zeroing, the
 normalization, the on-device rendering and the image augmentation.
 
-Statistics are computed once over the *encoded* training split — every (episode, t) sample,
-padded chunk steps masked out — with the same jnp encoding functions the batch uses.
+Every transform comes from one `jaxact.transforms.Chain` (the same one the policy rebuilds from
+the checkpoint): statistics are computed once over the *encoded* training split — every
+(episode, t) sample, padded chunk steps masked out — with the chain's encoding (numpy), and the
+device part applies the chain's encode -> zero F/T -> normalize. The same pass measures the
+largest |a_t - s_t| per joint, from which the policy's safety envelope is set.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import dataclasses
 import json
 import warnings
 from typing import Any, Callable, Iterator, Mapping
@@ -23,7 +27,7 @@ import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 
-from jaxact import encodings, normalize
+from jaxact import execution, normalize, transforms
 from jaxact.datasets import validate as V
 from jaxact.datasets.format import Dataset
 from jaxact.datasets.image_augment import AugmentConfig, augment_images
@@ -110,7 +114,8 @@ class BatchPipeline:
             raise ValueError(f"{where}: chunk and batch_size must be >= 1, got {chunk}, {batch_size}")
         if norm_mode not in normalize.MODES:
             raise ValueError(f"{where}: unknown norm_mode {norm_mode!r}, expected {normalize.MODES}")
-        self.encoding = encodings.get(encoding, self.spec.rail_dims)
+        self.chain = transforms.Chain.make(self.spec, encoding, norm_mode)
+        self.encoding = self.chain.encoding
         self.chunk, self.batch_size, self.norm_mode = int(chunk), int(batch_size), norm_mode
         self.seed = int(seed)
         if self.seed < 0:
@@ -141,14 +146,11 @@ class BatchPipeline:
             self.stats = self._compute_stats(stats_samples)
         else:
             self.stats = _as_stats(stats, where=f"{where}: stats")
-            need = [k for k in STATS_KEYS if k != "ft" or self.spec.has_ft]
-            missing = [k for k in need if k not in self.stats]
-            if missing:
-                raise ValueError(f"{where}: stats lack keys {missing} (expected {need})")
-            for k, d in (("state", self.spec.state_dim), ("action", self.spec.action_dim),
-                         ("ft", self.spec.ft_dim)):
-                if k in self.stats and self.stats[k].dim != d:
-                    raise ValueError(f"{where}: stats[{k!r}] is {self.stats[k].dim}-D, expected {d}")
+        try:
+            self.chain = dataclasses.replace(self.chain, stats=self.stats)
+        except ValueError as e:
+            raise ValueError(f"{where}: {e}") from None
+        self.envelope = self._envelope()
         self.sharding = sharding
         if sharding is None:
             self._device_fn = jax.jit(self._device_batch)
@@ -248,22 +250,18 @@ class BatchPipeline:
     # device side
 
     def _device_batch(self, h: dict, key) -> dict:
-        enc, mode, st = self.encoding, self.norm_mode, self.stats
+        chain = self.chain
         s, s0 = h["state"], h["state0"]
         out = {
-            "state": normalize.normalize(enc.encode_state(s, s0), st["state"], mode),
-            "actions": normalize.normalize(enc.encode_actions(h["actions"], s, s0),
-                                           st["action"], mode),
+            "state": chain.model_state(s, s0, jnp),
+            "actions": chain.model_targets(h["actions"], s, s0, jnp),
             "action_mask": h["action_mask"],
             "state_raw": s,
             "state0": s0,
             "episode_index": h["episode_index"],
             "frame_index": h["frame_index"],
         }
-        if self.spec.has_ft:
-            out["ft"] = normalize.normalize(encodings.zero_ft(h["ft"], h["ft0"]), st["ft"], mode)
-        else:
-            out["ft"] = jnp.zeros((s.shape[0], 0), jnp.float32)
+        out["ft"] = chain.model_ft(h.get("ft", jnp.zeros((s.shape[0], 0))), h.get("ft0"), jnp)
         if "sim" in h:
             images = self.render_fn(h["sim"])
         elif "images" in h:
@@ -306,15 +304,19 @@ class BatchPipeline:
     # ------------------------------------------------------------------------------------
     # statistics
 
-    def _compute_stats(self, max_samples: int) -> dict[str, normalize.Stats]:
-        enc = self.encoding
-        # Every frame of the split: state and F/T statistics are exact.
+    def _all_frames(self):
         ep = np.repeat(self.episodes, self._lengths)
         t = np.arange(self.num_frames) - np.repeat(self._cum - self._lengths, self._lengths)
+        return ep, t
+
+    def _compute_stats(self, max_samples: int) -> dict[str, normalize.Stats]:
+        chain = self.chain
+        # Every frame of the split: state and F/T statistics are exact.
+        ep, t = self._all_frames()
         low = self._lowdim(ep, t, with_actions=False)
-        stats = {"state": normalize.compute(np.asarray(enc.encode_state(low["state"], low["state0"])))}
+        stats = {"state": normalize.compute(chain.encode_state(low["state"], low["state0"], np))}
         if self.spec.has_ft:
-            stats["ft"] = normalize.compute(np.asarray(encodings.zero_ft(low["ft"], low["ft0"])))
+            stats["ft"] = normalize.compute(chain.zero_ft(low["ft"], low["ft0"], np))
         # Action chunks of every (episode, t) sample (a seeded subset past max_samples).
         if self.num_frames > max_samples:
             rng = np.random.default_rng([self.seed, 0x57A7])
@@ -323,11 +325,30 @@ class BatchPipeline:
         encoded, masks = [], []
         for i in range(0, len(ep), 4096):
             b = self._lowdim(ep[i : i + 4096], t[i : i + 4096])
-            encoded.append(np.asarray(enc.encode_actions(b["actions"], b["state"], b["state0"])))
+            encoded.append(chain.encode_actions(b["actions"], b["state"], b["state0"], np))
             masks.append(b["action_mask"])
         stats["action"] = normalize.compute(np.concatenate(encoded), np.concatenate(masks))
         self.stats_sample_count = int(len(ep))
         return stats
+
+    def _envelope(self) -> execution.Envelope:
+        """The safety envelope of a policy trained on this split: the largest |a_t - s_t| per
+        joint in the data (times a margin), and the robot's joint limits — or, for a spec
+        without limits, the range of states and targets seen in the data (widened by the
+        same distance)."""
+        ds = self.ds
+        ep, t = self._all_frames()
+        rows = ds.episode_starts[ep] + t
+        state = ds.columns["state"].take(rows).astype(np.float64)
+        action = ds.columns["action"].take(rows).astype(np.float64)
+        delta = np.abs(action - state).max(0)
+        env = execution.Envelope.from_data(delta, np.zeros_like(delta), np.zeros_like(delta))
+        if self.spec.joint_limits is not None:
+            lower, upper = np.asarray(self.spec.joint_limits, np.float64).T
+        else:
+            seen = np.concatenate([state, action])
+            lower, upper = seen.min(0) - env.max_delta, seen.max(0) + env.max_delta
+        return execution.Envelope(lower, upper, env.max_delta)
 
     # ------------------------------------------------------------------------------------
 
@@ -344,6 +365,9 @@ class BatchPipeline:
             "cameras": list(self.spec.cameras),
             "fps": self.spec.fps,
             "augment": None if self.augment is None else self.augment.to_dict(),
+            "envelope": {**self.envelope.to_dict(), "margin": execution.DEFAULT_ENVELOPE_MARGIN,
+                         "source": "max |a_t - s_t| over the training split x margin; limits "
+                                   "from the robot spec (or the data's range)"},
             "dataset": {
                 "path": str(self.ds.root),
                 "version": self.ds.version,
