@@ -1,7 +1,6 @@
 """Native dataset format: write/read round trip, versioned appends, atomicity, multi-part reads."""
 
 import json
-import os
 
 import numpy as np
 import pytest
@@ -131,10 +130,13 @@ def test_existing_path_needs_overwrite(tmp_path):
 def test_concurrent_append_is_refused(tmp_path):
     path = tmp_path / "d"
     jd.write_dataset(path, make_episodes(1, length=3), GHOST)
-    (path / F.LOCK_FILE).write_text("123")
-    with pytest.raises(ValueError, match="another writer"):
-        jd.append_episodes(path, make_episodes(1, length=3))
-    os.unlink(path / F.LOCK_FILE)
+    with F._lock(path):  # another writer holds the lock (flock: per open file, so this counts)
+        with pytest.raises(ValueError, match=r"\.lock: another writer is changing this dataset; "
+                                             r"waited 0.1 s"):
+            jd.append_episodes(path, make_episodes(1, length=3), lock_timeout=0.1)
+    assert jd.open_dataset(path).version == 1
+    # The lock file stays (an flock, released with its holder): no stale-lock step for the user.
+    assert (path / F.LOCK_FILE).exists()
     assert jd.append_episodes(path, make_episodes(1, length=3)).num_episodes == 2
 
 

@@ -87,6 +87,14 @@ def test_non_finite_value_on_disk_found_by_validate_dataset(tmp_path):
     a[13, 4] = np.nan  # episode 2 (rows 12..17), frame 1
     a.flush()
     del a
+    with pytest.raises(ValueError, match=r"action.npy: sha256 .* does not match .* recorded in "
+                                         r"meta.json"):
+        jd.validate_dataset(tmp_path / "d")
+    # A dataset written before checksums existed is still value-checked.
+    f = tmp_path / "d" / "v000001" / "meta.json"
+    meta = json.loads(f.read_text())
+    del meta["parts"][0]["sha256"]
+    f.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"action.npy: episode 2, key 'action': non-finite value "
                                          r"at frame 1"):
         jd.validate_dataset(tmp_path / "d")

@@ -11,10 +11,16 @@ Pure numpy: no jax import, so tools that only read data stay light.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import datetime
+import errno
+import fcntl
+import hashlib
 import json
 import os
+import re
 import shutil
+import time
 import uuid
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -31,6 +37,11 @@ CURRENT_FILE = "CURRENT"
 META_FILE = "meta.json"
 PARTS_DIR = "parts"
 LOCK_FILE = ".lock"
+LOCK_TIMEOUT_S = 60.0  # how long an append waits for another writer before refusing
+_VERSION_NAME = re.compile(r"v\d{6}")
+# Hidden working names: .NAME.<tag>-<pid>-<hex> beside a dataset, .<name>.tmp-<pid>-<hex> inside
+# one. The writer's pid lets a later writer tell a dead writer's leftovers from live work.
+_TMP_TAGS = ("tmp", "import", "export", "old")
 
 
 # --------------------------------------------------------------------------------------------
@@ -46,6 +57,90 @@ def _fsync_write(path: Path, text: str) -> None:
         f.write(text)
         f.flush()
         os.fsync(f.fileno())
+
+
+def _save_npy(path: Path, arrays: Sequence[np.ndarray], dtype, shape: tuple[int, ...]) -> str:
+    """Write the concatenation of `arrays` as one .npy of `shape`; returns the file's sha256.
+
+    Plain buffered writes, not a memory map: on a full disk a write into a mapped sparse file
+    kills the process with SIGBUS, while write() raises OSError (ENOSPC, or EFBIG at a file-size
+    limit) that the caller turns into a clean failure. The hash is taken from the bytes as they
+    are written (no second read).
+    """
+    dtype = np.dtype(dtype)
+    h = hashlib.sha256()
+
+    class _Hashing:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, b):
+            h.update(b)
+            return self.f.write(b)
+
+    with open(path, "wb") as f:
+        out = _Hashing(f)
+        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                  "shape": tuple(int(v) for v in shape)}
+        np.lib.format.write_array_header_1_0(out, header)
+        for a in arrays:
+            flat = np.ascontiguousarray(a, dtype=dtype).reshape(-1).view(np.uint8)
+            for s in range(0, flat.size, 1 << 22):
+                out.write(flat[s : s + (1 << 22)].data)
+        f.flush()
+        os.fsync(f.fileno())
+    return h.hexdigest()
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def tmp_sibling(dst: Path, tag: str) -> Path:
+    """A hidden working name beside `dst` that records this process's pid (see clean_stale)."""
+    assert tag in _TMP_TAGS, tag
+    return dst.parent / f".{dst.name}.{tag}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def clean_stale(dst) -> list[str]:
+    """Remove what writers that died (SIGKILL, power loss) left beside `dst`; returns the names.
+
+    A writer killed between the two renames of an overwrite leaves `dst` missing and the old
+    dataset under `.NAME.old-*`: that one is renamed back, so the previous version is live again.
+    Only entries whose recorded pid is no longer running are touched.
+    """
+    dst = Path(dst)
+    if not dst.parent.is_dir():
+        return []
+    pat = re.compile(rf"\.{re.escape(dst.name)}\.({'|'.join(_TMP_TAGS)})-(\d+)-[0-9a-f]{{8}}")
+    removed = []
+    for p in sorted(dst.parent.iterdir()):
+        m = pat.fullmatch(p.name)
+        if not m or _pid_alive(int(m.group(2))):
+            continue
+        if m.group(1) == "old" and not dst.exists():
+            os.rename(p, dst)
+            removed.append(f"{p.name} -> {dst.name}")
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p.name)
+    return removed
 
 
 def _check_episodes(episodes, spec: RobotSpec, layout: Mapping[str, Any] | None):
@@ -80,21 +175,25 @@ def _check_episodes(episodes, spec: RobotSpec, layout: Mapping[str, Any] | None)
 
 
 def _write_part(part_dir: Path, checked: list[dict], spec: RobotSpec, first_episode: int) -> dict:
-    """Write one part (the arrays of `checked` episodes, concatenated) into `part_dir`."""
+    """Write one part (the arrays of `checked` episodes, concatenated) into `part_dir`.
+
+    Returns the layout facts and `sha256` ({file key: hex digest of the whole .npy file}), which
+    meta.json records so that validate_dataset can tell a damaged or edited file.
+    """
     part_dir.mkdir(parents=True)
     lengths = np.array([c["length"] for c in checked], np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     n = int(lengths.sum())
+    sha: dict[str, str] = {}
 
-    def save_concat(rel: str, arrays: list[np.ndarray]) -> None:
+    def save(rel: str, arrays: list[np.ndarray], rows: int) -> None:
         path = part_dir / f"{rel}.npy"
         path.parent.mkdir(parents=True, exist_ok=True)
-        tail, dtype = arrays[0].shape[1:], arrays[0].dtype
-        out = np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=(n, *tail))
-        for s, a in zip(starts, arrays):
-            out[s : s + len(a)] = a
-        out.flush()
-        del out
+        a0 = np.asarray(arrays[0])
+        sha[rel] = _save_npy(path, arrays, a0.dtype, (rows, *a0.shape[1:]))
+
+    def save_concat(rel: str, arrays: list[np.ndarray]) -> None:
+        save(rel, arrays, n)
 
     for key in ("state", "action") + (("ft",) if spec.has_ft else ()):
         save_concat(key, [c[key] for c in checked])
@@ -109,11 +208,11 @@ def _write_part(part_dir: Path, checked: list[dict], spec: RobotSpec, first_epis
     for k in checked[0]["sim"]:
         save_concat(f"sim/{k}", [c["sim"][k] for c in checked])
     for k in checked[0]["sim_episode"]:
-        (part_dir / "sim_episode").mkdir(exist_ok=True)
-        np.save(part_dir / "sim_episode" / f"{k}.npy", np.stack([c["sim_episode"][k] for c in checked]))
-    np.save(part_dir / "episode_starts.npy", starts)
-    np.save(part_dir / "episode_lengths.npy", lengths)
-    return {"num_frames": n, "num_episodes": len(checked), "starts": starts, "lengths": lengths}
+        save(f"sim_episode/{k}", [np.stack([c["sim_episode"][k] for c in checked])], len(checked))
+    save("episode_starts", [starts], len(starts))
+    save("episode_lengths", [lengths], len(lengths))
+    return {"num_frames": n, "num_episodes": len(checked), "starts": starts, "lengths": lengths,
+            "sha256": dict(sorted(sha.items()))}
 
 
 def _array_layout(checked: list[dict], spec: RobotSpec) -> dict[str, Any]:
@@ -172,11 +271,12 @@ def write_dataset(
     path = Path(path)
     if fps is not None and float(fps) != spec.fps:
         spec = RobotSpec(spec.joint_names, spec.rail_dims, spec.cameras, float(fps), spec.has_ft)
+    clean_stale(path)
     if path.exists() and not overwrite:
         raise ValueError(f"write_dataset: {path} already exists (pass overwrite=True, or append)")
     checked = _check_episodes(episodes, spec, None)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = tmp_sibling(path, "tmp")
     try:
         info = _write_part(tmp / PARTS_DIR / "p000001", checked, spec, 0)
         stores_images = bool(checked[0]["images"])
@@ -202,17 +302,30 @@ def write_dataset(
             ],
             **_array_layout(checked, spec),
             "parts": [{"name": "p000001", "num_frames": info["num_frames"],
-                       "num_episodes": info["num_episodes"]}],
+                       "num_episodes": info["num_episodes"], "sha256": info["sha256"]}],
             "episodes": _episode_records(checked, 0, info),
             "extra": V._json_able("extra_meta", dict(extra_meta or {})),
         }
         _write_version(tmp, meta)
+        (tmp / LOCK_FILE).touch()  # part of the dataset from the start: a lock leaves no trace
         _fsync_write(tmp / CURRENT_FILE, "v000001\n")
         replace_dir(tmp, path)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(e, OSError):
+            raise write_failed("write_dataset", path, e,
+                               "nothing was written" + (" (the existing dataset is unchanged)"
+                                                        if path.exists() else "")) from e
         raise
     return open_dataset(path)
+
+
+def write_failed(what: str, path: Path, err: OSError, state: str) -> OSError:
+    """An OSError (disk full, file too large, permission) restated with the dataset and what
+    was left: the caller's previous state, never a half-written one."""
+    where = f" ({err.filename})" if err.filename else ""
+    reason = err.strerror or str(err)
+    return OSError(err.errno, f"{what}: writing {path} failed: {reason}{where}; {state}")
 
 
 def write_or_append(path, episodes, spec: RobotSpec, written: bool, source: str,
@@ -226,11 +339,32 @@ def write_or_append(path, episodes, spec: RobotSpec, written: bool, source: str,
     return True
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths atomically (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.EPERM, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
 def replace_dir(tmp: Path, dst: Path) -> None:
     """Move the finished directory `tmp` to `dst`, replacing any old `dst` only once `tmp` is
-    complete (the old one is renamed aside first, so `dst` is never half-written)."""
+    complete. Where the OS can swap two directories atomically, `dst` is always either the old
+    or the new one; elsewhere the old one is renamed aside first (`.NAME.old-*`, which
+    clean_stale renames back if the writer dies before the second rename)."""
     if dst.exists():
-        trash = dst.parent / f".{dst.name}.old-{uuid.uuid4().hex[:8]}"
+        if _exchange(tmp, dst):
+            shutil.rmtree(tmp)  # now holds the old dataset
+            return
+        trash = tmp_sibling(dst, "old")
         os.rename(dst, trash)
         os.rename(tmp, dst)
         shutil.rmtree(trash)
@@ -238,9 +372,13 @@ def replace_dir(tmp: Path, dst: Path) -> None:
         os.rename(tmp, dst)
 
 
+def _inner_tmp(parent: Path, name: str) -> Path:
+    return parent / f".{name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
 def _write_version(root: Path, meta: dict) -> str:
     name = f"v{meta['version']:06d}"
-    tmp = root / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp = _inner_tmp(root, name)
     tmp.mkdir()
     _fsync_write(tmp / META_FILE, json.dumps(meta, indent=1, allow_nan=False))
     os.rename(tmp, root / name)
@@ -252,7 +390,7 @@ def _add_part(root: Path, checked: list[dict], spec: RobotSpec, first_episode: i
     taken = [int(p.name[1:]) for p in (root / PARTS_DIR).iterdir()
              if len(p.name) == 7 and p.name[0] == "p" and p.name[1:].isdigit()]
     name = f"p{max(taken, default=0) + 1:06d}"
-    tmp_part = root / PARTS_DIR / f".{name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp_part = _inner_tmp(root / PARTS_DIR, name)
     try:
         info = _write_part(tmp_part, checked, spec, first_episode)
         os.rename(tmp_part, root / PARTS_DIR / name)
@@ -260,46 +398,107 @@ def _add_part(root: Path, checked: list[dict], spec: RobotSpec, first_episode: i
         shutil.rmtree(tmp_part, ignore_errors=True)
         raise
     return {"name": name, "num_frames": info["num_frames"], "num_episodes": info["num_episodes"],
-            "starts": info["starts"], "lengths": info["lengths"]}
+            "sha256": info["sha256"], "starts": info["starts"], "lengths": info["lengths"]}
 
 
 def _commit_version(root: Path, new: dict) -> None:
     """Write meta.json of the next version, then point CURRENT at it (atomic replace)."""
     new["version"] = int(new["version"]) + 1
     new["updated"] = _now()
-    new["parts"] = [{k: p[k] for k in ("name", "num_frames", "num_episodes")} for p in new["parts"]]
+    new["parts"] = [{k: p[k] for k in ("name", "num_frames", "num_episodes", "sha256") if k in p}
+                    for p in new["parts"]]
     vname = _write_version(root, new)
-    tmp_current = root / f".{CURRENT_FILE}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp_current = _inner_tmp(root, CURRENT_FILE)
     _fsync_write(tmp_current, vname + "\n")
     os.replace(tmp_current, root / CURRENT_FILE)
 
 
 @contextlib.contextmanager
-def _lock(root: Path):
+def _lock(root: Path, timeout: float = LOCK_TIMEOUT_S):
+    """Hold the dataset's writer lock (flock on DATASET/.lock) for the block.
+
+    The kernel drops the lock when its holder dies, so a SIGKILLed writer never leaves the
+    dataset locked. A second writer waits up to `timeout` seconds, then is refused.
+    """
+    if not root.is_dir():
+        raise ValueError(f"{root}: not a dataset directory (it does not exist)")
     lock = root / LOCK_FILE
+    fd = os.open(lock, os.O_CREAT | os.O_RDWR, 0o644)
     try:
-        fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-    except FileExistsError:
-        raise ValueError(
-            f"{lock}: another writer is appending to this dataset (remove the file if that "
-            f"writer died)"
-        ) from None
-    try:
-        os.write(fd, str(os.getpid()).encode())
-        os.close(fd)
+        deadline = time.monotonic() + max(float(timeout), 0.0)
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise ValueError(
+                        f"{lock}: another writer is changing this dataset; waited "
+                        f"{float(timeout):g} s for it (retry when it has finished)"
+                    ) from None
+                time.sleep(0.02)
         yield
     finally:
-        os.unlink(lock)
+        os.close(fd)  # releases the flock
 
 
-def append_episodes(path, episodes: Sequence[Mapping[str, Any]]) -> "Dataset":
+def _version_names(root: Path) -> list[str]:
+    return sorted(p.name for p in root.iterdir() if p.is_dir() and _VERSION_NAME.fullmatch(p.name))
+
+
+def recover(root: Path) -> list[str]:
+    """Remove what a killed writer left inside a dataset; call with the lock held.
+
+    Left by a crash between the steps of an append: hidden temporaries (`.NAME.tmp-*`), a version
+    directory newer than CURRENT (written, never made live) and parts no version lists. None of
+    them was ever visible to a reader. Returns the removed names.
+    """
+    removed = []
+    for d in (root, root / PARTS_DIR):
+        if d.is_dir():
+            for p in sorted(d.iterdir()):
+                if p.name.startswith(".") and ".tmp-" in p.name:
+                    if p.is_dir():
+                        shutil.rmtree(p, ignore_errors=True)
+                    else:
+                        p.unlink(missing_ok=True)
+                    removed.append(str(p.relative_to(root)))
+    current_file = root / CURRENT_FILE
+    if not current_file.exists():
+        return removed
+    current = current_file.read_text().strip()
+    if not _VERSION_NAME.fullmatch(current):
+        return removed
+    used = set()
+    for v in _version_names(root):
+        if v > current:
+            shutil.rmtree(root / v)
+            removed.append(v)
+            continue
+        try:
+            used |= {p["name"] for p in json.loads((root / v / META_FILE).read_text())["parts"]}
+        except Exception:  # noqa: BLE001 — a damaged old version: keep every part, to be safe
+            return removed
+    if (root / PARTS_DIR).is_dir():
+        for p in sorted((root / PARTS_DIR).iterdir()):
+            if p.is_dir() and p.name not in used:
+                shutil.rmtree(p)
+                removed.append(f"{PARTS_DIR}/{p.name}")
+    return removed
+
+
+def append_episodes(path, episodes: Sequence[Mapping[str, Any]],
+                    lock_timeout: float = LOCK_TIMEOUT_S) -> "Dataset":
     """Append episodes as a new part and a new version; readers of the old version are unaffected.
 
     The new part and the new meta.json are complete before `CURRENT` is atomically replaced, so a
-    crash at any point leaves the previous version live (at worst an unreferenced part directory).
+    crash at any point leaves the previous version live; the next writer removes the crashed
+    one's leftovers (`recover`). Concurrent appends are serialised by the lock: each waits up to
+    `lock_timeout` seconds for the other. A write error (disk full) leaves the previous version.
     """
     root = Path(path)
-    with _lock(root):
+    with _lock(root, lock_timeout):
+        recover(root)
         ds = open_dataset(root)
         meta = ds.meta
         layout = {
@@ -312,12 +511,17 @@ def append_episodes(path, episodes: Sequence[Mapping[str, Any]]) -> "Dataset":
             "first_index": ds.num_episodes,
         }
         checked = _check_episodes(episodes, ds.spec, layout)
-        part_index = len(meta["parts"])
-        part = _add_part(root, checked, ds.spec, ds.num_episodes)
-        new = dict(meta)
-        new["parts"] = meta["parts"] + [part]
-        new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, part)
-        _commit_version(root, new)
+        try:
+            part_index = len(meta["parts"])
+            part = _add_part(root, checked, ds.spec, ds.num_episodes)
+            new = dict(meta)
+            new["parts"] = meta["parts"] + [part]
+            new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, part)
+            _commit_version(root, new)
+        except OSError as e:
+            recover(root)
+            raise write_failed("append_episodes", root, e,
+                               f"the dataset stays at version {ds.version}") from e
     return open_dataset(root)
 
 
@@ -329,6 +533,7 @@ def compact_dataset(path) -> "Dataset":
     """
     root = Path(path)
     with _lock(root):
+        recover(root)
         ds = open_dataset(root)
         if len(ds.meta["parts"]) == 1:
             return ds
@@ -336,11 +541,16 @@ def compact_dataset(path) -> "Dataset":
                   "stores_images": ds.stores_images, "sim": None, "sim_episode": None,
                   "first_index": 0}
         checked = _check_episodes(list(ds.episodes()), ds.spec, layout)
-        part = _add_part(root, checked, ds.spec, 0)
-        new = dict(ds.meta)
-        new["parts"] = [part]
-        new["episodes"] = _episode_records(checked, 0, part)
-        _commit_version(root, new)
+        try:
+            part = _add_part(root, checked, ds.spec, 0)
+            new = dict(ds.meta)
+            new["parts"] = [part]
+            new["episodes"] = _episode_records(checked, 0, part)
+            _commit_version(root, new)
+        except OSError as e:
+            recover(root)
+            raise write_failed("compact_dataset", root, e,
+                               f"the dataset stays at version {ds.version}") from e
     return open_dataset(root)
 
 
@@ -353,9 +563,9 @@ def prune_versions(path, keep: int = 1) -> list[str]:
         raise ValueError(f"prune_versions: keep must be >= 1, got {keep}")
     removed = []
     with _lock(root):
-        current = (root / CURRENT_FILE).read_text().strip()
-        versions = sorted(p.name for p in root.iterdir()
-                          if p.is_dir() and p.name[0] == "v" and p.name[1:].isdigit())
+        recover(root)
+        current, _ = read_meta(root)
+        versions = _version_names(root)
         kept = versions[-keep:]
         if current not in kept:
             kept.append(current)
@@ -567,7 +777,10 @@ def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
         current = root / CURRENT_FILE
         if not current.exists():
             raise ValueError(f"{current}: missing (expected the name of the live version)")
-        name = current.read_text().strip()
+        name = current.read_text(errors="replace").strip()
+        if not _VERSION_NAME.fullmatch(name):
+            raise ValueError(f"{current}: holds {name[:40]!r}, expected the name of a version "
+                             f"directory such as 'v000001'")
     else:
         name = version if isinstance(version, str) else f"v{int(version):06d}"
     file = root / name / META_FILE
@@ -575,8 +788,11 @@ def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
         raise ValueError(f"{file}: missing (version {name!r} not found in {root})")
     try:
         meta = json.loads(file.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{file}: not valid JSON ({e})") from e
+    if not isinstance(meta, dict):
+        raise ValueError(f"{file}: holds a JSON {type(meta).__name__}, expected an object with "
+                         f"keys {list(_REQUIRED_META)}")
     missing = [k for k in _REQUIRED_META if k not in meta]
     if missing:
         raise ValueError(f"{file}: missing keys {missing} (expected {list(_REQUIRED_META)})")
@@ -590,10 +806,77 @@ def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
     if not meta["episodes"]:
         raise ValueError(f"{file}: empty dataset (key 'episodes' lists no episode)")
     try:
-        RobotSpec.from_dict(meta["spec"])
-    except ValueError as e:
+        spec = RobotSpec.from_dict(meta["spec"])
+    except (ValueError, TypeError, KeyError) as e:
         raise ValueError(f"{file}, key 'spec': {e}") from e
+    _check_meta_layout(file, meta, spec)
     return name, meta
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _check_meta_layout(file: Path, meta: dict, spec: RobotSpec) -> None:
+    """The parts / episodes / arrays / cameras records agree with each other and the spec."""
+    def bad(key: str, what: str):
+        raise ValueError(f"{file}, key {key!r}: {what}")
+
+    if not isinstance(meta["parts"], list) or not meta["parts"]:
+        bad("parts", "expected a non-empty list of {name, num_frames, num_episodes}")
+    for i, part in enumerate(meta["parts"]):
+        if not (isinstance(part, dict) and isinstance(part.get("name"), str)
+                and _is_int(part.get("num_frames")) and _is_int(part.get("num_episodes"))
+                and part["num_frames"] >= 0 and part["num_episodes"] >= 0):
+            bad(f"parts[{i}]", f"{part!r:.120}, expected {{name: str, num_frames: int >= 0, "
+                               f"num_episodes: int >= 0}}")
+        if "/" in part["name"] or part["name"].startswith("."):
+            bad(f"parts[{i}]", f"name {part['name']!r} is not a part directory name")
+    if not isinstance(meta["episodes"], list):
+        bad("episodes", "expected a list of {part, part_episode, start, length, meta}")
+    seen = [[] for _ in meta["parts"]]
+    for i, e in enumerate(meta["episodes"]):
+        ok = isinstance(e, dict) and all(_is_int(e.get(k)) for k in ("part", "start", "length"))
+        if not ok or not 0 <= e["part"] < len(meta["parts"]):
+            bad(f"episodes[{i}]", f"{e!r:.120}, expected {{part: index into 'parts', start: int, "
+                                  f"length: int, ...}}")
+        part = meta["parts"][e["part"]]
+        if e["length"] < 1 or e["start"] < 0 or e["start"] + e["length"] > part["num_frames"]:
+            bad(f"episodes[{i}]", f"rows {e['start']}..{e['start'] + e['length']} of part "
+                                  f"{part['name']!r}, which has {part['num_frames']} frames "
+                                  f"(expected length >= 1 inside the part)")
+        seen[e["part"]].append(e)
+    for part, eps in zip(meta["parts"], seen):
+        frames = sum(e["length"] for e in eps)
+        if len(eps) != part["num_episodes"] or frames != part["num_frames"]:
+            bad("parts", f"part {part['name']!r} says {part['num_episodes']} episodes / "
+                         f"{part['num_frames']} frames but 'episodes' lists {len(eps)} / {frames}")
+    for group in ("arrays", "sim_episode_arrays"):
+        if not isinstance(meta[group], dict):
+            bad(group, "expected {key: {shape, dtype}}")
+        for key, info in meta[group].items():
+            try:
+                ok = (isinstance(info, dict) and isinstance(info["shape"], list)
+                      and all(_is_int(v) and v >= 0 for v in info["shape"])
+                      and np.dtype(info["dtype"]) is not None)
+            except (KeyError, TypeError):
+                ok = False
+            if not ok or ".." in key or key.startswith("/"):
+                bad(f"{group}/{key}", f"{info!r:.120}, expected {{shape: [int, ...], dtype: str}}")
+    need = ["state", "action", "episode_index", "frame_index"] + (["ft"] if spec.has_ft else [])
+    lacking = [k for k in need if k not in meta["arrays"]]
+    if lacking:
+        bad("arrays", f"lacks {lacking} (every dataset of this spec has {need})")
+    for k, width in (("state", spec.state_dim), ("action", spec.action_dim)):
+        if meta["arrays"][k]["shape"] != [width]:
+            bad(f"arrays/{k}", f"shape {meta['arrays'][k]['shape']}, expected [{width}] "
+                               f"(the spec's {len(spec.joint_names)} joints)")
+    cams = meta["cameras"]
+    if (not isinstance(cams, list) or [c.get("name") if isinstance(c, dict) else None
+                                       for c in cams] != list(spec.cameras)
+            or any(not {"height", "width", "stored"} <= set(c) for c in cams)):
+        bad("cameras", f"{cams!r:.160}, expected one {{name, height, width, stored}} per spec "
+                       f"camera {list(spec.cameras)}")
 
 
 def open_dataset(path, version: int | str | None = None) -> Dataset:
@@ -603,15 +886,42 @@ def open_dataset(path, version: int | str | None = None) -> Dataset:
     return Dataset(root, name, meta)
 
 
+def _check_part_checksums(ds: Dataset, part: dict, pdir: Path) -> None:
+    """Every file of the part hashes to what meta.json recorded (parts written before checksums
+    existed have no `sha256` record and are only checked for layout and values)."""
+    sha = part.get("sha256")
+    if sha is None:
+        return
+    keys = (list(ds.meta["arrays"]) + [f"sim_episode/{k}" for k in ds.meta["sim_episode_arrays"]]
+            + ["episode_starts", "episode_lengths"])
+    lacking = [k for k in keys if k not in sha]
+    if lacking:
+        raise ValueError(f"{ds.root / ds.version_name / META_FILE}: part {part['name']!r} records "
+                         f"no checksum for {lacking} (expected one per file)")
+    for key in keys:
+        file = pdir / f"{key}.npy"
+        if not file.exists():
+            raise ValueError(f"{file}: missing array file (meta.json lists it)")
+        got = _file_sha256(file)
+        if got != sha[key]:
+            raise ValueError(
+                f"{file}: sha256 {got[:16]}... does not match {str(sha[key])[:16]}... recorded in "
+                f"meta.json (the file was changed or damaged after it was written)"
+            )
+
+
 def validate_dataset(path, version=None, check_values: bool = True) -> Dataset:
-    """Open a dataset and check it end to end: layout, index arrays, and (optionally) values."""
+    """Open a dataset and check it end to end: checksums of every file (where recorded), layout,
+    index arrays, and (optionally) values."""
     ds = open_dataset(path, version)
     where = lambda p, key: f"{ds.root / PARTS_DIR / p / key}.npy"  # noqa: E731
     ep0 = 0
     for pi, part in enumerate(ds.meta["parts"]):
         pdir = ds.root / PARTS_DIR / part["name"]
+        _check_part_checksums(ds, part, pdir)
         recs = [e for e in ds.meta["episodes"] if e["part"] == pi]
-        lengths = np.load(pdir / "episode_lengths.npy")
+        lengths = _load_checked(pdir / "episode_lengths.npy", part["num_episodes"],
+                                {"shape": [], "dtype": "int64"})
         if len(recs) != part["num_episodes"] or not np.array_equal(
             lengths, [e["length"] for e in recs]
         ):

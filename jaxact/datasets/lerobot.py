@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import uuid
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -38,6 +37,8 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 JAXACT_META_COLUMN = "jaxact/meta"  # per-episode meta of a jaxact export, as JSON text
+# Columns LeRobot writes into every frame table (its DEFAULT_FEATURES), declared or not.
+DEFAULT_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
 def _pa():
@@ -52,10 +53,17 @@ def _pa():
 
 
 def _read_info(src: Path) -> dict:
+    if not src.is_dir():
+        raise ValueError(f"{src}: not a directory (expected a LeRobot v3.0 dataset)")
     f = src / "meta" / "info.json"
     if not f.exists():
         raise ValueError(f"{f}: missing (not a LeRobot dataset: expected meta/info.json)")
-    info = json.loads(f.read_text())
+    try:
+        info = json.loads(f.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{f}: not valid JSON ({e})") from e
+    if not isinstance(info, dict):
+        raise ValueError(f"{f}: holds a JSON {type(info).__name__}, expected an object")
     for k in ("codebase_version", "fps", "features"):
         if k not in info:
             raise ValueError(f"{f}: missing key {k!r} (expected a LeRobot v3.0 info.json)")
@@ -64,7 +72,33 @@ def _read_info(src: Path) -> dict:
             f"{f}: codebase_version {info['codebase_version']!r}, expected v3.x (convert older "
             f"datasets with lerobot's convert_dataset_v21_to_v30 first)"
         )
+    fps = info["fps"]
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not 0 < fps < 1e6:
+        raise ValueError(f"{f}: key 'fps' is {fps!r}, expected a positive number (frames per s)")
+    feats = info["features"]
+    if not isinstance(feats, dict) or not all(
+            isinstance(v, dict) and isinstance(v.get("shape"), list) for v in feats.values()):
+        raise ValueError(f"{f}: key 'features' must map each feature to {{dtype, shape: [...], "
+                         f"names}}")
     return info
+
+
+def _read_parquet(file: Path, columns=None):
+    _, pq = _pa()
+    try:
+        return pq.read_table(file, columns=columns)
+    except Exception as e:  # noqa: BLE001 — pyarrow's ArrowInvalid, OSError, ...
+        raise ValueError(f"{file}: not a readable parquet file ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200] if str(e) else ''})") from e
+
+
+def _parquet_names(file: Path) -> list[str]:
+    _, pq = _pa()
+    try:
+        return list(pq.read_schema(file).names)
+    except Exception as e:  # noqa: BLE001
+        raise ValueError(f"{file}: not a readable parquet file ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200] if str(e) else ''})") from e
 
 
 def _feature_names(feat: dict, dim: int, prefix: str) -> list[str]:
@@ -77,26 +111,37 @@ def _feature_names(feat: dict, dim: int, prefix: str) -> list[str]:
     return [f"{prefix}{i}" for i in range(dim)]
 
 
-def _read_table(files: Sequence[Path], columns=None):
-    pa, pq = _pa()
-    if not files:
-        return None
-    return pa.concat_tables([pq.read_table(f, columns=columns) for f in files])
-
-
-def _column_2d(table, key: str, where: str) -> np.ndarray:
+def _column_2d(table, key: str, where: str, width: int | None = None) -> np.ndarray:
+    """A numeric (list) column as (rows, width); `width` is what info.json declares."""
     pa, _ = _pa()
     col = table.column(key).combine_chunks()
     t = col.type
     if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        if col.null_count:
+            raise ValueError(f"{where}, column {key!r}: {col.null_count} null rows (expected a "
+                             f"value in every row)")
+        sizes = np.asarray(col.value_lengths().to_numpy(zero_copy_only=False))
+        if width is not None and len(sizes) and (sizes != width).any():
+            r = int(np.flatnonzero(sizes != width)[0])
+            raise ValueError(f"{where}, column {key!r}: row {r} has {int(sizes[r])} values, "
+                             f"expected {width} as meta/info.json's shape says")
         flat = col.flatten().to_numpy(zero_copy_only=False)
+        if flat.dtype == object or flat.dtype.kind not in "fiub":
+            raise ValueError(f"{where}, column {key!r}: arrow type {t} is not numeric")
         if len(col) and flat.size % len(col):
-            raise ValueError(f"{where}, key {key!r}: rows have different lengths")
+            raise ValueError(f"{where}, column {key!r}: rows have different lengths")
         return flat.reshape(len(col), -1)
     values = col.to_numpy(zero_copy_only=False)
     if values.dtype == object or values.dtype.kind not in "fiub":
-        raise ValueError(f"{where}, key {key!r}: arrow type {t} is not numeric")
+        raise ValueError(f"{where}, column {key!r}: arrow type {t} is not numeric")
+    if width is not None and width != 1:
+        raise ValueError(f"{where}, column {key!r}: one value per row, expected {width} as "
+                         f"meta/info.json's shape says")
     return values[:, None]
+
+
+def _av_error(e: Exception) -> str:
+    return f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
 
 
 class _VideoReader:
@@ -104,6 +149,7 @@ class _VideoReader:
 
     def __init__(self, image_size):
         self.image_size = image_size
+        self.declared_hw: tuple[int, int] | None = None  # set per camera by the caller
         self._open: dict[Path, Any] = {}
 
     def frames(self, path: Path, from_ts: float, to_ts: float, length: int, fps: float,
@@ -113,25 +159,46 @@ class _VideoReader:
         if not path.exists():
             raise ValueError(f"{path}: missing video file ({where})")
         if path not in self._open:
-            self._open[path] = av.open(str(path))
+            try:
+                container = av.open(str(path))
+            except Exception as e:  # noqa: BLE001 — av.InvalidDataError, UnicodeDecodeError, ...
+                raise ValueError(f"{path}: {where}: not a readable video ({_av_error(e)}); "
+                                 f"expected an mp4 with one video stream") from None
+            if not container.streams.video:
+                container.close()
+                raise ValueError(f"{path}: {where}: the file has no video stream (truncated or "
+                                 f"not a video; expected an mp4 with one video stream)")
+            self._open[path] = container
         container = self._open[path]
         stream = container.streams.video[0]
-        tb = float(stream.time_base)
+        tb = float(stream.time_base) if stream.time_base else 1.0 / fps
         half = 0.5 / fps
-        container.seek(int(max(from_ts - half, 0.0) / tb), stream=stream, backward=True,
-                       any_frame=False)
         out = []
-        for frame in container.decode(stream):
-            t = float(frame.pts * tb) if frame.pts is not None else float(frame.time)
-            if t < from_ts - half:
-                continue
-            if t >= to_ts - half or len(out) == length:
-                break
-            if self.image_size is None:
-                out.append(frame.to_ndarray(format="rgb24"))
-            else:
-                h, w = self.image_size
-                out.append(frame.to_ndarray(format="rgb24", width=w, height=h))
+        try:
+            container.seek(int(max(from_ts - half, 0.0) / tb), stream=stream, backward=True,
+                           any_frame=False)
+            for frame in container.decode(stream):
+                t = float(frame.pts * tb) if frame.pts is not None else float(frame.time)
+                if t < from_ts - half:
+                    continue
+                if t >= to_ts - half or len(out) == length:
+                    break
+                if self.image_size is None:
+                    out.append(frame.to_ndarray(format="rgb24"))
+                else:
+                    h, w = self.image_size
+                    out.append(frame.to_ndarray(format="rgb24", width=w, height=h))
+        except Exception as e:  # noqa: BLE001 — a damaged stream fails inside the decoder
+            raise ValueError(
+                f"{path}: {where}: the video cannot be decoded after {len(out)} of the episode's "
+                f"{length} frames ({_av_error(e)}); the file is damaged or truncated"
+            ) from None
+        if self.image_size is None and out and out[0].shape[:2] != tuple(self.declared_hw):
+            raise ValueError(
+                f"{path}: {where}: frames are {out[0].shape[0]}x{out[0].shape[1]} but "
+                f"meta/info.json declares {self.declared_hw[0]}x{self.declared_hw[1]} (fix "
+                f"info.json, or resize with --image-size H,W)"
+            )
         if len(out) < length:
             raise ValueError(
                 f"{path}: {where}: the video has {len(out)} frames between {from_ts:.3f} s and "
@@ -214,64 +281,125 @@ def import_lerobot(
             f"{info_file}: cameras have different sizes {sorted(sizes)}; pass --image-size H,W "
             f"(a dataset shares one image size)"
         )
-    spec = RobotSpec(
-        joint_names=tuple(_feature_names(feats[state_key], dim, "joint_")),
-        rail_dims=rails,
-        cameras=tuple(cam_names),
-        fps=fps,
-        has_ft=ft_key is not None,
-    )
+    exported = info.get("jaxact_spec") if isinstance(info.get("jaxact_spec"), dict) else {}
+    limits = exported.get("joint_limits")
+    try:
+        spec = RobotSpec(
+            joint_names=tuple(_feature_names(feats[state_key], dim, "joint_")),
+            rail_dims=rails,
+            cameras=tuple(cam_names),
+            fps=fps,
+            has_ft=ft_key is not None,
+            # A jaxact export carries the robot's joint limits; other datasets do not know them.
+            joint_limits=limits if limits is not None and len(limits) == dim else None,
+        )
+    except (ValueError, TypeError) as e:
+        raise ValueError(f"{info_file}: {e}") from None
 
-    ep_files = sorted((src / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    ep_dir = src / "meta" / "episodes"
+    ep_files = sorted(ep_dir.glob("chunk-*/file-*.parquet"))
     data_files = sorted((src / "data").glob("chunk-*/file-*.parquet"))
     if not ep_files:
-        raise ValueError(f"{src / 'meta' / 'episodes'}: no chunk-*/file-*.parquet (empty dataset)")
-    episodes_tbl = _read_table(ep_files).to_pylist()
+        raise ValueError(f"{ep_dir}: no chunk-*/file-*.parquet (empty dataset, or not v3.0)")
+    episodes_tbl = []
+    for f in ep_files:
+        rows = _read_parquet(f).to_pylist()
+        for r in rows:
+            lacking = [k for k in ("episode_index", "length") if r.get(k) is None]
+            if lacking:
+                raise ValueError(f"{f}: an episode row lacks {lacking} (expected the v3.0 "
+                                 f"episodes table: episode_index, length, ...)")
+            r["_file"] = f
+        episodes_tbl += rows
     episodes_tbl.sort(key=lambda r: int(r["episode_index"]))
     if not episodes_tbl:
-        raise ValueError(f"{src / 'meta' / 'episodes'}: no episodes (empty dataset)")
+        raise ValueError(f"{ep_dir}: no episodes (empty dataset)")
+    dup = [int(a["episode_index"]) for a, b in zip(episodes_tbl, episodes_tbl[1:])
+           if int(a["episode_index"]) == int(b["episode_index"])]
+    if dup:
+        raise ValueError(f"{ep_dir}: episode {dup[0]} is listed twice (expected one row each)")
     if not data_files:
         raise ValueError(f"{src / 'data'}: no chunk-*/file-*.parquet (expected the frame tables)")
     cols = [state_key, action_key, "episode_index", "frame_index"] + ([ft_key] if ft_key else [])
+    tabular = {k for k, f in feats.items() if f.get("dtype") != "video"}
+    has_ts = "timestamp" in tabular
+    tables = []
     for f in data_files:
-        names = set(_pa()[1].read_schema(f).names)
-        missing = [c for c in cols if c not in names]
+        names = _parquet_names(f)
+        missing = [c for c in cols + sorted(tabular - set(cols)) if c not in names]
         if missing:
-            raise ValueError(f"{f}: missing columns {missing} (info.json lists them as features)")
-    table = _read_table(data_files, columns=cols)
-    where_data = f"{src / 'data'}"
-    ep_col = table.column("episode_index").to_numpy()
-    fr_col = table.column("frame_index").to_numpy()
+            raise ValueError(f"{f}: missing columns {missing} (meta/info.json lists them as "
+                             f"features; expected {sorted(tabular | set(cols))})")
+        extra = [c for c in names if c not in tabular and c not in cols
+                 and c not in DEFAULT_COLUMNS]
+        if extra:
+            raise ValueError(f"{f}: columns {extra} are not features in meta/info.json (the table "
+                             f"and info.json disagree; expected only {sorted(tabular | set(cols))})")
+        tables.append(_read_parquet(f, columns=cols + (["timestamp"] if has_ts else [])))
+    widths = {state_key: dim, action_key: dim, ft_key: FT_DIM}
+    arrays: dict[str, list] = {k: [] for k in cols + (["timestamp"] if has_ts else [])}
+    file_of_row = []
+    for fi, (f, t) in enumerate(zip(data_files, tables)):
+        for k in arrays:
+            w = widths.get(k) if k in (state_key, action_key, ft_key) else None
+            arrays[k].append(_column_2d(t, k, str(f), w))
+        file_of_row.append(np.full(t.num_rows, fi, np.int32))
+    arrays = {k: np.concatenate(v) for k, v in arrays.items()}
+    file_of_row = np.concatenate(file_of_row)
+    ep_col = arrays.pop("episode_index")[:, 0].astype(np.int64)
+    fr_col = arrays.pop("frame_index")[:, 0].astype(np.int64)
     order = np.lexsort((fr_col, ep_col))
-    arrays = {k: _column_2d(table, k, where_data)[order] for k in cols[:2] + cols[4:]}
-    ep_col, fr_col = ep_col[order], fr_col[order]
+    arrays = {k: v[order] for k, v in arrays.items()}
+    ep_col, fr_col, file_of_row = ep_col[order], fr_col[order], file_of_row[order]
     bounds = {int(e): (int(a), int(b)) for e, a, b in _runs(ep_col)}
+    unlisted = sorted(set(bounds) - {int(r["episode_index"]) for r in episodes_tbl})
+    if unlisted:
+        raise ValueError(f"{src / 'data'}: rows of episodes {unlisted[:5]} that {ep_dir} does not "
+                         f"list (expected every episode in the episodes table)")
+
+    def data_where(a: int, b: int) -> str:
+        return ", ".join(str(data_files[i]) for i in np.unique(file_of_row[a:b]))
 
     reader = _VideoReader(image_size)
-    tmp = dst.parent / f".{dst.name}.import-{uuid.uuid4().hex[:8]}"
+    F.clean_stale(dst)
     if dst.exists() and not overwrite:
         raise ValueError(f"import: {dst} already exists (pass --overwrite)")
+    tmp = F.tmp_sibling(dst, "import")
     try:
         batch: list[dict] = []
         written = False
         for row in episodes_tbl:
             e = int(row["episode_index"])
-            where = f"episode {e}"
+            length = int(row["length"])
+            if length < 1:
+                raise ValueError(f"{row['_file']}: episode {e} has length {length} (empty "
+                                 f"episode; expected at least 1 frame)")
             if e not in bounds:
-                raise ValueError(f"{where_data}: episode {e} (listed in meta/episodes) has no rows")
+                raise ValueError(f"{src / 'data'}: episode {e} (listed in {row['_file']}) has no "
+                                 f"rows")
             a, b = bounds[e]
-            length = int(row.get("length", b - a))
+            where_data = data_where(a, b)
             if length != b - a:
                 raise ValueError(
-                    f"{where_data}: episode {e} has {b - a} rows but meta/episodes says length "
+                    f"{where_data}: episode {e} has {b - a} rows but {row['_file']} says length "
                     f"{length}"
                 )
             if not np.array_equal(fr_col[a:b], np.arange(b - a)):
-                raise ValueError(f"{where_data}: episode {e}, key 'frame_index' is not 0..{b - a - 1}")
+                raise ValueError(f"{where_data}: episode {e}, column 'frame_index' is not "
+                                 f"0..{b - a - 1}")
+            if has_ts:
+                _check_timestamps(arrays["timestamp"][a:b, 0], fps, f"{where_data}: episode {e}")
             ep = {"state": arrays[state_key][a:b].astype(np.float32),
                   "action": arrays[action_key][a:b].astype(np.float32)}
             if ft_key:
                 ep["ft"] = arrays[ft_key][a:b].astype(np.float32)
+            for k, col in ((state_key, "state"), (action_key, "action"), (ft_key, "ft")):
+                if k and not np.isfinite(ep[col]).all():
+                    t, j = np.argwhere(~np.isfinite(ep[col]))[0]
+                    raise ValueError(
+                        f"{where_data}: episode {e}, frame {t}, column {k!r}: non-finite value "
+                        f"{ep[col][t, j]} at component {j} (expected finite numbers; NaN/inf "
+                        f"usually means a dropped sensor reading)")
             if video_keys:
                 ep["images"] = {}
                 for key, cam in zip(video_keys, cam_names):
@@ -280,21 +408,32 @@ def import_lerobot(
                     lacking = [c for c in need if row.get(c) is None]
                     if lacking:
                         raise ValueError(
-                            f"{src / 'meta' / 'episodes'}: episode {e} lacks {lacking} (expected "
-                            f"the v3.0 video index of every camera)"
+                            f"{row['_file']}: episode {e} lacks {lacking} (expected the v3.0 "
+                            f"video index of every camera)"
                         )
+                    from_ts = float(row[f"videos/{key}/from_timestamp"])
+                    to_ts = float(row[f"videos/{key}/to_timestamp"])
+                    span = (to_ts - from_ts) * fps
+                    if not np.isfinite(span) or from_ts < 0 or abs(span - length) > 0.5:
+                        raise ValueError(
+                            f"{row['_file']}: episode {e}, camera {key!r}: the video segment "
+                            f"{from_ts:.3f}..{to_ts:.3f} s holds {span:.1f} frames at {fps:g} fps "
+                            f"but the episode has {length} rows (expected one frame per row)")
                     vpath = src / info.get("video_path", VIDEO_PATH).format(
                         video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]),
                         file_index=int(row[f"videos/{key}/file_index"]))
-                    ep["images"][cam] = reader.frames(
-                        vpath, float(row[f"videos/{key}/from_timestamp"]),
-                        float(row[f"videos/{key}/to_timestamp"]), length, fps,
-                        f"episode {e}, key {key!r}")
+                    reader.declared_hw = _video_hw(feats[key])
+                    ep["images"][cam] = reader.frames(vpath, from_ts, to_ts, length, fps,
+                                                      f"episode {e}, key {key!r}")
             meta = {"source_episode_index": e}
             if row.get("tasks") is not None:
                 meta["tasks"] = list(row["tasks"])
             if row.get(JAXACT_META_COLUMN):
-                meta.update(json.loads(row[JAXACT_META_COLUMN]))
+                try:
+                    meta.update(json.loads(row[JAXACT_META_COLUMN]))
+                except json.JSONDecodeError as err:
+                    raise ValueError(f"{row['_file']}: episode {e}, column "
+                                     f"{JAXACT_META_COLUMN!r}: not valid JSON ({err})") from None
             ep["meta"] = meta
             try:
                 V.check_episode(ep, spec, e, where=f"{src}: episode {e}")
@@ -307,12 +446,30 @@ def import_lerobot(
         if batch:
             _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
         F.replace_dir(tmp, dst)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(err, OSError):
+            raise F.write_failed("import-lerobot", dst, err, "nothing was written") from err
         raise
     finally:
         reader.close()
     return F.open_dataset(dst)
+
+
+def _check_timestamps(ts: np.ndarray, fps: float, where: str, tolerance_s: float = 1e-4) -> None:
+    """Timestamps start anywhere but step by 1/fps (LeRobot's own check_timestamps_sync rule,
+    with its default tolerance): a reordered, duplicated or dropped frame shows here."""
+    if not np.isfinite(ts).all():
+        t = int(np.flatnonzero(~np.isfinite(ts))[0])
+        raise ValueError(f"{where}, frame {t}, column 'timestamp': {ts[t]} (expected finite times)")
+    steps = np.diff(ts.astype(np.float64))
+    bad = np.flatnonzero(np.abs(steps - 1.0 / fps) > tolerance_s)
+    if bad.size:
+        t = int(bad[0])
+        what = "goes backwards" if steps[t] < 0 else ("repeats" if steps[t] == 0 else "jumps")
+        raise ValueError(
+            f"{where}, column 'timestamp' {what} at frame {t + 1} ({ts[t]:.4f} -> {ts[t + 1]:.4f} "
+            f"s); expected strictly increasing steps of 1/fps = {1.0 / fps:.4f} s")
 
 
 def _video_hw(feat: dict) -> tuple[int, int]:
@@ -320,6 +477,9 @@ def _video_hw(feat: dict) -> tuple[int, int]:
     if "video.height" in info and "video.width" in info:
         return int(info["video.height"]), int(info["video.width"])
     shape, names = list(feat["shape"]), feat.get("names") or []
+    if len(shape) != 3:
+        raise ValueError(f"meta/info.json: a video feature has shape {shape}, expected "
+                         f"[height, width, channels]")
     if names and names[0] in ("channel", "channels"):
         return int(shape[1]), int(shape[2])
     return int(shape[0]), int(shape[1])
@@ -409,11 +569,17 @@ def export_lerobot(
 
     ds = F.open_dataset(src)
     dst = Path(dst)
+    if frames_per_file < 1:
+        raise ValueError(f"--frames-per-file: {frames_per_file}, expected a positive count")
+    if not 0 <= crf <= 51:
+        raise ValueError(f"--crf: {crf}, expected an H.264 quality in 0..51")
+    F.clean_stale(dst)
     if dst.exists() and not overwrite:
         raise ValueError(f"export: {dst} already exists (pass --overwrite)")
     spec = ds.spec
     cam_keys = [IMAGE_PREFIX + c for c in spec.cameras] if ds.stores_images else []
-    tmp = dst.parent / f".{dst.name}.export-{uuid.uuid4().hex[:8]}"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = F.tmp_sibling(dst, "export")
     try:
         # Group consecutive episodes into files.
         groups, cur, n = [], [], 0
@@ -519,7 +685,9 @@ def export_lerobot(
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
         (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
         F.replace_dir(tmp, dst)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(err, OSError):
+            raise F.write_failed("export-lerobot", dst, err, "nothing was written") from err
         raise
     return dst
