@@ -27,6 +27,12 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 
+# The checkpoint metadata's schema. 1 (unversioned): the first format. 2: the data meta carries
+# the safety envelope and the robot's joint limits, and precision names are about to mean what
+# they say (fp32 = FP32 matmuls, tf32, bf16). Readers refuse other versions with a clear message.
+CHECKPOINT_SCHEMA = 2
+
+
 def _host_array(x) -> np.ndarray:
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         # Replicated across hosts: every process holds the full value in its first shard.

@@ -121,18 +121,28 @@ class Envelope:
         except KeyError as e:
             raise ValueError(f"{where}: missing key {e.args[0]!r} (lower, upper, max_delta)") from None
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The envelope as a dict of arrays: what `clamp` and `emit` take, so a jitted policy
+        can receive it as a traced argument (one compilation for every checkpoint)."""
+        return {"lower": self.lower, "upper": self.upper, "max_delta": self.max_delta}
+
     def clamp(self, target, state, xp=None):
-        """(clamped target, per-joint bool: was it changed). Limits win over the distance."""
-        xp = xp or default_xp()
-        d = xp.asarray(self.max_delta)
-        lo = xp.maximum(state - d, xp.asarray(self.lower))
-        hi = xp.minimum(state + d, xp.asarray(self.upper))
-        # A measured state outside the limits (e.g. a rail pushed past its range) leaves lo > hi:
-        # the limits win.
-        lo = xp.minimum(lo, xp.asarray(self.upper))
-        hi = xp.maximum(hi, xp.asarray(self.lower))
-        out = xp.minimum(xp.maximum(target, lo), hi)
-        return out, out != target
+        return clamp(target, state, self.arrays(), xp)
+
+
+def clamp(target, state, envelope: Mapping[str, Any], xp=None):
+    """(clamped target, per-joint bool: was it changed). Limits win over the distance."""
+    xp = xp or default_xp()
+    lower, upper = xp.asarray(envelope["lower"]), xp.asarray(envelope["upper"])
+    d = xp.asarray(envelope["max_delta"])
+    lo = xp.maximum(state - d, lower)
+    hi = xp.minimum(state + d, upper)
+    # A measured state outside the limits (e.g. a rail pushed past its range) leaves lo > hi:
+    # the limits win.
+    lo = xp.minimum(lo, upper)
+    hi = xp.maximum(hi, lower)
+    out = xp.minimum(xp.maximum(target, lo), hi)
+    return out, out != target
 
 
 def init_carry(state0, ft0, chunk: int, xp=None) -> dict:
@@ -172,13 +182,15 @@ def absorb(carry, chunk_abs, mode: ExecMode, xp=None) -> dict:
     return {**carry, "acc": acc, "wsum": wsum, "since_query": xp.zeros((), xp.int32)}
 
 
-def emit(carry, state, envelope: Envelope, mode: ExecMode, xp=None):
-    """(carry, target (D,)): the next target, through the envelope; advances one control step."""
+def emit(carry, state, envelope: "Envelope | Mapping[str, Any]", mode: ExecMode, xp=None):
+    """(carry, target (D,)): the next target, through the envelope (an `Envelope` or its
+    `arrays()`); advances one control step."""
     xp = xp or default_xp()
     raw = carry["acc"][0] / xp.maximum(carry["wsum"][0], 1e-30)
     # No prediction for this step (cannot happen after a query; guards a misused carry): hold.
     raw = xp.where(carry["wsum"][0] > 0, raw, xp.asarray(state, xp.float32))
-    target, clamped = envelope.clamp(raw, xp.asarray(state, xp.float32), xp)
+    arrays = envelope.arrays() if isinstance(envelope, Envelope) else envelope
+    target, clamped = clamp(raw, xp.asarray(state, xp.float32), arrays, xp)
     # Shift the window one step; older predictions gain exp(m) relative to the next query's.
     grow = math.exp(mode.m) if mode.kind == "ensemble" else 1.0
     acc = xp.concatenate([carry["acc"][1:], xp.zeros_like(carry["acc"][:1])]) * grow

@@ -34,7 +34,7 @@ class FeatureCache:
     @classmethod
     def build(cls, directory: Path, ds, episodes, act_cfg: ACTConfig, params, image_size: int,
               batch: int = 32, log=print) -> "FeatureCache":
-        from jaxact.train import resize_images  # noqa: PLC0415 (train imports this lazily)
+        from jaxact.transforms import resize_images  # noqa: PLC0415
 
         episodes = np.asarray(episodes, np.int64)
         rows = np.concatenate([np.arange(ds.episode_starts[e], ds.episode_starts[e]
@@ -54,7 +54,8 @@ class FeatureCache:
             return cls(path, ds, row_to_slot, np.load(path, mmap_mode="r"))
 
         cams = ds.spec.cameras
-        fn = jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(im, image_size)))
+        size = (image_size, image_size) if image_size else None
+        fn = jax.jit(lambda p, im: backbone_features(act_cfg, p, resize_images(im, size, jnp)))
         bb_params = params
         probe = fn(bb_params, _frames(ds, cams, rows[:1]))
         shape = (rows.size, *probe.shape[1:])

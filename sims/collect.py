@@ -51,6 +51,7 @@ from sims import world  # noqa: E402
 SOURCE = "sims.collect"
 LAYOUT_FIELDS = ("environment", "cabinet", "level", "bottle_type", "bottle_pos", "bottle_yaw",
                  "rail_start")
+RENDERER_NAME = "bottle_recovery"  # the jaxact.renderers entry point of render_fn (pyproject)
 TAIL_STEPS = 10  # control steps recorded after the expert's last hold (the robot at rest)
 
 
@@ -128,19 +129,14 @@ def render_fn(image_size: int | tuple[int, int], cameras: Sequence[str] = GHOST.
     `layout_*` arrays: the frame the cameras saw, rebuilt by MJX kinematics and `sims.render`.
     Pure JAX (usable inside jit, e.g. as `BatchPipeline(render_fn=...)`)."""
     import sims
-    from mujoco import mjx
-    from sims import render
 
-    h, w = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
+    size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     env = sims.make("bottle_recovery", image_size=None)
-    scene = env.render_scene  # the same scene (and culling budgets) as env.observe
-    ids = tuple(int(env.camera_ids[c]) for c in cameras)
+    cameras = tuple(cameras)
+    env.render_args(size, cameras)  # bad sizes or camera names fail here, not when traced
 
-    def one(qpos, layout):
-        model = env.world_model(layout)
-        data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
-        data = mjx.camlight(model, data)  # camera poses are not part of mjx.kinematics
-        return render.render_cameras(scene, model, data, ids, h, w)
+    def one(qpos, layout):  # the one implementation, shared with env.observe_as_trained
+        return env.render_qpos(qpos, layout, size, cameras)
 
     def fn(sim_batch: dict) -> jax.Array:
         return jax.vmap(one)(jnp.asarray(sim_batch["qpos"]), layout_from_arrays(sim_batch))
@@ -331,7 +327,9 @@ def write(out, kept: list[dict], summary: dict, config: dict, overwrite: bool = 
         r = config["render_size"]
         render_shape = (r, r) if isinstance(r, int) else tuple(r)
     extra = {"collect": {**config, **{k: v for k, v in summary.items()}},
-             "layout_fields": list(LAYOUT_FIELDS)}
+             "layout_fields": list(LAYOUT_FIELDS),
+             # The name training looks the renderer up by (jaxact.datasets.renderers).
+             "renderer": RENDERER_NAME}
     # write_dataset is atomic (temp dir, then rename); the seed's stamp instead of the wall
     # clock makes identical runs give identical bytes.
     jd.write_dataset(out, kept, GHOST, source=SOURCE, extra_meta=extra, render_shape=render_shape,

@@ -25,8 +25,7 @@ import numpy as np
 
 from jaxact.models.layers import Attention
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from jaxact.transforms import IMAGENET_MEAN, IMAGENET_STD, imagenet_normalize  # noqa: E402,F401
 BACKBONES = ("small_cnn", "resnet18", "vit_s14")
 
 
@@ -202,10 +201,8 @@ def make_backbone(name: str, dtype=jnp.float32) -> nn.Module:
 
 
 def preprocess_images(images_uint8: jnp.ndarray, dtype) -> jnp.ndarray:
-    """uint8 RGB -> ImageNet-normalised float (what DINOv2 was trained on; harmless elsewhere)."""
-    x = images_uint8.astype(jnp.float32) / 255.0
-    x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
-    return x.astype(dtype)
+    """uint8 RGB -> ImageNet-normalised float: the chain's step (`jaxact.transforms`)."""
+    return imagenet_normalize(images_uint8, jnp, dtype)
 
 
 # --------------------------------------------------------------- HF safetensors weight loading

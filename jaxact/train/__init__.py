@@ -1,4 +1,5 @@
-"""`python -m jaxact.train`: train ACT, data parallel over every device of every host.
+"""Training ACT, data parallel over every device of every host (`python -m jaxact.train` is
+`jaxact/train/__main__.py`, the CLI entry point, which also makes the quickstart dataset).
 
     python -m jaxact.train                          # the CPU quickstart on the simulator's data
     python -m jaxact.train --preset paper --dataset DIR --vit-weights dinov2-small.safetensors
@@ -21,7 +22,6 @@ import json
 import math
 import os
 import signal
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -33,8 +33,10 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxact.config import TrainConfig, parse_args
+from jaxact import transforms
+from jaxact.config import TrainConfig
 from jaxact.models.act import ACT, ACTConfig, act_loss, init_params
+
 
 EXIT_NONFINITE = 3
 EXIT_SIGTERM = 143
@@ -107,12 +109,9 @@ def make_optimizer(grad_clip: float, weight_decay: float, freeze_backbone: bool,
 
 # ------------------------------------------------------------------------------- train step
 def resize_images(images, size: int):
-    """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, size, size, 3) uint8 (antialiased bilinear)."""
-    if size <= 0 or images.shape[2:4] == (size, size):
-        return images
-    b, n = images.shape[:2]
-    out = jax.image.resize(images.astype(jnp.float32), (b, n, size, size, 3), "bilinear")
-    return jnp.clip(jnp.round(out), 0, 255).astype(jnp.uint8)
+    """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, size, size, 3) uint8: the chain's resize
+    (`jaxact.transforms.resize_images`), size 0 = unchanged."""
+    return transforms.resize_images(images, (size, size) if size > 0 else None, jnp)
 
 
 MODEL_KEYS = ("images", "state", "ft", "actions", "action_mask")
@@ -212,29 +211,12 @@ RESUMABLE_CHANGES = {"steps", "resume", "progress", "log_every", "ckpt_every", "
                      "val_every", "out", "dataset"}
 
 
-def _ensure_quickstart_dataset(path: Path, log) -> None:
-    try:
-        from sims import collect  # noqa: PLC0415
-        ensure = collect.ensure_dataset
-    except (ImportError, AttributeError) as e:
-        raise SystemExit(
-            f"jaxact.train: the dataset {path} does not exist and the simulator's dataset recipe "
-            f"(sims.collect.ensure_dataset) is not available yet ({e}). Pass --dataset DIR with "
-            "a dataset in the native format (see data/README.md)."
-        ) from e
-    log(f"making the quickstart dataset in {path} with the embedded simulator ...")
-    ensure(recipe="quickstart", out=str(path))
-
-
 def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
     import jaxact.datasets as jd
 
     path = Path(cfg.dataset)
     if not path.exists():
-        if cfg.preset == "quickstart":
-            _ensure_quickstart_dataset(path, log)
-        else:
-            raise ValueError(f"--dataset {path}: no such directory")
+        raise ValueError(f"--dataset {path}: no such directory")
     ds = jd.open_dataset(path)
     if resume_meta is not None:
         data = resume_meta["data"]
@@ -264,17 +246,15 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
 
 
 def _render_fn(ds, path):
-    """For datasets that keep only the simulator state: the simulator's on-device renderer."""
+    """For datasets that keep only the simulator state: the renderer their metadata names,
+    found through the `jaxact.renderers` entry points (training never imports a simulator)."""
     if ds.stores_images or not (ds.sim_keys or ds.sim_episode_keys):
         return None
     if ds.image_shape is None:
         raise ValueError(f"{path}: stores neither images nor a render size for its sim state")
-    try:
-        from sims.collect import render_fn  # noqa: PLC0415
-    except ImportError as e:
-        raise ValueError(f"{path}: its frames are re-rendered from sim state, which needs the "
-                         f"sims package ({e})") from e
-    return render_fn(tuple(ds.image_shape), ds.spec.cameras)
+    from jaxact.datasets.renderers import load_renderer
+
+    return load_renderer(ds)(tuple(ds.image_shape), ds.spec.cameras)
 
 
 def _model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
@@ -340,7 +320,7 @@ class _Writer:
 def run(cfg: TrainConfig, log=print) -> RunResult:
     maybe_initialize_distributed()
     _maybe_compilation_cache()
-    from jaxact.checkpoint import Checkpointer
+    from jaxact.checkpoint import CHECKPOINT_SCHEMA, Checkpointer
 
     out = Path(cfg.out).absolute()
     primary = jax.process_index() == 0
@@ -377,6 +357,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     last_ckpt = start if start else None
 
     meta = {
+        "schema_version": CHECKPOINT_SCHEMA,  # jaxact.checkpoint
         "config": cfg.to_dict(),
         "act_config": dataclasses.asdict(act_cfg),
         "image_shape": list(image_shape),
@@ -495,17 +476,3 @@ def _in_main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
-
-
-def main(argv=None) -> int:
-    cfg = parse_args(argv)
-    try:
-        result = run(cfg)
-    except ValueError as e:
-        print(f"jaxact.train: {e}", file=sys.stderr)
-        return 2
-    return result.exit_code
-
-
-if __name__ == "__main__":
-    sys.exit(main())
