@@ -33,9 +33,47 @@ def _names(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return v
+
+
+def _crf(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 51:
+        raise argparse.ArgumentTypeError(f"expected an H.264 quality 0..51, got {text!r}")
+    return v
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0 < v < 1e6:  # also refuses nan and inf
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line on stderr (exit 2): the message names the flag and what it
+    expected; --help still shows the full usage."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m jaxact.datasets", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="python -m jaxact.datasets", description=__doc__,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
 
     lr = sub.add_parser("import-lerobot", help="LeRobot v3.0 directory -> native dataset")
@@ -54,7 +92,7 @@ def main(argv=None) -> int:
     h5.add_argument("src")
     h5.add_argument("dst")
     h5.add_argument("--rail-dims", type=_ints, required=True, help="state dims that are rails")
-    h5.add_argument("--fps", type=float, default=50.0)
+    h5.add_argument("--fps", type=_positive_float, default=50.0)
     h5.add_argument("--joint-names", type=_names, default=None)
     h5.add_argument("--cameras", type=_names, default=None)
     h5.add_argument("--image-size", type=_size, default=None)
@@ -64,8 +102,8 @@ def main(argv=None) -> int:
     ex.add_argument("src")
     ex.add_argument("dst")
     ex.add_argument("--task", default="", help="task description stored in tasks.parquet")
-    ex.add_argument("--crf", type=int, default=18, help="H.264 quality (lower = better)")
-    ex.add_argument("--frames-per-file", type=int, default=50_000)
+    ex.add_argument("--crf", type=_crf, default=18, help="H.264 quality 0..51 (lower = better)")
+    ex.add_argument("--frames-per-file", type=_positive_int, default=50_000)
     ex.add_argument("--overwrite", action="store_true")
 
     for name in ("validate", "info"):
@@ -109,9 +147,16 @@ def main(argv=None) -> int:
                 "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()),
                                    "max": int(lengths.max())},
             }, indent=1))
-    except ValueError as e:
+    except ValueError as e:  # bad input: the message names the file / key / flag
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except ImportError as e:
+        print(f"error: {a.cmd} needs {e.name or 'a missing package'} (pip install -e "
+              f"'.[import]'): {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the machine, not the input: disk full, permissions
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     return 0
 
 

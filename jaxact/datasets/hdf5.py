@@ -11,9 +11,9 @@ ALOHA's JPEG compression (`compress` attribute, 1-D encoded rows) are refused wi
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
-import uuid
 from pathlib import Path
 from typing import Sequence
 
@@ -51,11 +51,41 @@ def _resize(images: np.ndarray, hw) -> np.ndarray:
     return np.clip(np.round(np.asarray(out)), 0, 255).astype(np.uint8)
 
 
+@contextlib.contextmanager
+def _open(file: Path):
+    """h5py.File, with an unreadable file (truncated, not HDF5) reported by name."""
+    import h5py
+
+    try:
+        f = h5py.File(file, "r")
+    except OSError as e:
+        raise ValueError(f"{file}: not a readable HDF5 file ({str(e).splitlines()[0][:200]}); "
+                         f"expected an ALOHA episode_N.hdf5") from None
+    try:
+        yield f
+    finally:
+        f.close()
+
+
 def _read(f, path: str, file: Path) -> np.ndarray:
-    if path not in f:
+    import h5py
+
+    try:
+        present = path in f
+    except (OSError, RuntimeError) as e:  # a damaged group table
+        raise ValueError(f"{file}, key {path!r}: unreadable ({str(e).splitlines()[0][:200]})") from None
+    if not present:
         raise ValueError(f"{file}: missing key {path!r} (expected ALOHA layout: /observations/qpos, "
                          f"/action, /observations/images/<cam>)")
-    return f[path][()]
+    node = f[path]
+    if not isinstance(node, h5py.Dataset):
+        raise ValueError(f"{file}, key {path!r}: a {type(node).__name__}, expected an array "
+                         f"(HDF5 dataset)")
+    try:
+        return node[()]
+    except (OSError, RuntimeError, TypeError, ValueError) as e:  # truncated chunks, bad filters
+        raise ValueError(f"{file}, key {path!r}: unreadable ({str(e).splitlines()[0][:200]}); "
+                         f"the file is damaged or truncated") from None
 
 
 def import_hdf5(
@@ -70,18 +100,22 @@ def import_hdf5(
     overwrite: bool = False,
 ) -> F.Dataset:
     """Import a folder of ALOHA episode_N.hdf5 files into a native dataset at `dst`."""
-    import h5py
+    import h5py  # noqa: F401  (the `import` extra; fail before anything else)
 
     src, dst = Path(src), Path(dst)
+    if not (isinstance(fps, (int, float)) and 0 < float(fps) < 1e6):
+        raise ValueError(f"--fps: {fps!r}, expected a positive rate in Hz")
     files = _episode_files(src)
+    F.clean_stale(dst)
     if dst.exists() and not overwrite:
         raise ValueError(f"import: {dst} already exists (pass --overwrite)")
-    with h5py.File(files[0], "r") as f:
+    with _open(files[0]) as f:
         qpos = _read(f, "/observations/qpos", files[0])
-        if qpos.ndim != 2:
+        if qpos.ndim != 2 or qpos.shape[1] < 1:
             raise ValueError(f"{files[0]}, key '/observations/qpos': shape {qpos.shape}, expected (T, D)")
         dim = qpos.shape[1]
-        cams_here = sorted(f["/observations/images"].keys()) if "/observations/images" in f else []
+        images = f.get("/observations/images")
+        cams_here = sorted(images.keys()) if isinstance(images, h5py.Group) else []
         ft_path = next((p for p in FT_PATHS if p in f), None)
     rails = V.check_rail_dims(rail_dims, dim, where="--rail-dims")
     if cameras is None:
@@ -94,11 +128,12 @@ def import_hdf5(
     if len(joint_names) != dim:
         raise ValueError(f"--joint-names: {len(joint_names)} names for a {dim}-D qpos")
     spec = RobotSpec(tuple(joint_names), rails, tuple(cameras), float(fps), has_ft=ft_path is not None)
-    tmp = dst.parent / f".{dst.name}.import-{uuid.uuid4().hex[:8]}"
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = F.tmp_sibling(dst, "import")
     try:
         batch, written = [], False
         for i, file in enumerate(files):
-            with h5py.File(file, "r") as f:
+            with _open(file) as f:
                 ep = {"state": _read(f, "/observations/qpos", file),
                       "action": _read(f, "/action", file)}
                 if ft_path is not None:
@@ -128,7 +163,9 @@ def import_hdf5(
         if batch:
             F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")
         F.replace_dir(tmp, dst)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(err, OSError):
+            raise F.write_failed("import-hdf5", dst, err, "nothing was written") from err
         raise
     return F.open_dataset(dst)
