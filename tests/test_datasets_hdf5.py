@@ -87,7 +87,7 @@ def test_hdf5_errors_name_file_and_key(tmp_path, capsys):
         import_hdf5(tmp_path / "h5", tmp_path / "n", rail_dims=(0,))
     with h5py.File(tmp_path / "h5" / "episode_1.hdf5", "a") as f:
         f.create_dataset("action", data=np.full((4, 14), np.nan, np.float32))
-    with pytest.raises(ValueError, match=r"episode_1.hdf5: episode 1, key 'action': non-finite "
+    with pytest.raises(ValueError, match=r"episode_1.hdf5: episode 1, key '/action': non-finite "
                                          r"value nan at index \(0, 0\)"):
         import_hdf5(tmp_path / "h5", tmp_path / "n", rail_dims=(0,))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["h5"]  # nothing written half-way
@@ -98,7 +98,8 @@ def test_hdf5_errors_name_file_and_key(tmp_path, capsys):
 
 def test_hdf5_cameras_of_different_sizes_need_image_size(tmp_path):
     write_aloha(tmp_path / "h5", [3], sizes={"cam_high": (12, 16), "cam_left_wrist": (8, 8)})
-    with pytest.raises(ValueError, match=r"key 'images/cam_left_wrist': image size 8x8, expected "
+    with pytest.raises(ValueError, match=r"key '/observations/images/cam_left_wrist': image size "
+                                         r"8x8, expected "
                                          r"12x16 .*--image-size"):
         import_hdf5(tmp_path / "h5", tmp_path / "n", rail_dims=(0,))
     ds = import_hdf5(tmp_path / "h5", tmp_path / "n", rail_dims=(0,), image_size=(8, 8))

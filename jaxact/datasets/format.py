@@ -449,9 +449,11 @@ def _version_names(root: Path) -> list[str]:
 def recover(root: Path) -> list[str]:
     """Remove what a killed writer left inside a dataset; call with the lock held.
 
-    Left by a crash between the steps of an append: hidden temporaries (`.NAME.tmp-*`), a version
-    directory newer than CURRENT (written, never made live) and parts no version lists. None of
-    them was ever visible to a reader. Returns the removed names.
+    Left by a crash between the steps of an append or a compaction: hidden temporaries
+    (`.NAME.tmp-*`), a version directory newer than CURRENT (written, never made live) and a part
+    newer than every part a version lists. None of them was ever visible to a reader. Nothing
+    is removed on the strength of a damaged meta.json: if CURRENT or any version does not read
+    cleanly, only the hidden temporaries go. Returns the removed names.
     """
     removed = []
     for d in (root, root / PARTS_DIR):
@@ -463,25 +465,19 @@ def recover(root: Path) -> list[str]:
                     else:
                         p.unlink(missing_ok=True)
                     removed.append(str(p.relative_to(root)))
-    current_file = root / CURRENT_FILE
-    if not current_file.exists():
+    try:
+        current, _ = read_meta(root)
+        for v in _version_names(root):
+            if v > current:
+                shutil.rmtree(root / v)
+                removed.append(v)
+        used = {p["name"] for v in _version_names(root) for p in read_meta(root, v)[1]["parts"]}
+    except ValueError:
         return removed
-    current = current_file.read_text().strip()
-    if not _VERSION_NAME.fullmatch(current):
-        return removed
-    used = set()
-    for v in _version_names(root):
-        if v > current:
-            shutil.rmtree(root / v)
-            removed.append(v)
-            continue
-        try:
-            used |= {p["name"] for p in json.loads((root / v / META_FILE).read_text())["parts"]}
-        except Exception:  # noqa: BLE001 — a damaged old version: keep every part, to be safe
-            return removed
+    newest_used = max((int(n[1:]) for n in used if re.fullmatch(r"p\d{6}", n)), default=0)
     if (root / PARTS_DIR).is_dir():
         for p in sorted((root / PARTS_DIR).iterdir()):
-            if p.is_dir() and p.name not in used:
+            if p.is_dir() and re.fullmatch(r"p\d{6}", p.name) and int(p.name[1:]) > newest_used:
                 shutil.rmtree(p)
                 removed.append(f"{PARTS_DIR}/{p.name}")
     return removed

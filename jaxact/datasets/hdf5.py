@@ -132,6 +132,7 @@ def import_hdf5(
     tmp = F.tmp_sibling(dst, "import")
     try:
         batch, written = [], False
+        image_shape = None  # the first episode's; every later one must match it
         for i, file in enumerate(files):
             with _open(file) as f:
                 ep = {"state": _read(f, "/observations/qpos", file),
@@ -152,10 +153,10 @@ def import_hdf5(
                             img = _resize(img, image_size)
                         ep["images"][cam] = img
                 ep["meta"] = {"source_file": file.name, "sim": bool(f.attrs.get("sim", False))}
-            try:
-                V.check_episode(ep, spec, i, where=f"{file}: episode {i}")
-            except ValueError as err:
-                raise ValueError(str(err)) from None
+            names = {"state": "/observations/qpos", "action": "/action", "ft": ft_path,
+                     **{f"images/{c}": f"/observations/images/{c}" for c in cameras}}
+            image_shape = V.check_episode(ep, spec, i, image_shape, where=f"{file}: episode {i}",
+                                          names=names)["image_shape"]
             batch.append(ep)
             if len(batch) == episodes_per_part:
                 written = F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")

@@ -368,6 +368,7 @@ def import_lerobot(
     try:
         batch: list[dict] = []
         written = False
+        image_shape = None  # the first episode's; every later one must match it
         for row in episodes_tbl:
             e = int(row["episode_index"])
             length = int(row["length"])
@@ -435,10 +436,10 @@ def import_lerobot(
                     raise ValueError(f"{row['_file']}: episode {e}, column "
                                      f"{JAXACT_META_COLUMN!r}: not valid JSON ({err})") from None
             ep["meta"] = meta
-            try:
-                V.check_episode(ep, spec, e, where=f"{src}: episode {e}")
-            except ValueError as err:
-                raise ValueError(str(err)) from None
+            names = {"state": state_key, "action": action_key, "ft": ft_key,
+                     **{f"images/{c}": k for k, c in zip(video_keys, cam_names)}}
+            image_shape = V.check_episode(ep, spec, e, image_shape, where=f"{where_data}: episode "
+                                          f"{e}", names=names)["image_shape"]
             batch.append(ep)
             if len(batch) == episodes_per_part:
                 written = _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
@@ -463,7 +464,9 @@ def _check_timestamps(ts: np.ndarray, fps: float, where: str, tolerance_s: float
         t = int(np.flatnonzero(~np.isfinite(ts))[0])
         raise ValueError(f"{where}, frame {t}, column 'timestamp': {ts[t]} (expected finite times)")
     steps = np.diff(ts.astype(np.float64))
-    bad = np.flatnonzero(np.abs(steps - 1.0 / fps) > tolerance_s)
+    bad = np.flatnonzero(steps <= 0)  # out of order first: the more telling fault
+    if not bad.size:
+        bad = np.flatnonzero(np.abs(steps - 1.0 / fps) > tolerance_s)
     if bad.size:
         t = int(bad[0])
         what = "goes backwards" if steps[t] < 0 else ("repeats" if steps[t] == 0 else "jumps")

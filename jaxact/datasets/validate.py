@@ -45,13 +45,26 @@ def check_episode(
     sim_layout: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     sim_episode_layout: Mapping[str, tuple[tuple[int, ...], str]] | None = None,
     where: str | None = None,
+    names: Mapping[str, str] | None = None,
 ) -> dict[str, Any]:
     """Validate one episode dict and return it normalised (float32 low-dim arrays, uint8 images).
 
     `image_shape` / `sim_layout` / `sim_episode_layout`, when given, are what the other episodes of
-    the dataset have: every episode must agree with them (one dataset, one layout).
+    the dataset have: every episode must agree with them (one dataset, one layout). `names` maps
+    this format's keys ("state", "images/<cam>", ...) to the source's (an importer's
+    "/observations/qpos"), so that errors name the key the user can find in their file.
     """
     where = where or f"episode {index}"
+    if names:
+        try:
+            return check_episode(ep, spec, index, image_shape, sim_layout, sim_episode_layout,
+                                 where)
+        except ValueError as e:
+            msg = str(e)
+            for ours, theirs in names.items():
+                if theirs:
+                    msg = msg.replace(f"key {ours!r}", f"key {theirs!r}")
+            raise ValueError(msg) from None
     if not isinstance(ep, Mapping):
         raise ValueError(f"{where}: expected a dict with keys {list(EPISODE_KEYS)}, got {type(ep)}")
     unknown = sorted(set(ep) - set(EPISODE_KEYS))
