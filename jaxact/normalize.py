@@ -124,9 +124,9 @@ def _scale_offset(stats: Stats, mode: str, xp):
 
 
 def _xp_default():
-    import jax.numpy as jnp
+    from jaxact.encodings import default_xp  # jax.numpy, imported on first use
 
-    return jnp
+    return default_xp()
 
 
 def _check_dim(x, stats: Stats) -> None:

@@ -72,7 +72,7 @@ class PolicyCore:
         floors = dict(self.stats_floors)
         stats = {k: normalize.Stats(**v, count=0, floor=floors[k]) for k, v in params["stats"].items()}
         return transforms.Chain.make(self.spec, self.encoding, self.norm_mode, stats,
-                                     self.image_shape)
+                                     self.image_shape)  # = chain.with_stats_arrays(params["stats"])
 
     # ---- observations -------------------------------------------------------------------
     def _ft(self, obs):
@@ -297,9 +297,7 @@ def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble
         image_shape=tuple(int(v) for v in meta["image_shape"]),
         input_image_shape=tuple(int(v) for v in data["image_shape"]),
         mode=mode)
-    stats = {k: {f: jnp.asarray(getattr(v, f), jnp.float32)
-                 for f in ("mean", "std", "min", "max", "q01", "q99")}
-             for k, v in chain.stats.items()}
+    stats = jax.tree_util.tree_map(jnp.asarray, chain.stats_arrays())
     params = {"model": jax.tree_util.tree_map(jnp.asarray, params_model), "stats": stats,
               "envelope": {k: jnp.asarray(v) for k, v in envelope.arrays().items()}}
     return Policy(core, params, dict(meta), step, source)

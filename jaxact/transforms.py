@@ -27,6 +27,7 @@ from jaxact.spec import RobotSpec
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+_STAT_FIELDS = ("mean", "std", "min", "max", "q01", "q99")
 
 
 # ----------------------------------------------------------------------------------- images
@@ -148,6 +149,24 @@ class Chain:
             "stats": None if self.stats is None else normalize.to_json(self.stats),
             "image_shape": None if self.image_shape is None else list(self.image_shape),
         }
+
+    def stats_arrays(self) -> dict[str, dict[str, np.ndarray]]:
+        """The statistics as float32 arrays: what jitted code takes as a *traced* argument, so
+        training and acting compute the normalization from the same float32 values with the
+        same operations (baked-in constants let XLA fold them differently: 1-ulp drift)."""
+        return {k: {f: np.asarray(getattr(v, f), np.float32) for f in _STAT_FIELDS}
+                for k, v in self._all_stats().items()}
+
+    def with_stats_arrays(self, arrays: Mapping[str, Mapping[str, Any]]) -> "Chain":
+        """This chain with statistics rebuilt from `stats_arrays()` (possibly traced)."""
+        floors = {k: v.floor for k, v in self._all_stats().items()}
+        stats = {k: normalize.Stats(**dict(v), count=0, floor=floors[k]) for k, v in arrays.items()}
+        return dataclasses.replace(self, stats=stats)
+
+    def _all_stats(self) -> Mapping[str, normalize.Stats]:
+        if self.stats is None:
+            raise ValueError("Chain: no normalization statistics yet (computing them?)")
+        return self.stats
 
     # ---- forward ----------------------------------------------------------------------------
     def _stats(self, key: str) -> normalize.Stats:

@@ -24,3 +24,31 @@ def train_dataset(tmp_path_factory):
     jd.write_dataset(path, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=0),
                      GHOST, source="synthetic (tests/conftest.py)")
     return path
+
+
+TINY_TRAIN = dict(steps=2, batch_size=4, hidden=32, ff=64, heads=2, enc_layers=1, dec_layers=1,
+                  cvae_layers=1, chunk=8, progress=False, ckpt_every=2, log_every=1)
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(train_dataset, tmp_path_factory):
+    """tiny_checkpoint(encoding="eps", **overrides) -> run dir of a 2-step quickstart-style
+    training run on the shared synthetic dataset (real training, real Orbax); one per
+    configuration, shared by every test of the session (they share one compiled step)."""
+    from jaxact import train
+    from jaxact.config import preset
+
+    runs = {}
+
+    def make(encoding: str = "eps", **overrides):
+        key = (encoding, tuple(sorted(overrides.items())))
+        if key not in runs:
+            out = tmp_path_factory.mktemp(f"tiny_{encoding}") / "run"
+            cfg = preset("quickstart", dataset=str(train_dataset), out=str(out),
+                         encoding=encoding, **{**TINY_TRAIN, **overrides})
+            result = train.run(cfg, log=lambda *a, **k: None)
+            assert result.status == "done", result
+            runs[key] = out
+        return runs[key]
+
+    return make

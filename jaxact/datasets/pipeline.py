@@ -151,6 +151,7 @@ class BatchPipeline:
         except ValueError as e:
             raise ValueError(f"{where}: {e}") from None
         self.envelope = self._envelope()
+        self._stats_arrays = self.chain.stats_arrays()
         self.sharding = sharding
         if sharding is None:
             self._device_fn = jax.jit(self._device_batch)
@@ -249,8 +250,8 @@ class BatchPipeline:
     # ------------------------------------------------------------------------------------
     # device side
 
-    def _device_batch(self, h: dict, key) -> dict:
-        chain = self.chain
+    def _device_batch(self, h: dict, key, stats: dict) -> dict:
+        chain = self.chain.with_stats_arrays(stats)  # traced, as in the policy
         s, s0 = h["state"], h["state0"]
         out = {
             "state": chain.model_state(s, s0, jnp),
@@ -278,7 +279,7 @@ class BatchPipeline:
     def _to_device(self, host: dict, step: int) -> dict:
         if self.sharding is not None:
             host = jax.device_put(host, self.sharding)
-        return self._device_fn(host, self._key(step))
+        return self._device_fn(host, self._key(step), self._stats_arrays)
 
     def batch(self, step: int) -> dict[str, jnp.ndarray]:
         """The batch of `step` (device arrays); see the module docstring for the keys."""

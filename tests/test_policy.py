@@ -1,0 +1,306 @@
+"""jaxact.transforms + jaxact.execution + jaxact.policy: a checkpoint acts exactly as it was
+trained. Real training runs (2 steps, tiny), real Orbax checkpoints, the real simulator."""
+
+import dataclasses
+
+import jaxact  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import jaxact.datasets as jd
+from jaxact import encodings, execution, policy as policy_lib, transforms
+from jaxact.models.act import ACT
+from jaxact.spec import GHOST
+
+ENCODINGS = encodings.names()
+
+
+def _pipeline(ds, encoding, stats=None, batch_size=6, chunk=8):
+    return jd.BatchPipeline(ds, encoding=encoding, chunk=chunk, batch_size=batch_size,
+                            stats=stats, seed=3, threads=0)
+
+
+def _obs(host, i, state_key="state", ft_key="ft"):
+    return {"state": host[state_key][i], "ft": host[ft_key][i],
+            "images": {c: host["images"][i, k] for k, c in enumerate(GHOST.cameras)}}
+
+
+# --------------------------------------------------------------------------------- the chain
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_chain_inverse_undoes_the_forward_on_recorded_data(train_dataset, encoding):
+    ds = jd.open_dataset(train_dataset)
+    pipe = _pipeline(ds, encoding, batch_size=32)
+    h = pipe.host_batch(0)
+    a, s, s0 = h["actions"], h["state"], h["state0"]
+    for xp in (np, jnp):
+        back = np.asarray(pipe.chain.decode_actions(pipe.chain.model_targets(a, s, s0, xp), s, s0, xp))
+        # float32: (a - r - offset) / scale * scale + offset + r rounds at most a few ulp of
+        # the magnitudes involved
+        bound = 8 * np.finfo(np.float32).eps * (np.abs(a) + np.abs(s)[:, None] + 1.0)
+        assert np.all(np.abs(back - a) <= bound), float(np.max(np.abs(back - a)))
+
+
+def test_resize_matches_jax_image_resize():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 256, (2, 37, 50, 3), dtype=np.uint8)
+    for size in ((16, 20), (37, 50), (64, 80)):
+        want = jax.image.resize(jnp.asarray(img, jnp.float32), (2, *size, 3), "bilinear")
+        rows = transforms.resize_matrix(37, size[0])
+        cols = transforms.resize_matrix(50, size[1])
+        got = np.einsum("hH,wW,bHWc->bhwc", rows, cols, img.astype(np.float64))
+        np.testing.assert_allclose(got, np.asarray(want), atol=2e-3)
+        out_np = transforms.resize_images(img, size, np)
+        out_j = np.asarray(transforms.resize_images(jnp.asarray(img), size, jnp))
+        assert out_np.dtype == np.uint8 and out_np.shape == (2, *size, 3)
+        # numpy and XLA sum in different orders: rounding may flip on exact .5 ties only
+        assert np.abs(out_np.astype(int) - out_j).max() <= 1
+        assert np.mean(out_np != out_j) < 1e-3
+
+
+# ---------------------------------------------------------------------- ensembling / chunks
+
+def _original_act_ensemble(chunks, m):
+    """tonyzhaozh/act's temporal ensembling, written from its description: a (T, T + H, D)
+    buffer of every prediction, weights exp(-m i) over the populated rows, i = 0 oldest."""
+    t_max, h, d = chunks.shape
+    buf = np.zeros((t_max, t_max + h, d))
+    filled = np.zeros((t_max, t_max + h), bool)
+    out = []
+    for t in range(t_max):
+        buf[t, t:t + h] = chunks[t]
+        filled[t, t:t + h] = True
+        rows = buf[filled[:, t], t]
+        w = np.exp(-m * np.arange(len(rows)))
+        out.append((w[:, None] * rows).sum(0) / w.sum())
+    return np.asarray(out)
+
+
+OPEN = {"lower": np.full(10, -1e6, np.float32), "upper": np.full(10, 1e6, np.float32),
+        "max_delta": np.full(10, 1e6, np.float32)}
+
+
+@pytest.mark.parametrize("m", [0.01, 0.3])
+@pytest.mark.parametrize("encoding", ["abs", "eps", "chunk"])
+def test_ensembling_matches_the_original_buffer(train_dataset, encoding, m):
+    """Each chunk is decoded with the reference of the step it was predicted at, then ensembled;
+    the O(H*D) ring equals the original (T, T+H, D) buffer."""
+    ds = jd.open_dataset(train_dataset)
+    chain = _pipeline(ds, encoding).chain
+    rng = np.random.default_rng(1)
+    t_max, h = 30, 8
+    states = rng.normal(size=(t_max, 10)).astype(np.float32)
+    preds = rng.normal(size=(t_max, h, 10)).astype(np.float32)
+    s0 = states[0]
+    decoded = np.stack([chain.decode_actions(preds[t], states[t], s0, np) for t in range(t_max)])
+    want = _original_act_ensemble(decoded.astype(np.float64), m)
+    mode = execution.ExecMode("ensemble", 1, m)
+    for xp in (np, jnp):
+        carry = execution.init_carry(s0, np.zeros(6), h, xp)
+        got = []
+        for t in range(t_max):
+            assert bool(execution.needs_query(carry, mode, xp))
+            carry = execution.absorb(carry, decoded[t], mode, xp)
+            carry, target = execution.emit(carry, states[t], OPEN, mode, xp)
+            got.append(np.asarray(target))
+        np.testing.assert_allclose(np.asarray(got), want, rtol=2e-5, atol=2e-5)
+
+
+def test_chunk_k_runs_k_actions_open_loop_then_requeries():
+    rng = np.random.default_rng(2)
+    h, k = 8, 3
+    mode = execution.ExecMode.parse("chunk:3", chunk=h)
+    carry = execution.init_carry(np.zeros(10), np.zeros(6), h, np)
+    queries, got, want = 0, [], []
+    for t in range(10):
+        if execution.needs_query(carry, mode, np):
+            chunk = rng.normal(size=(h, 10)).astype(np.float32)
+            carry = execution.absorb(carry, chunk, mode, np)
+            queries, q = queries + 1, t
+        carry, target = execution.emit(carry, np.zeros(10), OPEN, mode, np)
+        got.append(target)
+        want.append(chunk[t - q])
+        assert t - q < k
+    assert queries == 4  # t = 0, 3, 6, 9
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    with pytest.raises(ValueError, match="K must be in"):
+        execution.ExecMode.parse("chunk:9", chunk=h)
+    with pytest.raises(ValueError, match="expected 'ensemble' or 'chunk:K'"):
+        execution.ExecMode.parse("temporal")
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(-10, 10, width=32), min_size=3, max_size=3),
+       st.lists(st.floats(-10, 10, width=32), min_size=3, max_size=3),
+       st.lists(st.floats(-5, 5, width=32), min_size=6, max_size=6),
+       st.lists(st.floats(0.0625, 3, width=32), min_size=3, max_size=3))
+def test_envelope_never_lets_a_target_past_a_limit(target, state, bounds, max_delta):
+    lo = np.minimum(bounds[:3], bounds[3:])
+    hi = np.maximum(bounds[:3], bounds[3:])
+    env = execution.Envelope(lo, hi, max_delta)
+    target, state = np.float32(target), np.float32(state)
+    out, clamped = env.clamp(target, state, np)
+    assert np.all(out >= env.lower) and np.all(out <= env.upper)
+    inside = (state >= env.lower) & (state <= env.upper)
+    # within the limits, never further from the measured state than max_delta
+    assert np.all(np.abs(out - state)[inside] <= env.max_delta[inside] * (1 + 1e-6) + 1e-6)
+    assert np.array_equal(clamped, out != target)
+    # a target already inside the envelope passes unchanged
+    ok = (target >= np.maximum(lo, state - env.max_delta)) & (target <= np.minimum(hi, state + env.max_delta))
+    assert np.array_equal(out[ok], target[ok])
+
+
+# -------------------------------------------------------------------------------- the policy
+
+@pytest.fixture(scope="module")
+def eps_policy(tiny_checkpoint):
+    return policy_lib.load(tiny_checkpoint("eps"))
+
+
+def test_policy_sees_what_training_saw_and_predicts_what_it_trains(eps_policy, train_dataset):
+    """Fed the batch pipeline's own samples, the policy builds the model inputs the pipeline
+    builds and its network output equals the model output the loss was computed on."""
+    pol = eps_policy
+    ds = jd.open_dataset(train_dataset)
+    pipe = _pipeline(ds, "eps", stats=pol.meta["data"]["stats"])
+    host, dev = pipe.host_batch(0), pipe.batch(0)
+    pred_train, _, _ = ACT(pol.core.act_cfg).apply(
+        {"params": pol.params["model"]}, {k: dev[k] for k in ("images", "state", "ft")}, train=False)
+    core = pol.core
+    model_inputs = jax.jit(core.model_inputs)  # as inside the policy's jitted step
+    for i in range(pipe.batch_size):
+        carry = core.init(_obs(host, i, "state0", "ft0"))
+        inputs = model_inputs(pol.params, carry, _obs(host, i))
+        # XLA's CPU backend divides vectorised rows with a refined reciprocal, not IEEE
+        # division: a (B, D) batch and one (D,) row can differ by 1 ulp (numpy agrees with
+        # the row). The same definitions run; only the hardware rounding differs.
+        ulp = np.finfo(np.float32).eps
+        np.testing.assert_allclose(np.asarray(inputs["state"]), np.asarray(dev["state"][i]),
+                                   rtol=2 * ulp, atol=2 * ulp)
+        np.testing.assert_allclose(np.asarray(inputs["ft"]), np.asarray(dev["ft"][i]),
+                                   rtol=2 * ulp, atol=2 * ulp)
+        np.testing.assert_array_equal(np.asarray(inputs["images"]), host["images"][i])
+        pred = core.forward(pol.params["model"], inputs)
+        np.testing.assert_allclose(np.asarray(pred), np.asarray(pred_train[i]), atol=1e-5)
+
+
+def _episode_obs(ds, ep=0, steps=6):
+    e = ds.episode(ep)
+    return [{"state": e["state"][t], "ft": e["ft"][t],
+             "images": {c: e["images"][c][t] for c in GHOST.cameras}} for t in range(steps)]
+
+
+def _shift_rails(obs, delta):
+    s = obs["state"].copy()
+    s[list(GHOST.rail_dims)] += delta
+    return {**obs, "state": s}
+
+
+def _rollout_targets(pol, params, observations):
+    core = pol.core
+    carry = core.init(observations[0])
+    out = []
+    for obs in observations:
+        carry, target = core.step(params, carry, obs)
+        out.append(np.asarray(target))
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("encoding", ["eps", "chunk", "statefree", "abs"])
+def test_rail_offset_equivariance(tiny_checkpoint, train_dataset, encoding):
+    """eps/chunk/statefree: shifting every observed rail state by delta shifts the targets by
+    delta on the rails and leaves the other joints equal; abs is not equivariant."""
+    pol = policy_lib.load(tiny_checkpoint(encoding))
+    params = {**pol.params, "envelope": {k: jnp.asarray(v) for k, v in OPEN.items()}}
+    ds = jd.open_dataset(train_dataset)
+    observations = _episode_obs(ds)
+    delta = np.array([0.37, -0.21], np.float32)
+    base = _rollout_targets(pol, params, observations)
+    shifted = _rollout_targets(pol, params, [_shift_rails(o, delta) for o in observations])
+    rails, rest = list(GHOST.rail_dims), [i for i in range(10) if i not in GHOST.rail_dims]
+    if encoding == "abs":
+        assert not np.allclose(shifted[:, rails] - base[:, rails], delta, atol=1e-4)
+        return
+    np.testing.assert_allclose(shifted[:, rails] - base[:, rails], np.broadcast_to(delta, (6, 2)),
+                               atol=2e-6)
+    np.testing.assert_allclose(shifted[:, rest], base[:, rest], atol=1e-6)
+
+
+def test_act_equals_the_functional_core_and_vmaps(eps_policy, train_dataset):
+    pol = eps_policy
+    ds = jd.open_dataset(train_dataset)
+    observations = _episode_obs(ds, ep=1)
+    pol.reset()
+    acted = np.asarray([pol.act(o) for o in observations])
+    np.testing.assert_allclose(acted, _rollout_targets(pol, pol.params, observations), atol=1e-6)
+    assert pol.clamp_counts.shape == (10,)
+    # three worlds at once (vmap over carry and observation) equal three single worlds
+    worlds = [_episode_obs(ds, ep=e, steps=2) for e in (0, 1, 2)]
+    stack = lambda items: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *items)  # noqa: E731
+    carry = jax.vmap(pol.init)(stack([w[0] for w in worlds]))
+    step = jax.jit(jax.vmap(pol.step, in_axes=(None, 0, 0)))
+    for t in range(2):
+        carry, targets = step(pol.params, carry, stack([w[t] for w in worlds]))
+    singles = [_rollout_targets(pol, pol.params, w)[-1] for w in worlds]
+    np.testing.assert_allclose(np.asarray(targets), np.asarray(singles), atol=1e-5)
+
+
+def test_chunk_mode_policy_requeries_every_k(eps_policy, train_dataset):
+    pol = eps_policy.with_exec("chunk:3")
+    ds = jd.open_dataset(train_dataset)
+    observations = _episode_obs(ds, steps=7)
+    pol.reset()
+    out = [pol.act(o) for o in observations]
+    carry = pol.init(observations[0])
+    manual = []
+    for t, obs in enumerate(observations):
+        if t % 3 == 0:
+            carry = pol.query(pol.params, carry, obs)
+        carry, target = pol.emit(pol.params, carry, obs)
+        manual.append(np.asarray(target))
+    np.testing.assert_allclose(np.asarray(out), np.asarray(manual), atol=1e-6)
+
+
+def test_policy_refuses_bad_observations_and_checkpoints(eps_policy, train_dataset, tmp_path):
+    pol = eps_policy
+    ds = jd.open_dataset(train_dataset)
+    good = _episode_obs(ds, steps=1)[0]
+    cases = {
+        "lacks cameras \\['wrist'\\]": {**good, "images": {c: good["images"][c] for c in ("head_left", "head_right")}},
+        "obs\\['state'\\] must be a \\(10,\\)": {**good, "state": good["state"][:9]},
+        "must be \\(32, 32, 3\\)": {**good, "images": {**good["images"], "wrist": np.zeros((16, 16, 3), np.uint8)}},
+        "must be uint8": {**good, "images": {**good["images"], "wrist": good["images"]["wrist"].astype(np.float32)}},
+        "non-finite": {**good, "state": np.where(np.arange(10) == 3, np.nan, good["state"])},
+        "lacks \\['ft'\\]": {k: v for k, v in good.items() if k != "ft"},
+    }
+    for message, obs in cases.items():
+        with pytest.raises(ValueError, match=message):
+            pol.act(obs)
+    old = {k: v for k, v in pol.meta.items() if k != "schema_version"}
+    with pytest.raises(ValueError, match="schema 1, this jaxact reads schema 2"):
+        policy_lib.from_checkpoint(pol.params["model"], old)
+    with pytest.raises(ValueError, match="newer than this jaxact"):
+        policy_lib.from_checkpoint(pol.params["model"], {**pol.meta, "schema_version": 99})
+    with pytest.raises(ValueError, match="not a jaxact run"):
+        policy_lib.load(tmp_path)
+    with pytest.raises(ValueError, match="no such run"):
+        policy_lib.load(tmp_path / "nope")
+
+
+def test_policy_acts_on_the_simulator(eps_policy):
+    """Done-when of the chain-and-policy issue: a checkpoint acts on env.observe(state)."""
+    import sims
+
+    env = sims.make("bottle_recovery", image_size=32)
+    layout = env.sample_layout(jax.random.PRNGKey(0), split="id", environment="A")
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1), layout)
+    obs = jax.device_get(jax.jit(env.observe)(state))
+    pol = eps_policy
+    pol.reset()
+    targets = pol.act(obs)
+    assert targets.shape == (10,) and np.all(np.isfinite(targets))
+    assert np.all(targets >= pol.envelope.lower) and np.all(targets <= pol.envelope.upper)
+    assert np.all(np.abs(targets - obs["state"]) <= pol.envelope.max_delta + 1e-6)
