@@ -1,5 +1,13 @@
 """The ACT policy with numpy alone, for the robot's computer: no JAX, no accelerator, no pickle.
 
+```python
+policy = NumpyPolicy.load("policy.npz")      # written by `python -m jaxact.export`
+policy.reset()                               # the next act() is the first of an episode
+targets = policy.act({"state": s, "ft": ft, "images": {cam: uint8 HxWx3}})  # (10,) absolute
+```
+The same class runs an ONNX export (`policy.onnx`, `--format onnx`) through onnxruntime: only
+the network differs, the pre/post-processing around it is this module's for both.
+
 Only the network's inference forward pass is written again here (`forward`), mirroring
 jaxact/models/act.py, layers.py and backbones.py with train=False: z = 0, no dropout, the CVAE
 encoder skipped. Everything around it (encodings, normalization, episode origins, chunk
@@ -25,20 +33,26 @@ Numerics that must match Flax/XLA (the parity tests pin each):
     1e-15 against math.erfc; the tests check it).
   - Softmax in float32 with the row maximum subtracted; logits scaled by 1/sqrt(head_dim) after
     the q.k product, as jax.nn.dot_product_attention does.
-  - Images: uint8 -> /255 -> ImageNet mean/std, in float32.
+  - Images: the chain's ImageNet scaling (`transforms.imagenet_normalize`, xp=numpy).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
-from typing import Mapping
+import zipfile
+from pathlib import Path
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
+from jaxact import execution, normalize, transforms
+from jaxact.spec import RobotSpec
+
 # Architecture constants of the JAX modules that the weights' shapes do not reveal (tests check
 # them against the Flax modules' fields).
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 SMALL_CNN_MAX_GROUPS = 8  # SmallCNN: GroupNorm(num_groups=min(8, width))
 RESNET_GROUPS = 32
 RESNET_STAGES = (64, 128, 256, 512)
@@ -308,16 +322,10 @@ def dinov2(w: Weights, x: np.ndarray, prefix: str = "backbone",
     return t[:, 1:].reshape(n, gh, gw, d)
 
 
-def preprocess_images(images_uint8: np.ndarray) -> np.ndarray:
-    """uint8 RGB -> ImageNet-normalised float32, as backbones.preprocess_images."""
-    x = images_uint8.astype(np.float32) / np.float32(255.0)
-    return (x - np.asarray(IMAGENET_MEAN, np.float32)) / np.asarray(IMAGENET_STD, np.float32)
-
-
 def backbone_features(w: Weights, backbone: str, images_uint8: np.ndarray) -> np.ndarray:
     """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, h, w, C) float32."""
     b, n = images_uint8.shape[:2]
-    x = preprocess_images(images_uint8.reshape(b * n, *images_uint8.shape[2:]))
+    x = transforms.imagenet_normalize(images_uint8.reshape(b * n, *images_uint8.shape[2:]), np)
     if backbone == "small_cnn":
         f = small_cnn(w, x)
     elif backbone == "resnet18":
@@ -379,3 +387,279 @@ def forward(weights: Weights, cfg: Mapping, state: np.ndarray, ft: np.ndarray,
     for i in range(int(cfg["dec_layers"])):
         x = decoder_layer(w, f"dec_layer_{i}", x, memory, heads)
     return dense(w, "action_head", layer_norm(w, "dec_norm", x)).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------- export format
+
+FORMAT_NAME = "jaxact-policy"
+FORMAT_VERSION = 1
+META_KEY = "__meta__"  # npz entry: the metadata JSON (a 0-d unicode array)
+HASH_KEY = "__sha256__"  # npz entry: content_hash(weights, metadata)
+ONNX_META_KEY = "jaxact_meta"  # ONNX metadata_props
+ONNX_HASH_KEY = "jaxact_sha256"
+# The ONNX file's hash is sha256(file bytes with the hash value replaced by this placeholder of
+# the same length), so a reader needs no protobuf library to check it.
+ONNX_HASH_PLACEHOLDER = "jaxact-sha256-placeholder".ljust(64, "#")
+
+
+def content_hash(weights: Mapping[str, np.ndarray], meta_text: str) -> str:
+    """sha256 over the metadata text and every weight's name, dtype, shape and bytes."""
+    h = hashlib.sha256()
+    h.update(FORMAT_NAME.encode() + b"\0" + meta_text.encode("utf-8") + b"\0")
+    for name in sorted(weights):
+        a = np.ascontiguousarray(weights[name])
+        h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def onnx_content_hash(model_bytes: bytes, digest: str) -> str:
+    """The hash of an ONNX export whose metadata holds `digest` (see ONNX_HASH_PLACEHOLDER)."""
+    if model_bytes.count(digest.encode()) != 1:
+        return ""  # the stored hash must occur exactly once; anything else is not our file
+    return hashlib.sha256(model_bytes.replace(digest.encode(),
+                                              ONNX_HASH_PLACEHOLDER.encode())).hexdigest()
+
+
+def check_meta(meta: Any, where: str) -> dict:
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT_NAME:
+        raise ValueError(f"{where}: not a jaxact policy export (metadata 'format' is not "
+                         f"{FORMAT_NAME!r})")
+    version = meta.get("format_version")
+    if not isinstance(version, int):
+        raise ValueError(f"{where}: not a jaxact policy export (no integer format_version)")
+    if version > FORMAT_VERSION:
+        raise ValueError(f"{where}: export format version {version} is newer than this jaxact "
+                         f"reads ({FORMAT_VERSION}): upgrade jaxact on this computer")
+    if version < 1:
+        raise ValueError(f"{where}: export format version {version} is not one jaxact wrote")
+    for key in ("act_config", "chain", "input_image_shape", "envelope", "exec", "backend"):
+        if key not in meta:
+            raise ValueError(f"{where}: export metadata lacks {key!r}")
+    return meta
+
+
+def _parse_meta(text: str, where: str) -> dict:
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not a jaxact policy export (metadata is not JSON: {e})") from None
+    return check_meta(meta, where)
+
+
+def read_npz(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
+    """(weights, metadata) of an npz export, its content hash checked; never unpickles."""
+    where = str(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            files = list(z.files)
+            if META_KEY not in files or HASH_KEY not in files:
+                raise ValueError(f"{where}: not a jaxact policy export (no {META_KEY}/{HASH_KEY} "
+                                 f"entries; has {files[:5]}{'...' if len(files) > 5 else ''})")
+            meta_text = str(z[META_KEY][()])
+            digest = str(z[HASH_KEY][()])
+            weights = {k: z[k] for k in files if k not in (META_KEY, HASH_KEY)}
+    except FileNotFoundError:
+        raise ValueError(f"{where}: no such file") from None
+    except ValueError as e:
+        if str(e).startswith(where):
+            raise
+        raise ValueError(f"{where}: not a readable jaxact policy export ({e})") from None
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError) as e:
+        raise ValueError(f"{where}: not a readable jaxact policy export (truncated or damaged "
+                         f"npz: {type(e).__name__}: {e})") from None
+    meta = _parse_meta(meta_text, where)
+    if content_hash(weights, meta_text) != digest:
+        raise ValueError(f"{where}: content hash mismatch: the file was modified or damaged "
+                         "after export (re-export it)")
+    return weights, meta
+
+
+def _float32_stats(stats: Mapping[str, normalize.Stats]) -> dict[str, normalize.Stats]:
+    """Statistics as float32 arrays, as the JAX policy holds them (so both normalize alike)."""
+    fields = ("mean", "std", "min", "max", "q01", "q99")
+    return {k: dataclasses.replace(v, **{f: np.asarray(getattr(v, f), np.float32) for f in fields})
+            for k, v in stats.items()}
+
+
+def chain_from_meta(meta: Mapping[str, Any], where: str = "policy export") -> transforms.Chain:
+    c = transforms.Chain.from_meta(meta["chain"], where=where)
+    return dataclasses.replace(c, stats=_float32_stats(c.stats))
+
+
+class NumpyPolicy:
+    """A jaxact policy export, acting with numpy (npz) or onnxruntime (onnx).
+
+    `network(inputs)` maps one world's model inputs {"state" (D,), "ft" (6,), "images" (n_cam,
+    h, w, 3) uint8 at the model size} to the normalized chunk (H, D); everything else is the
+    shared chain (`jaxact.transforms`) and execution code (`jaxact.execution`) with xp=numpy.
+    """
+
+    def __init__(self, meta: Mapping[str, Any], network: Callable[[dict], np.ndarray],
+                 source: str = "policy export"):
+        self.meta = check_meta(dict(meta), source)
+        self.source = source
+        self.network = network
+        self.act_config = dict(meta["act_config"])
+        self.chain = chain_from_meta(meta, source)
+        self.spec: RobotSpec = self.chain.spec
+        self.envelope = execution.Envelope.from_dict(meta["envelope"], where=f"{source}: envelope")
+        self.chunk = int(self.act_config["chunk"])
+        self.mode = execution.ExecMode.parse(meta["exec"]["exec"], self.chunk,
+                                             m=float(meta["exec"].get("m",
+                                                                      execution.DEFAULT_ENSEMBLE_M)))
+        self.input_image_shape = tuple(int(v) for v in meta["input_image_shape"])
+        self._envelope_arrays = self.envelope.arrays()
+        self._carry: dict | None = None
+
+    # ---- loading ------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | Path) -> "NumpyPolicy":
+        """An export written by `python -m jaxact.export` (.npz, or .onnx with onnxruntime)."""
+        path = Path(path)
+        try:
+            with open(path, "rb") as f:
+                magic = f.read(4)
+        except FileNotFoundError:
+            raise ValueError(f"{path}: no such file") from None
+        if magic == b"PK\x03\x04":  # a zip: the npz format
+            weights, meta = read_npz(path)
+            return cls.from_weights(weights, meta, str(path))
+        if path.suffix == ".onnx":
+            return cls.from_onnx(path.read_bytes(), str(path))
+        raise ValueError(f"{path}: not a jaxact policy export (neither an npz archive nor a "
+                         ".onnx file)")
+
+    @classmethod
+    def from_weights(cls, weights: Mapping[str, np.ndarray], meta: Mapping[str, Any],
+                     source: str = "policy export") -> "NumpyPolicy":
+        """The numpy forward pass over `weights` (export.inference_weights)."""
+        cfg = dict(meta["act_config"])
+        weights = dict(weights)
+
+        def network(inputs):
+            return forward(weights, cfg, inputs["state"][None], inputs["ft"][None],
+                           inputs["images"][None])[0]
+
+        return cls(meta, network, source)
+
+    @classmethod
+    def from_onnx(cls, model_bytes: bytes, source: str = "policy.onnx") -> "NumpyPolicy":
+        """The network run by onnxruntime (imported here: only ONNX users need it)."""
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise ImportError(f"{source}: running an ONNX export needs onnxruntime "
+                              "(pip install onnxruntime), or export with --format npz") from None
+        options = ort.SessionOptions()
+        options.log_severity_level = 3  # no warnings about initializers it folded away
+        try:
+            session = ort.InferenceSession(model_bytes, options,
+                                           providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ValueError(f"{source}: not a readable ONNX model ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0][:200]})") from None
+        props = session.get_modelmeta().custom_metadata_map
+        if ONNX_META_KEY not in props or ONNX_HASH_KEY not in props:
+            raise ValueError(f"{source}: not a jaxact policy export (the ONNX model has no "
+                             f"{ONNX_META_KEY}/{ONNX_HASH_KEY} metadata)")
+        meta = _parse_meta(props[ONNX_META_KEY], source)
+        digest = props[ONNX_HASH_KEY]
+        if onnx_content_hash(model_bytes, digest) != digest:
+            raise ValueError(f"{source}: content hash mismatch: the file was modified or damaged "
+                             "after export (re-export it)")
+        names = [i.name for i in session.get_inputs()]
+
+        def network(inputs):
+            feed = {"state": inputs["state"][None].astype(np.float32),
+                    "ft": inputs["ft"][None].astype(np.float32),
+                    "images": inputs["images"][None]}
+            return session.run(None, {k: feed[k] for k in names})[0][0]
+
+        return cls(meta, network, source)
+
+    # ---- properties ---------------------------------------------------------------------------
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.spec.cameras
+
+    @property
+    def fps(self) -> float:
+        return self.spec.fps
+
+    @property
+    def clamp_counts(self) -> np.ndarray:
+        """How often the envelope clamped each joint in this episode."""
+        if self._carry is None:
+            return np.zeros(self.spec.action_dim, np.int64)
+        return np.asarray(self._carry["clamps"], np.int64)
+
+    # ---- acting -------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """The next act() is the first step of a new episode."""
+        self._carry = None
+
+    def check_obs(self, obs: Mapping[str, Any]) -> dict:
+        """The observation as float32 / uint8 arrays, or a clear error for what is wrong."""
+        spec = self.spec
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"policy: an observation is a dict with 'state', 'ft', 'images'; "
+                             f"got {type(obs).__name__}")
+        need = ["state", "images"] + (["ft"] if spec.has_ft else [])
+        missing = [k for k in need if k not in obs]
+        if missing:
+            raise ValueError(f"policy: observation lacks {missing} (expected keys {need})")
+        out: dict[str, Any] = {}
+        for key, dim, what in (("state", spec.state_dim, "joints " + ", ".join(spec.joint_names)),
+                               ("ft", spec.ft_dim, "force + torque")):
+            if key not in need:
+                out[key] = np.zeros((0,), np.float32)
+                continue
+            a = np.asarray(obs[key])
+            if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
+                raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array ({what}), "
+                                 f"got {a.dtype} {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
+            out[key] = a.astype(np.float32)
+        imgs = obs["images"]
+        if not isinstance(imgs, Mapping):
+            raise ValueError(f"policy: obs['images'] must map camera names to images, got "
+                             f"{type(imgs).__name__}")
+        absent = [c for c in self.cameras if c not in imgs]
+        if absent:
+            raise ValueError(f"policy: obs['images'] lacks cameras {absent} (the policy was "
+                             f"trained on {list(self.cameras)}; got {sorted(imgs)})")
+        want = (*self.input_image_shape, 3)
+        for c in self.cameras:
+            a = np.asarray(imgs[c])
+            if a.dtype != np.uint8:
+                raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
+            if a.shape != want:
+                raise ValueError(f"policy: obs['images'][{c!r}] must be {want} (the training "
+                                 f"data's image size), got {a.shape}")
+        out["images"] = np.stack([np.asarray(imgs[c]) for c in self.cameras])
+        return out
+
+    def model_inputs(self, carry: Mapping[str, Any], obs: Mapping[str, Any]) -> dict:
+        """The network's inputs for one checked observation (the chain, xp=numpy)."""
+        return {"state": self.chain.model_state(obs["state"], carry["s0"], np),
+                "ft": self.chain.model_ft(obs["ft"], carry["ft0"], np),
+                "images": self.chain.model_images(obs["images"], np)}
+
+    def query(self, carry: dict, obs: Mapping[str, Any]) -> dict:
+        """Run the network on a checked observation, absorb its decoded chunk."""
+        pred = np.asarray(self.network(self.model_inputs(carry, obs)), np.float32)
+        chunk = self.chain.decode_actions(pred, obs["state"], carry["s0"], np)
+        return execution.absorb(carry, chunk, self.mode, np)
+
+    def act(self, obs: Mapping[str, Any]) -> np.ndarray:
+        """The (D,) absolute joint targets for this observation of the current episode."""
+        obs = self.check_obs(obs)
+        if self._carry is None:
+            self._carry = execution.init_carry(obs["state"], obs["ft"], self.chunk, np)
+        if bool(execution.needs_query(self._carry, self.mode, np)):
+            self._carry = self.query(self._carry, obs)
+        self._carry, target = execution.emit(self._carry, obs["state"], self._envelope_arrays,
+                                             self.mode, np)
+        return np.asarray(target, np.float32)

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxact import numpy_policy as npp
+from jaxact import numpy_policy as npp, transforms
 from jaxact.export import flatten_params, inference_weights
 from jaxact.models import ACT, ACTConfig, init_params
 from jaxact.models import backbones as bb
@@ -153,9 +153,8 @@ def test_norms_and_max_pool_match_flax():
 def test_architecture_constants_match_the_flax_modules():
     vit = bb.DinoV2()
     assert (npp.VIT_HEADS, npp.VIT_PATCH) == (vit.heads, vit.patch)
-    assert (npp.IMAGENET_MEAN, npp.IMAGENET_STD) == (bb.IMAGENET_MEAN, bb.IMAGENET_STD)
     images = np.random.default_rng(0).integers(0, 256, (2, 4, 4, 3), dtype=np.uint8)
-    # XLA folds the divisions into multiplications by reciprocals (fused differently under
-    # jit): a few float32 ulp apart
+    # the chain's ImageNet scaling with xp=numpy vs the model's under jit: XLA folds the
+    # divisions into multiplications by reciprocals, a few float32 ulp apart
     want = jax.jit(lambda i: bb.preprocess_images(i, jnp.float32))(images)
-    np.testing.assert_allclose(npp.preprocess_images(images), want, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(transforms.imagenet_normalize(images, np), want, rtol=0, atol=1e-6)
