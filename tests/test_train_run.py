@@ -227,18 +227,28 @@ def test_refuses_to_overwrite_and_checks_resume_config(uninterrupted, base_cfg, 
         run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True, hidden=64))
 
 
-def test_missing_dataset_explains_itself(base_cfg, tmp_path, monkeypatch):
+def test_missing_dataset_explains_itself(base_cfg, tmp_path, capsys):
     with pytest.raises(ValueError, match="no such directory"):
         run(dataclasses.replace(base_cfg, preset="sim", dataset=str(tmp_path / "none"),
                                 out=str(tmp_path / "o1")))
-    # The quickstart makes its dataset with the simulator; without sims.collect it says so.
-    import sims
-
-    monkeypatch.delattr(sims, "collect", raising=False)
-    monkeypatch.setitem(sys.modules, "sims.collect", None)
+    # The library never generates data, quickstart preset or not.
     cfg = dataclasses.replace(base_cfg, dataset=str(tmp_path / "none"), out=str(tmp_path / "o2"))
-    with pytest.raises(SystemExit, match="not available yet.*--dataset"):
+    with pytest.raises(ValueError, match="no such directory"):
         run(cfg)
+    # The CLI generates only the default quickstart path: a mistyped path is a one-line error
+    # (exit 2) and starts no simulation.
+    from jaxact.train.__main__ import main
+
+    code = main(["--dataset", str(tmp_path / "typo"), "--out", str(tmp_path / "o3")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "typo: no such directory" in err[0], err
+    assert not (tmp_path / "typo").exists()
+    # Refused runs leave no run directory behind; --resume of a run that does not exist is an
+    # error, not a fresh start.
+    assert not (tmp_path / "o1").exists() and not (tmp_path / "o3").exists()
+    with pytest.raises(ValueError, match="holds no checkpoints to continue"):
+        run(dataclasses.replace(base_cfg, resume=True, out=str(tmp_path / "no_such_run")))
+    assert not (tmp_path / "no_such_run").exists()
 
 
 def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, tmp_path):

@@ -21,6 +21,7 @@ import functools
 import json
 import math
 import os
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -325,17 +326,28 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     out = Path(cfg.out).absolute()
     primary = jax.process_index() == 0
     log = log if primary else (lambda *a, **k: None)
-    ckpt = Checkpointer(out, keep=cfg.ckpt_keep)
-    restored_meta = None
-    if ckpt.steps() and not cfg.resume:
-        raise ValueError(f"{ckpt.directory} already holds checkpoints {ckpt.steps()}: pass "
-                         "--resume to continue, or another --out")
-    if cfg.resume and ckpt.steps():
-        restored_meta = ckpt.latest_readable_meta()
-        if restored_meta is not None:
-            _check_resume_config(restored_meta["config"], cfg)
-
-    ds, pipe, val_pipe = _open_data(cfg, restored_meta, log)
+    # Checks that need no run directory come first, so a refused run leaves nothing behind.
+    if not Path(cfg.dataset).exists():
+        raise ValueError(f"--dataset {cfg.dataset}: no such directory")
+    if cfg.resume and not (out / "checkpoints").is_dir():
+        raise ValueError(f"--resume: {out} holds no checkpoints to continue (drop --resume to "
+                         "start a new run there)")
+    created = not out.exists()
+    try:
+        ckpt = Checkpointer(out, keep=cfg.ckpt_keep)
+        restored_meta = None
+        if ckpt.steps() and not cfg.resume:
+            raise ValueError(f"{ckpt.directory} already holds checkpoints {ckpt.steps()}: pass "
+                             "--resume to continue, or another --out")
+        if cfg.resume and ckpt.steps():
+            restored_meta = ckpt.latest_readable_meta()
+            if restored_meta is not None:
+                _check_resume_config(restored_meta["config"], cfg)
+        ds, pipe, val_pipe = _open_data(cfg, restored_meta, log)
+    except ValueError:
+        if created and primary:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     spec = pipe.spec
     act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
     image_shape = _model_image_shape(cfg, pipe)
