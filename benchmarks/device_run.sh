@@ -27,9 +27,10 @@ if [ -d .whl ] && [ ! -d /tmp/site/mujoco ]; then
     --target /tmp/site .whl/*.whl || exit 1
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$WORK/gpu.txt"
-python3 -c "import jax, flax, optax, orbax.checkpoint, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$WORK/gpu.txt"
+python3 -c "import jax, flax, optax, orbax.checkpoint; print('jax', jax.__version__, 'flax', flax.__version__, jax.devices())" | tee -a "$WORK/gpu.txt"
+python3 -c "import mujoco; print('mujoco', mujoco.__version__)" 2>/dev/null | tee -a "$WORK/gpu.txt"  # sims only
 what=${*:-sim render pipeline train}
-PEAKS="--peak-fp32 67 --peak-bf16 989"  # H100 dense TFLOP/s for the MFU columns
+PEAKS="--peak-fp32 67 --peak-tf32 494 --peak-bf16 989"  # H100 dense TFLOP/s for the MFU columns
 what=${what//render_ab/render_new render_base}  # the renderer and its baseline (same call)
 
 run() {  # name default_limit_s cmd...   (in $D, the phase's output folder)
@@ -68,6 +69,27 @@ item() {  # one benchmark entry; D is its output folder
   train_resnet_bf16) run train_resnet_bf16 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision bf16 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_bf16.json" ;;
   train_resnet_fp32) run train_resnet_fp32 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision fp32 --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_fp32.json" ;;
   train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_vit.json" ;;
+  # Issue 15: t15_{base,fast}_{resnet,vit,sim}_{bf16,tf32,fp32}: one train_throughput variant
+  # per process, base = the pre-issue-15 paths (--baseline), fast = the new ones; in the warm
+  # phase they only compile (--compile-only). t15_prof_*: the same step profiled, with CUDA
+  # command buffers off so every kernel names its HLO op (a different compile: its timing is
+  # not the figure). t15_micro: attention and dropout paths alone.
+  t15_micro) [ "$PHASE" = warm ] || run t15_micro 90 python3 benchmarks/speed_paths_micro.py --json "$D/t15_micro.json" ;;
+  t15_*)    local spec=${w#t15_} prof= xla=
+            [ "${spec#prof_}" != "$spec" ] && { prof=1; spec=${spec#prof_}; xla=--xla_gpu_enable_command_buffer=; }
+            local tag=${spec%%_*} rest=${spec#*_}; local model=${rest%%_*} prec=${rest#*_}
+            local a=(--precision "$prec" $PEAKS --json "$D/$w.json")
+            [ "$tag" = base ] && a+=(--baseline)
+            case $model in
+              resnet) a+=(--config paper --variant resnet18) ;;
+              vit)    a+=(--config paper --variant vit); [ "$tag" = base ] && a+=(--no-cache) ;;
+              sim)    a+=(--config sim) ;;
+            esac
+            if [ -n "$prof" ]; then a+=(--steps 5 --warmup 1 --no-cache --profile /tmp/prof_$PHASE --profile-top 30)
+            elif [ "$model$prec" = resnetbf16 ]; then a+=(--steps ${T15_LOSS_STEPS:-200} --warmup 3)
+            else a+=(--steps 20 --warmup 3); fi
+            [ "$PHASE" = warm ] && a+=(--compile-only)
+            XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.

@@ -14,6 +14,16 @@ from typing import Any, Sequence
 from jaxact.models.act import ACTConfig
 
 
+# --precision -> ACTConfig (compute dtype, matmul precision). Before issue 15 "fp32" meant XLA's
+# default precision, i.e. TF32 on the GPU: that is "tf32" now, and "fp32" is true FP32.
+PRECISION_TO_ACT: dict[str, dict[str, str]] = {
+    "fp32": {"dtype": "float32", "matmul_precision": "highest"},
+    "tf32": {"dtype": "float32", "matmul_precision": "default"},
+    "bf16": {"dtype": "bfloat16", "matmul_precision": "default"},
+}
+PRECISIONS = tuple(PRECISION_TO_ACT)
+
+
 def _f(default, help: str, **kw):
     return dataclasses.field(default=default, metadata={"help": help, **kw})
 
@@ -29,8 +39,10 @@ class TrainConfig:
     steps: int = _f(2000, "total optimizer steps")
     batch_size: int = _f(16, "GLOBAL batch size, split over every device of every process")
     resume: bool = _f(False, "continue from the latest complete checkpoint in --out")
-    precision: str = _f("fp32", "fp32, or bf16 compute with fp32 params/optimizer",
-                        choices=("fp32", "bf16"))
+    precision: str = _f("fp32", "fp32 (true FP32 matmuls/convs: precision 'highest'), tf32 (FP32 "
+                        "storage, TF32 matmuls/convs on NVIDIA GPUs: XLA's default; FP32 on CPU) "
+                        "or bf16 (bf16 compute, fp32 params/optimizer)",
+                        choices=PRECISIONS)
     seed: int = _f(0, "seed of the init, the data order and the per-step rngs")
     # model
     backbone: str = _f("small_cnn", "vision backbone", choices=("small_cnn", "resnet18", "vit_s14"))
@@ -95,7 +107,7 @@ class TrainConfig:
             dec_layers=self.dec_layers, cvae_layers=self.cvae_layers, latent=self.latent,
             chunk=self.chunk, state_dim=state_dim, ft_dim=ft_dim, action_dim=action_dim,
             n_cameras=n_cameras, backbone=self.backbone, freeze_backbone=self.freeze_backbone,
-            dropout=self.dropout, dtype="bfloat16" if self.precision == "bf16" else "float32",
+            dropout=self.dropout, **PRECISION_TO_ACT[self.precision],
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -122,6 +134,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         dataset="data/sim", out="runs/sim", steps=50000, batch_size=128, backbone="resnet18",
         hidden=256, ff=1024, heads=8, enc_layers=4, dec_layers=6, cvae_layers=4, chunk=50,
         lr=1e-4, lr_end=1e-5, warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
+        precision="tf32",  # what this preset's "fp32" ran as on the GPU before issue 15
     ),
     # The seed paper (§IV): frozen DINOv2-small, decoder 9 layers, chunk 100, hidden 512, FF 3200,
     # 8 heads, encoder 4 layers, cosine 1e-4 -> 1e-5 (warm-up 1000, decay 150000), 200k steps,
@@ -130,7 +143,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         dataset="data/paper", out="runs/paper", steps=200000, batch_size=1024,
         backbone="vit_s14", freeze_backbone=True, image_size=224, hidden=512, ff=3200, heads=8,
         enc_layers=4, dec_layers=9, cvae_layers=4, chunk=100, warmup=1000, decay_steps=150000,
-        lr=1e-4, lr_end=1e-5, ckpt_every=5000, log_every=100,
+        lr=1e-4, lr_end=1e-5, ckpt_every=5000, log_every=100, precision="fp32",
     ),
 }
 

@@ -17,6 +17,7 @@ Pre-norm transformer layers with a final norm (stable without warm-up tricks at 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 from typing import Any
@@ -47,10 +48,33 @@ class ACTConfig:
     freeze_backbone: bool = True
     dropout: float = 0.1
     dtype: str = "float32"  # compute dtype; params are always float32
+    # jax.default_matmul_precision of every dot/conv of the forward (and so of its backward)
+    # for float32 operands: "highest" = true FP32; "default" = the backend's default, which on
+    # NVIDIA GPUs runs float32 dots and convolutions as TF32 (on the CPU it is FP32).
+    # Checkpoints written before this field existed trained with "default".
+    matmul_precision: str = "default"
+
+    def __post_init__(self):
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"ACTConfig.dtype {self.dtype!r}: expected 'float32' or 'bfloat16'")
+        if self.matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(f"ACTConfig.matmul_precision {self.matmul_precision!r}: expected "
+                             f"one of {list(MATMUL_PRECISIONS)}")
 
     @property
     def compute_dtype(self):
         return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[self.dtype]
+
+    def precision_scope(self):
+        """Context for tracing this model: its matmul precision (a no-op for "default",
+        which leaves the HLO exactly as before the field existed)."""
+        if self.matmul_precision == "default":
+            return contextlib.nullcontext()
+        return jax.default_matmul_precision(self.matmul_precision)
+
+
+# jax.default_matmul_precision names (jax's legacy ones; "float32" == "highest").
+MATMUL_PRECISIONS = ("default", "high", "highest", "tensorfloat32", "float32")
 
 
 class ACT(nn.Module):
@@ -90,7 +114,8 @@ class ACT(nn.Module):
         """(B, n_cam, H, W, 3) uint8 -> backbone features (B, n_cam, h, w, C)."""
         b, n = images.shape[:2]
         x = preprocess_images(images.reshape(b * n, *images.shape[2:]), self.cfg.compute_dtype)
-        f = self.backbone(x)
+        with self.cfg.precision_scope():
+            f = self.backbone(x)
         if self.cfg.freeze_backbone:
             f = jax.lax.stop_gradient(f)
         return f.reshape(b, n, *f.shape[1:])
@@ -117,8 +142,11 @@ class ACT(nn.Module):
         tokens = tokens + jnp.asarray(sinusoidal_1d(tokens.shape[1], c.hidden), tokens.dtype)
         valid = jnp.concatenate([jnp.ones((b, 2), bool), action_mask.astype(bool)], axis=1)
         mask = valid[:, None, None, :]  # keys only: padded steps are never attended to
+        # The same padding as lengths, for the fused attention kernel: action_mask is a prefix
+        # (real steps, then the padding past the episode's end: every pipeline builds it so).
+        lengths = 2 + action_mask.astype(jnp.int32).sum(axis=1)
         for layer in self.cvae_layers:
-            tokens = layer(tokens, mask=mask, deterministic=deterministic)
+            tokens = layer(tokens, mask=mask, deterministic=deterministic, kv_lengths=lengths)
         stats = self.latent_head(self.cvae_norm(tokens[:, 0]).astype(jnp.float32))
         return stats[:, : c.latent], stats[:, c.latent:]
 
@@ -144,8 +172,13 @@ class ACT(nn.Module):
         "state" (B,10), "ft" (B,6), and for training "actions" (B,H,10), "action_mask" (B,H).
 
         Returns (actions (B, chunk, action_dim) float32, mu, logvar); mu/logvar are zeros at
-        inference. Training needs the "dropout" and "latent" rngs.
+        inference. Training needs the "dropout" and "latent" rngs. "action_mask" must be a
+        prefix per row (True for the real steps, then False for the padding).
         """
+        with self.cfg.precision_scope():
+            return self._forward(batch, train, features)
+
+    def _forward(self, batch, train, features):
         c = self.cfg
         proprio = jnp.concatenate([batch["state"], batch["ft"]], axis=-1).astype(jnp.float32)
         if proprio.shape[-1] != c.state_dim + c.ft_dim:
