@@ -87,7 +87,7 @@ item() {  # one benchmark entry; D is its output folder
             esac
             if [ -n "$prof" ]; then a+=(--steps 5 --warmup 1 --no-cache --profile /tmp/prof_$PHASE --profile-top 30)
             elif [ "$model$prec" = resnetbf16 ]; then a+=(--steps ${T15_LOSS_STEPS:-200} --warmup 3)
-            else a+=(--steps 20 --warmup 3); fi
+            else a+=(--steps ${T15_STEPS:-20} --warmup 3); fi
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;

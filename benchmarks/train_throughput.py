@@ -132,9 +132,9 @@ def _xla_flops(stage) -> float | None:
 
 
 def _sub_jaxprs(value):
-    if isinstance(value, jax.extend.core.ClosedJaxpr):
+    if hasattr(value, "jaxpr") and hasattr(value, "consts"):  # ClosedJaxpr
         yield value.jaxpr
-    elif isinstance(value, jax.extend.core.Jaxpr):
+    elif hasattr(value, "eqns") and hasattr(value, "outvars"):  # Jaxpr
         yield value
     elif isinstance(value, (list, tuple)):
         for v in value:

@@ -179,10 +179,10 @@ def dropout_keep_mask(key, shape: tuple[int, ...], rate: float):
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         impl = str(jax.random.key_impl(key))
         key_data = jax.random.key_data(key) if "threefry2x32" in impl else None
-    if key_data is None or not shape or shape[-1] % 4 or math.prod(shape) // 4 >= 2**32:
+    threefry2x32_p = _threefry_primitive()
+    if (key_data is None or threefry2x32_p is None or not shape or shape[-1] % 4
+            or math.prod(shape) // 4 >= 2**32):
         return (jax.random.bits(key, shape, jnp.uint32) >> 16) >= threshold
-    from jax.extend.random import threefry2x32_p
-
     packed = (*shape[:-1], shape[-1] // 4)
     strides = np.cumprod((1, *packed[::-1]))[::-1][1:]  # row-major strides of `packed`
     counter = sum(jax.lax.broadcasted_iota(jnp.uint32, packed, d) * np.uint32(st)
@@ -191,6 +191,16 @@ def dropout_keep_mask(key, shape: tuple[int, ...], rate: float):
     low16 = np.uint32(0xFFFF)
     lanes = jnp.stack([hi & low16, hi >> 16, lo & low16, lo >> 16], axis=-1)
     return (lanes >= threshold).reshape(shape)
+
+
+def _threefry_primitive():
+    """jax's threefry2x32 primitive (public in jax.extend.random), or None if this jax has
+    moved it (the mask then takes one `jax.random.bits` word per element)."""
+    try:
+        from jax.extend.random import threefry2x32_p
+    except ImportError:
+        return None
+    return threefry2x32_p
 
 
 class PackedDropout(nn.Module):
