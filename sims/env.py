@@ -7,7 +7,10 @@ layout = env.sample_layout(rng, split="id", environment="A")    # or split="ood"
 state = env.reset(rng, layout)
 state = env.step(state, action)          # action: (10,) absolute joint targets, GHOST order
 obs = env.observe(state)                 # {"state": (10,), "ft": (6,), "images": {cam: (H,W,3)}}
-grid = env.eval_grid(split="id")         # batched Layout: the paper's evaluation grid
+obs = env.observe_as_trained(state, 32)  # images rendered like the dataset's (collect.render_fn)
+lay = env.eval_layouts(0, 1000, split="ood", ood="levels")  # independent evaluation layouts
+grid = env.eval_grid(split="id", seed=0)  # batched Layout: a paper-style grid (36 X x levels)
+lay, dxdz = env.offset_sweep(8)           # ID scenes at carriage offsets up to 20 cm / 8 cm
 ```
 
 Everything is jit- and vmap-able over `State`/`Layout` alone: the per-world model variations
@@ -19,6 +22,12 @@ Control runs at 50 Hz (`control_dt` = 0.02 s); each `step` holds the action as p
 targets for `substeps` physics steps. A world whose physics goes non-finite (or explodes) is
 flagged `diverged` and frozen at its last finite state; other worlds in the batch are untouched.
 The 0-4 rubric is tracked in `State.score` (see `sims.scoring`).
+
+Two ways to see: `observe` draws the cameras from `state.data`'s geom poses, which MJX computed
+at the start of the last physics substep (4 ms before the state's qpos); `observe_as_trained`
+renders from `state.data.qpos` through `mjx.kinematics` + `mjx.camlight` exactly as
+`sims.collect.render_fn` re-renders dataset frames (one implementation: `render_qpos`), so a
+policy sees the images it was trained on.
 """
 
 from __future__ import annotations
@@ -133,8 +142,16 @@ class BottleRecoveryEnv:
     def sample_layout(self, rng: jax.Array, split: str = "id", environment="A") -> Layout:
         return layouts.sample(rng, split, environment)
 
-    def eval_grid(self, split: str = "id", environment="B") -> Layout:
-        return layouts.eval_grid(split, environment)
+    def eval_grid(self, split: str = "id", environment="B", seed: int = 0, ood: str = "all") -> Layout:
+        return layouts.eval_grid(split, environment, seed, ood)
+
+    def eval_layouts(self, rng_or_seed, n: int, split: str = "id", environment="B",
+                     ood: str = "all") -> Layout:
+        return layouts.eval_layouts(rng_or_seed, n, split, environment, ood)
+
+    def offset_sweep(self, n_per_cell: int, dx_values=layouts.SWEEP_DX, dz_values=layouts.SWEEP_DZ,
+                     environment="B", seed: int = 0) -> tuple[Layout, jax.Array]:
+        return layouts.offset_sweep(n_per_cell, dx_values, dz_values, environment, seed)
 
     # ---- the per-world model -----------------------------------------------------------------
     def world_model(self, layout: Layout) -> mjx.Model:
@@ -206,6 +223,50 @@ class BottleRecoveryEnv:
                                          ids, self.image_size[0], self.image_size[1])
             obs["images"] = {c: imgs[i] for i, c in enumerate(self.cameras)}
         return obs
+
+    def render_args(self, image_size=None, cameras=None) -> tuple[tuple[int, int], tuple[int, ...]]:
+        """((H, W), camera ids) for `render_qpos`, defaults filled in; a clear error if bad."""
+        size = self.image_size if image_size is None else image_size
+        if not size:
+            raise ValueError("render_qpos: no image size (the env was made with image_size=None; pass one)")
+        h, w = (size, size) if isinstance(size, int) else tuple(size)
+        cameras = self.cameras if cameras is None else tuple(cameras)
+        bad = [c for c in cameras if c not in self.camera_ids]
+        if bad or not cameras:
+            raise ValueError(f"render_qpos: cameras {list(cameras)} must be a non-empty subset of "
+                             f"{list(GHOST.cameras)}")
+        return (int(h), int(w)), tuple(int(self.camera_ids[c]) for c in cameras)
+
+    def render_qpos(self, qpos: jax.Array, layout: Layout, image_size=None, cameras=None) -> jax.Array:
+        """(n_cam, H, W, 3) uint8: the cameras of one world at configuration `qpos`, rebuilt by
+        `mjx.kinematics` + `mjx.camlight` (camera poses are not part of kinematics) and
+        `sims.render`. This is how dataset frames are drawn (`sims.collect.render_fn` calls it),
+        so its frames equal the training frames byte for byte. Defaults: the env's image size
+        and cameras."""
+        from sims import render
+
+        (h, w), ids = self.render_args(image_size, cameras)
+        model = self.world_model(layout)
+        data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
+        data = mjx.camlight(model, data)
+        return render.render_cameras(self.render_scene, model, data, ids, h, w)
+
+    def observe_as_trained(self, state: State, image_size=None, cameras=None) -> dict[str, Any]:
+        """`observe` with the images rendered from `state.data.qpos` as the dataset's were
+        (`render_qpos`), at `image_size` (default: the env's) for `cameras` (default: the env's):
+        {"state": (10,), "ft": (6,), "images": {cam: (H, W, 3) uint8}}. State and F/T are what
+        `sims.collect` records (qpos in GHOST order, the raw wrist sensor)."""
+        cameras = self.cameras if cameras is None else tuple(cameras)
+        imgs = self.render_qpos(state.data.qpos, state.layout, image_size, cameras)
+        return {"state": self.joint_state(state), "ft": state.data.sensordata[self.ft_ids],
+                "images": {c: imgs[i] for i, c in enumerate(cameras)}}
+
+    def shelf_contacts(self, state: State, tol: float | None = None):
+        """Arm links inside the shelf's boards or walls (`sims.contacts.shelf_contacts`)."""
+        from sims import contacts
+
+        tol = contacts.PENETRATION_TOL if tol is None else tol
+        return contacts.shelf_contacts(self, state.data, state.layout, tol)
 
     def episode_score(self, state: State) -> jax.Array:
         return scoring.episode_score(state)

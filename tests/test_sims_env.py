@@ -292,18 +292,14 @@ def test_released_flag_and_near_miss(env, fns, four_layouts):
     assert not np.asarray(f_barely.released).any()
 
 
-def test_eval_grid_and_sampling(env):
-    grid = env.eval_grid("id")
-    assert grid.level.shape == (4 * 36,)
-    assert set(np.asarray(grid.level).tolist()) == set(world.ID_LEVELS)
-    assert set(np.asarray(grid.cabinet).tolist()) == set(world.ID_CABINETS)
-    assert len(set(np.round(np.asarray(grid.bottle_pos[:, 0]), 4).tolist())) == 36
-    assert (np.asarray(grid.environment) == world.ENV_INDEX["B"]).all()
-    ood = env.eval_grid("ood")
-    lv, cab = np.asarray(ood.level), np.asarray(ood.cabinet)
-    assert set(lv[cab != world.OOD_CABINET].tolist()) == set(world.OOD_LEVELS)
-    assert (cab == world.OOD_CABINET).sum() == 4 * 12
-    assert set(np.asarray(ood.bottle_type).tolist()) == set(range(len(world.BOTTLE_TYPES)))
+def test_eval_sets_and_sampling(env):
+    """The env's evaluation sets are sims.layouts' (tested in tests/test_sims_layouts.py)."""
+    for mine, theirs in ((env.eval_grid("ood", seed=2, ood="levels"), layouts.eval_grid("ood", "B", 2, "levels")),
+                         (env.eval_layouts(3, 16, "ood", ood="cabinet"), layouts.eval_layouts(3, 16, "ood", "B", "cabinet")),
+                         (env.offset_sweep(2)[0], layouts.offset_sweep(2)[0])):
+        for x, y in zip(mine, theirs):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert env.eval_grid("id").level.shape == (4 * 36,)
     keys = jax.random.split(jax.random.PRNGKey(0), 256)
     ids = jax.vmap(lambda k: env.sample_layout(k, "id", "A"))(keys)
     assert set(np.asarray(ids.cabinet).tolist()) <= set(world.ID_CABINETS)
@@ -335,6 +331,29 @@ def test_observe_renders_camera_images(env, fns, four_layouts):
     # Worlds differ (layouts differ), so their head images differ.
     head = np.asarray(obs["images"]["head_left"]).astype(int)
     assert np.abs(head[0] - head[1]).mean() > 1
+
+
+def test_observe_as_trained_renders_exactly_like_the_dataset(env, fns, four_layouts):
+    """Frames of a moving arm (where `observe`'s geom poses lag the qpos by a substep) equal
+    `collect.render_fn`'s re-render of the same qpos and layout, byte for byte."""
+    from sims import collect
+
+    s = fns["reset"](_keys(11), four_layouts)
+    s = _run(fns, s, [_hold(env, s).at[:, 3].add(0.3).at[:, 0].add(0.05)] * 3)
+    obs = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, 16)))(s)
+    sim = {"qpos": s.data.qpos, **{"layout_" + f: getattr(s.layout, f) for f in collect.LAYOUT_FIELDS}}
+    frames = np.asarray(jax.jit(collect.render_fn(16))(sim))
+    assert set(obs["images"]) == set(GHOST.cameras)
+    for i, cam in enumerate(GHOST.cameras):
+        img = np.asarray(obs["images"][cam])
+        assert img.shape == (B, 16, 16, 3) and img.dtype == np.uint8
+        np.testing.assert_array_equal(img, frames[:, i])
+    np.testing.assert_array_equal(np.asarray(obs["state"]), np.asarray(_hold(env, s)))
+    np.testing.assert_array_equal(np.asarray(obs["ft"]), np.asarray(s.data.sensordata[:, env.ft_ids]))
+    with pytest.raises(ValueError, match="cameras"):
+        env.render_args(16, ("top",))
+    with pytest.raises(ValueError, match="image size"):
+        env.render_args(None)  # this env was made without images
 
 
 def test_bottle_pushed_off_the_shelf_lands_on_the_floor(env, fns, four_layouts):
