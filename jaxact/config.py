@@ -154,26 +154,35 @@ def preset(name: str, **overrides) -> TrainConfig:
     return TrainConfig(**{**PRESETS[name], "preset": name, **overrides})
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m jaxact.train",
-        description="Train an ACT policy. With no flags: the CPU quickstart on the embedded "
-        "simulator's dataset. A --preset fills every field; other flags override it.",
-    )
-    defaults = TrainConfig()
-    for f in dataclasses.fields(TrainConfig):
+def add_dataclass_flags(p: argparse.ArgumentParser, cls, defaults, default_label: str) -> None:
+    """One --flag per field of the dataclass `cls` (its metadata: help, choices); flags not
+    given are left out of the namespace (argparse.SUPPRESS), so the caller fills them from a
+    preset or the dataclass defaults. Shared by the train and evaluate CLIs."""
+    for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         kw: dict[str, Any] = dict(
-            help=f"{f.metadata['help']} (quickstart: {getattr(defaults, f.name)!r})",
+            help=f"{f.metadata['help']} ({default_label}: {getattr(defaults, f.name)!r})",
             default=argparse.SUPPRESS)
         if f.type in ("bool", bool):
             kw["action"] = argparse.BooleanOptionalAction
+        elif "nargs" in f.metadata:
+            kw["nargs"] = f.metadata["nargs"]
+            kw["metavar"] = f.name.upper()
         else:
             kw["type"] = {"int": int, "float": float, "str": str}[str(f.type)]
             kw["metavar"] = f.name.upper()
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
         p.add_argument(flag, **kw)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m jaxact.train",
+        description="Train an ACT policy. With no flags: the CPU quickstart on the embedded "
+        "simulator's dataset. A --preset fills every field; other flags override it.",
+    )
+    add_dataclass_flags(p, TrainConfig, TrainConfig(), "quickstart")
     return p
 
 

@@ -169,17 +169,27 @@ def needs_query(carry, mode: ExecMode, xp=None):
     return (carry["t"] == 0) | (carry["since_query"] >= mode.k)
 
 
-def absorb(carry, chunk_abs, mode: ExecMode, xp=None) -> dict:
-    """Add a decoded chunk (H, D) of absolute targets predicted at this step."""
+def absorb(carry, chunk_abs, mode: ExecMode, xp=None, delay: int = 0) -> dict:
+    """Add a decoded chunk (H, D) of absolute targets predicted at this step — or, with
+    `delay` L > 0, predicted L control steps ago (an asynchronous robot whose query result
+    arrives late): its first L actions are in the past and dropped."""
     xp = xp or default_xp()
     chunk_abs = xp.asarray(chunk_abs, xp.float32)
+    h = carry["acc"].shape[0]
     if chunk_abs.shape != carry["acc"].shape:
         raise ValueError(f"absorb: chunk of shape {chunk_abs.shape}, expected {carry['acc'].shape}")
+    if not 0 <= delay < h:
+        raise ValueError(f"absorb: delay {delay} must be in [0, {h}) (the chunk length)")
+    valid = xp.ones((h,), xp.float32)
+    if delay:
+        chunk_abs = xp.concatenate([chunk_abs[delay:], xp.zeros_like(chunk_abs[:delay])])
+        valid = (xp.arange(h) < h - delay).astype(xp.float32)
     if mode.kind == "ensemble":
-        acc, wsum = carry["acc"] + chunk_abs, carry["wsum"] + 1.0
+        acc, wsum = carry["acc"] + chunk_abs * valid[:, None], carry["wsum"] + valid
     else:
-        acc, wsum = chunk_abs, xp.ones_like(carry["wsum"])
-    return {**carry, "acc": acc, "wsum": wsum, "since_query": xp.zeros((), xp.int32)}
+        acc, wsum = chunk_abs * valid[:, None], valid
+    return {**carry, "acc": acc, "wsum": wsum,
+            "since_query": xp.full((), delay, xp.int32)}
 
 
 def emit(carry, state, envelope: "Envelope | Mapping[str, Any]", mode: ExecMode, xp=None):

@@ -109,13 +109,16 @@ class PolicyCore:
         pred, _, _ = ACT(self.act_cfg).apply({"params": model_params}, batch, train=False)
         return pred[0]
 
-    def query(self, params, carry, obs) -> dict:
-        """Run the network on `obs` and absorb its decoded chunk into the carry."""
+    def predict(self, params, carry, obs) -> jax.Array:
+        """The decoded chunk (H, D) of absolute targets the network predicts for `obs`."""
         inputs = self.model_inputs(params, carry, obs)
         pred = self.forward(params["model"], inputs)
         state = jnp.asarray(obs["state"], jnp.float32)
-        chunk = self.chain(params).decode_actions(pred, state, carry["s0"], jnp)
-        return execution.absorb(carry, chunk, self.mode, jnp)
+        return self.chain(params).decode_actions(pred, state, carry["s0"], jnp)
+
+    def query(self, params, carry, obs) -> dict:
+        """Run the network on `obs` and absorb its decoded chunk into the carry."""
+        return execution.absorb(carry, self.predict(params, carry, obs), self.mode, jnp)
 
     def emit(self, params, carry, obs):
         """(carry, target (D,)): the next absolute target, through the envelope."""
@@ -164,6 +167,9 @@ class Policy:
 
     def query(self, params, carry, obs):
         return self.core.query(params, carry, obs)
+
+    def predict(self, params, carry, obs):
+        return self.core.predict(params, carry, obs)
 
     def emit(self, params, carry, obs):
         return self.core.emit(params, carry, obs)

@@ -1,0 +1,613 @@
+"""`python -m jaxact.evaluate`: a checkpoint in thousands of simulated episodes, scored like the
+paper (0-4 rubric; Table I = score mean +- SD, Table II = success), in and out of distribution.
+
+    python -m jaxact.evaluate --checkpoint runs/quickstart --episodes 32
+    python -m jaxact.evaluate --checkpoint runs/x --split ood --ood cabinet --episodes 2000
+    python -m jaxact.evaluate --checkpoint runs/eps --compare runs/abs runs/chunk --episodes 2000
+
+Layouts: `--grid random` (the primary table) draws independent layouts of environment B (the
+paper evaluates in B) from the split's distribution; `--grid paper` is a paper-style grid (36 X
+slots per level). OOD factors: `--ood levels|cabinet|bottle|all`. `--sweep N` adds success
+against the carriage's start offset (N episodes per (dx, dz) cell; the paper's central claim).
+Every figure over sampled episodes is printed with its episode count and a 95% interval
+bootstrapped over layouts as clusters (jaxact.intervals). The scripted expert's row on the same
+layouts is the ceiling.
+
+Writes into --out (default <checkpoint>/eval): config.json (the resolved config), eval.json
+(schema version, manifest, per-episode results), heatmap.png (mean score over the carriage's
+X x Z), sweep.png, compare.png (a Fig. 5-style bar plot) and videos/*.mp4 of the best and worst
+episodes (replayed from their recorded qpos). Batches of results land in parts/ as they finish
+(atomically), so a killed evaluation resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+from jaxact import intervals
+from jaxact.config import _f, add_dataclass_flags
+
+EVAL_SCHEMA = 1
+SPLITS = ("id", "ood")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    checkpoint: str = _f("runs/quickstart", "run (or checkpoints/<step>) directory to evaluate")
+    step: int = _f(-1, "checkpoint step (-1: the newest intact one)")
+    split: str = _f("all", "which layouts", choices=("id", "ood", "all"))
+    episodes: int = _f(32, "episodes per split (--grid random)")
+    grid: str = _f("random", "independent random layouts, or the paper-style grid (36 X slots x "
+                   "levels)", choices=("random", "paper"))
+    ood: str = _f("all", "OOD factor: unseen levels, the unseen cabinet, the unseen bottle, or "
+                  "any", choices=("all", "levels", "cabinet", "bottle"))
+    environment: str = _f("B", "environment of the evaluation layouts", choices=("A", "B"))
+    batch: int = _f(1024, "worlds rolled at once (bounds memory)")
+    exec: str = _f("ensemble", "execution: temporal ensembling, or chunk:K (K actions per query)")
+    latency_steps: int = _f(0, "each query's result arrives this many control steps late")
+    steps: int = _f(0, "control steps per episode (0: the env's timeout)")
+    seed: int = _f(0, "seed of the layouts and reset keys")
+    out: str = _f("", "output directory (default: <checkpoint>/eval)")
+    videos: int = _f(0, "mp4 videos of the K best and K worst episodes")
+    video_size: int = _f(128, "video frame size per camera (px)")
+    expert: bool = _f(True, "also score the scripted expert on the same layouts (the ceiling)")
+    contacts: bool = _f(True, "count arm-link penetrations of the shelf")
+    sweep: int = _f(0, "start-offset sweep: episodes per (dx, dz) cell (0: off)")
+    compare: tuple = _f((), "more run directories evaluated on the same layouts and keys",
+                        nargs="+")
+    progress: bool = _f(True, "progress bars")
+
+    def __post_init__(self):
+        from jaxact.execution import ExecMode
+
+        object.__setattr__(self, "compare", tuple(self.compare))
+        checks = [
+            (self.episodes >= 1, "--episodes must be >= 1"),
+            (self.batch >= 1, "--batch must be >= 1"),
+            (self.latency_steps >= 0, "--latency-steps must be >= 0"),
+            (self.steps >= 0, "--steps must be >= 0"),
+            (self.videos >= 0 and self.video_size >= 16, "--videos >= 0 and --video-size >= 16"),
+            (self.sweep >= 0, "--sweep must be >= 0"),
+            (self.seed >= 0, "--seed must be >= 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ValueError(msg)
+        ExecMode.parse(self.exec)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["compare"] = list(self.compare)
+        return d
+
+
+def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m jaxact.evaluate",
+                                description=__doc__.split("\n\n")[0])
+    add_dataclass_flags(p, EvalConfig, EvalConfig(), "default")
+    return EvalConfig(**vars(p.parse_args(argv)))
+
+
+# ------------------------------------------------------------------------------- layouts
+
+def layout_sets(env, cfg: EvalConfig) -> dict[str, Any]:
+    """{split: batched Layout} for the configured splits (and the sweep)."""
+    splits = SPLITS if cfg.split == "all" else (cfg.split,)
+    out = {}
+    for i, split in enumerate(splits):
+        if cfg.grid == "random":
+            out[split] = env.eval_layouts(cfg.seed * 1000 + i, cfg.episodes, split=split,
+                                          environment=cfg.environment, ood=cfg.ood)
+        else:
+            out[split] = env.eval_grid(split, cfg.environment, seed=cfg.seed, ood=cfg.ood)
+    if cfg.sweep:
+        out["sweep"], _ = env.offset_sweep(cfg.sweep, environment=cfg.environment, seed=cfg.seed)
+    return out
+
+
+def _take(tree, lo, hi):
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x[lo:hi], tree)
+
+
+def _count(tree) -> int:
+    import jax
+
+    return int(jax.tree_util.tree_leaves(tree)[0].shape[0])
+
+
+def _pad(tree, n: int):
+    """Pad a batch to n worlds (repeating the last) so every batch has one compiled shape."""
+    import jax
+    import jax.numpy as jnp
+
+    m = _count(tree)
+    if m == n:
+        return tree
+    return jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], n - m, 0)]), tree)
+
+
+# ------------------------------------------------------------------------------ running
+
+def _atomic_save(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+FIELDS = ("score", "success", "stage_step", "steps", "upright_at_end", "clamps", "clamp_steps",
+          "contact_steps", "upper_board_steps", "max_contact_depth", "diverged", "queries")
+
+
+def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc: str,
+                 progress: bool, log) -> dict[str, np.ndarray]:
+    """fn(layouts, keys) -> dict of per-world arrays, over batches, each saved as it finishes
+    (parts/<name>_<i>.npz) and reused on a rerun."""
+    from tqdm import tqdm
+
+    n = _count(layouts)
+    batch = min(batch, n)
+    chunks = []
+    starts = list(range(0, n, batch))
+    bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)
+    compiled = False
+    for i, lo in enumerate(starts):
+        path = parts / f"{name}_{i:04d}.npz"
+        hi = min(lo + batch, n)
+        if path.exists():
+            with np.load(path) as z:
+                chunks.append({k: z[k] for k in z.files})
+        else:
+            t0 = time.perf_counter()
+            if not compiled:
+                log(f"{bar_desc}: compiling the rollout ({batch} worlds) ...")
+            out = fn(_pad(_take(layouts, lo, hi), batch), _pad(keys[lo:hi], batch))
+            out = {k: np.asarray(v)[: hi - lo] for k, v in out.items()}
+            if not compiled:
+                log(f"{bar_desc}: compiled and ran the first batch in {time.perf_counter() - t0:.1f} s")
+            _atomic_save(path, out)
+            chunks.append(out)
+        compiled = True
+        bar.update(hi - lo)
+    bar.close()
+    return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+
+
+def _policy_fn(pol, env, cfg: EvalConfig, steps: int):
+    import jax
+
+    from jaxact import rollout
+
+    def fn(layouts, keys):
+        ep = rollout.run(pol, env, layouts, None, steps=steps, keys=keys,
+                         latency_steps=cfg.latency_steps, contacts=cfg.contacts)
+        return {k: getattr(ep, k) for k in FIELDS}
+
+    return fn
+
+
+def _expert_fn(env, steps: int):
+    """The scripted expert on the same layouts (sims.collect's rollout): the ceiling."""
+    from sims import collect
+
+    bot = collect.expert_for(env)
+    n_steps = min(bot.max_steps + collect.TAIL_STEPS, steps)
+
+    def fn(layouts, keys):
+        traj = collect.run_episodes(env, bot, keys, layouts, n_steps)
+        score = np.asarray(traj.final_stage)
+        return {"score": score, "success": score >= 4, "diverged": np.asarray(traj.diverged)}
+
+    return fn
+
+
+# ------------------------------------------------------------------------------ summaries
+
+def summarize(res: dict[str, np.ndarray], control_dt: float, seed: int = 0) -> dict[str, Any]:
+    """Table I/II figures of one policy on one set of episodes (one episode per layout)."""
+    score = res["score"].astype(np.float64)
+    n = len(score)
+    out = {
+        "episodes": n,
+        "score": intervals.cluster_bootstrap(score, seed=seed).to_dict(),
+        "score_sd": float(score.std(ddof=1)) if n > 1 else 0.0,
+        "success": intervals.cluster_bootstrap(res["success"].astype(float), seed=seed).to_dict(),
+        "histogram": [int(np.sum(res["score"] == s)) for s in range(5)],
+    }
+    if "stage_step" in res:
+        ss = res["stage_step"]
+        out["time_to_stage_s"] = [
+            None if not np.any(ss[:, k] >= 0) else float(np.median(ss[ss[:, k] >= 0, k]) * control_dt)
+            for k in range(4)]
+        failed = ~res["success"]
+        out["failures"] = {
+            "episodes": int(failed.sum()),
+            "stopped_at_stage": {str(s): int(np.sum(failed & (res["score"] == s))) for s in range(4)},
+            "diverged": int(np.sum(failed & res["diverged"])),
+            "with_clamps": int(np.sum(failed & (res["clamp_steps"] > 0))),
+            "with_link_contacts": int(np.sum(failed & (res["contact_steps"] > 0))),
+        }
+        out["clamp_episodes"] = intervals.cluster_bootstrap((res["clamp_steps"] > 0).astype(float),
+                                                            seed=seed).to_dict()
+        out["link_contact_episodes"] = intervals.cluster_bootstrap(
+            (res["contact_steps"] > 0).astype(float), seed=seed).to_dict()
+        out["upper_board_episodes"] = int(np.sum(res["upper_board_steps"] > 0))
+        out["upright_at_end"] = int(np.sum(res["upright_at_end"]))
+    return out
+
+
+def _est(d: dict) -> intervals.Estimate:
+    return intervals.Estimate(**d)
+
+
+def format_tables(rows: dict[str, dict[str, dict]], splits: Sequence[str]) -> str:
+    """Table I (score mean +- SD, 95% CI) and Table II (success, 95% CI), one column per row
+    (policy), lines ID / OOD / Total, as in the paper."""
+    names = list(rows)
+    width = max(34, *(len(n) + 2 for n in names))
+    lines = ["Table I - average score (0-4), mean +- SD [95% CI] (n episodes)"]
+    lines.append(" " * 12 + "".join(f"{n:>{width}}" for n in names))
+    for split in (*splits, "total"):
+        cells = []
+        for n in names:
+            s = rows[n].get(split)
+            if s is None:
+                cells.append(f"{'-':>{width}}")
+                continue
+            e = _est(s["score"])
+            cells.append(f"{e.value:.2f} +- {s['score_sd']:.2f} [{e.lo:.2f}, {e.hi:.2f}] (n={e.n})"
+                         .rjust(width))
+        lines.append(f"{split.upper() if split != 'total' else 'Total':<12}" + "".join(cells))
+    lines.append("")
+    lines.append("Table II - success rate (score 4) [95% CI] (n episodes)")
+    lines.append(" " * 12 + "".join(f"{n:>{width}}" for n in names))
+    for split in (*splits, "total"):
+        cells = [f"{'-':>{width}}" if rows[n].get(split) is None else
+                 _est(rows[n][split]["success"]).fmt(pct=True).rjust(width) for n in names]
+        lines.append(f"{split.upper() if split != 'total' else 'Total':<12}" + "".join(cells))
+    return "\n".join(lines)
+
+
+def format_details(name: str, summary: dict[str, dict], splits) -> str:
+    lines = [f"{name}:"]
+    for split in (*splits, "total"):
+        s = summary.get(split)
+        if s is None or "failures" not in s:
+            continue
+        f = s["failures"]
+        t = ", ".join("-" if v is None else f"{v:.1f}s" for v in s["time_to_stage_s"])
+        lines.append(
+            f"  {split:<5} scores 0-4: {s['histogram']}; median time to stages 1-4: {t}; "
+            f"failed {f['episodes']} (stopped at stage 0/1/2/3: "
+            f"{[f['stopped_at_stage'][str(k)] for k in range(4)]}, diverged {f['diverged']}, "
+            f"with clamps {f['with_clamps']}, with arm-shelf contacts {f['with_link_contacts']}); "
+            f"episodes with clamps {_est(s['clamp_episodes']).fmt(pct=True)}, with arm-shelf "
+            f"contacts {_est(s['link_contact_episodes']).fmt(pct=True)}")
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ manifest
+
+def _git_commit() -> str:
+    try:
+        root = Path(__file__).resolve().parents[1]
+        return subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def manifest(cfg: EvalConfig, policies, keys_by_split) -> dict[str, Any]:
+    import importlib.metadata as md
+
+    import jax
+
+    versions = {}
+    for pkg in ("jax", "jaxlib", "flax", "mujoco", "mujoco-mjx", "numpy", "orbax-checkpoint"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "schema_version": EVAL_SCHEMA,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "commit": _git_commit(),
+        "versions": versions,
+        "python": platform.python_version(),
+        "device": str(jax.devices()[0]), "backend": jax.default_backend(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "policies": [{
+            "run": p.source, "step": p.step_number,
+            "checkpoint_hash": p.meta.get("state_checksum"),
+            "encoding": p.core.encoding, "exec": p.mode.name, "ensemble_m": p.mode.m,
+            "envelope": p.envelope.to_dict()} for p in policies],
+        "reset_keys": {s: np.asarray(k).tolist() for s, k in keys_by_split.items()},
+    }
+
+
+# ------------------------------------------------------------------------------ figures
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None:
+    """Mean score over the carriage's start X x Z (binned), with the episode count per cell."""
+    plt = _plt()
+    xb = np.linspace(rail[:, 0].min() - 1e-6, rail[:, 0].max() + 1e-6, 13)
+    zb = np.linspace(rail[:, 1].min() - 1e-6, rail[:, 1].max() + 1e-6, 7)
+    total = np.histogram2d(rail[:, 0], rail[:, 1], [xb, zb], weights=score)[0]
+    count = np.histogram2d(rail[:, 0], rail[:, 1], [xb, zb])[0]
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    fig, ax = plt.subplots(figsize=(8, 4))
+    im = ax.pcolormesh(xb, zb, mean.T, vmin=0, vmax=4, cmap="viridis")
+    for i in range(len(xb) - 1):
+        for j in range(len(zb) - 1):
+            if count[i, j]:
+                ax.text((xb[i] + xb[i + 1]) / 2, (zb[j] + zb[j + 1]) / 2, f"{int(count[i, j])}",
+                        ha="center", va="center", fontsize=6, color="w")
+    ax.set_xlabel("carriage start X (m)")
+    ax.set_ylabel("carriage start Z (m)")
+    ax.set_title(title)
+    fig.colorbar(im, ax=ax, label="mean score (0-4); numbers: episodes")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def sweep_plot(path: Path, dxdz: np.ndarray, success: np.ndarray, title: str) -> dict:
+    plt = _plt()
+    cells = {}
+    for key in sorted({(round(float(a), 4), round(float(b), 4)) for a, b in dxdz}):
+        m = (np.round(dxdz[:, 0], 4) == key[0]) & (np.round(dxdz[:, 1], 4) == key[1])
+        cells[key] = intervals.cluster_bootstrap(success[m].astype(float))
+    dxs = sorted({k[0] for k in cells})
+    dzs = sorted({k[1] for k in cells})
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for dz in dzs:
+        xs = [dx for dx in dxs if (dx, dz) in cells]
+        e = [cells[(dx, dz)] for dx in xs]
+        ax.errorbar(np.asarray(xs) * 100, [v.value for v in e],
+                    yerr=[[v.value - v.lo for v in e], [v.hi - v.value for v in e]],
+                    marker="o", capsize=3, label=f"dz = {dz * 100:.0f} cm")
+    ax.set_xlabel("carriage start offset dx from the training distribution (cm)")
+    ax.set_ylabel("success rate (95% CI)")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return {f"{k[0]:+.3f},{k[1]:+.3f}": v.to_dict() for k, v in cells.items()}
+
+
+def compare_plot(path: Path, rows: dict[str, dict], splits) -> None:
+    """Fig. 5 of the paper: mean score per policy, ID / OOD / total, with 95% intervals."""
+    plt = _plt()
+    groups = [*splits, "total"]
+    names = list(rows)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    w = 0.8 / max(len(names), 1)
+    for i, n in enumerate(names):
+        e = [_est(rows[n][g]["score"]) for g in groups]
+        x = np.arange(len(groups)) + i * w
+        ax.bar(x, [v.value for v in e], w, label=n,
+               yerr=[[v.value - v.lo for v in e], [v.hi - v.value for v in e]], capsize=3)
+    ax.set_xticks(np.arange(len(groups)) + w * (len(names) - 1) / 2, [g.upper() for g in groups])
+    ax.set_ylabel("average score (0-4), 95% CI")
+    ax.set_ylim(0, 4.2)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int, log) -> list[str]:
+    """mp4s of the best and worst episodes: their batch is rolled again with the same layouts
+    and keys, recording qpos, and the cameras are re-rendered from it at --video-size."""
+    import imageio.v2 as imageio
+    import jax
+
+    from jaxact import rollout
+
+    order = np.lexsort((res["steps"], -res["score"]))  # best first: high score, then fast
+    picks = {"best": order[: cfg.videos], "worst": order[::-1][: cfg.videos]}
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    render = jax.jit(jax.vmap(lambda q, lay: env.render_qpos(q, lay, cfg.video_size, pol.cameras),
+                              in_axes=(0, None)))
+    for tag, idx in picks.items():
+        for rank, i in enumerate(idx):
+            i = int(i)
+            one = _take(layouts, i, i + 1)
+            ep = rollout.run(pol, env, one, None, steps=steps, keys=keys[i:i + 1], record=(0,),
+                             latency_steps=cfg.latency_steps, contacts=False)
+            replay_score = int(ep.score[0])
+            n = int(ep.steps[0])
+            qpos = np.asarray(ep.trajectories[0, :n:2])  # every 2nd step: 25 fps
+            frames = []
+            lay0 = jax.tree_util.tree_map(lambda x: x[0], one)
+            for s in range(0, len(qpos), 32):
+                imgs = np.asarray(render(qpos[s:s + 32], lay0))  # (b, n_cam, H, W, 3)
+                frames.extend(np.concatenate(list(np.moveaxis(imgs, 1, 0)), axis=2))
+            path = directory / f"{tag}{rank}_episode{i}_score{int(res['score'][i])}.mp4"
+            tmp = path.with_name(path.stem + f".tmp{os.getpid()}.mp4")
+            imageio.mimwrite(tmp, frames, fps=25, macro_block_size=1)
+            os.replace(tmp, path)
+            if replay_score != int(res["score"][i]):
+                log(f"note: the replay of episode {i} scored {replay_score}, the evaluation "
+                    f"{int(res['score'][i])} (a batch of one rounds differently)")
+            written.append(str(path))
+    return written
+
+
+# ---------------------------------------------------------------------------------- main
+
+def _load_policies(cfg: EvalConfig):
+    from jaxact import policy as policy_lib
+
+    step = None if cfg.step < 0 else cfg.step
+    main = policy_lib.load(cfg.checkpoint, step=step, exec=cfg.exec)
+    others = [policy_lib.load(r, exec=cfg.exec) for r in cfg.compare]
+    return [main, *others]
+
+
+def _label(pol, i: int) -> str:
+    return f"{Path(pol.source).name} ({pol.core.encoding}, step {pol.step_number})" if pol.source else f"policy{i}"
+
+
+def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
+    """Run the evaluation of `cfg`; returns the eval.json content (also written to disk)."""
+    import jax
+
+    import sims
+    from jaxact import rollout
+
+    policies = _load_policies(cfg)
+    shapes = {p.core.input_image_shape for p in policies}
+    if len(shapes) > 1:
+        raise ValueError(f"--compare: the policies need different camera image sizes {shapes}")
+    out = Path(cfg.out) if cfg.out else Path(policies[0].source) / "eval"
+    parts = out / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    saved = out / "config.json"
+    resolved = json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
+    if saved.exists() and saved.read_text() != resolved:
+        # Results in parts/ belong to another configuration: start afresh.
+        for f in parts.glob("*.npz"):
+            f.unlink()
+    _atomic_text(saved, resolved)
+
+    env = sims.make("bottle_recovery", image_size=None)
+    steps = cfg.steps or env.episode_length
+    sets = layout_sets(env, cfg)
+    base = jax.random.PRNGKey(cfg.seed)
+    keys = {s: rollout.reset_keys(jax.random.fold_in(base, i), _count(l))
+            for i, (s, l) in enumerate(sets.items())}
+    labels = [_label(p, i) for i, p in enumerate(policies)]
+    results: dict[str, dict[str, dict]] = {}
+    for pi, (pol, label) in enumerate(zip(policies, labels)):
+        fn = _policy_fn(pol, env, cfg, steps)
+        results[label] = {s: _run_batches(f"p{pi}_{s}", fn, sets[s], keys[s], cfg.batch, parts,
+                                          f"{label} {s}", cfg.progress, log) for s in sets}
+    if cfg.expert:
+        fn = _expert_fn(env, steps)
+        results["scripted expert"] = {
+            s: _run_batches(f"expert_{s}", fn, sets[s], keys[s], cfg.batch, parts,
+                            f"expert {s}", cfg.progress, log) for s in sets if s != "sweep"}
+
+    splits = [s for s in sets if s != "sweep"]
+    dt = env.control_dt
+    summaries = {}
+    for name, by_split in results.items():
+        summ = {s: summarize(by_split[s], dt, cfg.seed) for s in splits}
+        total = {k: np.concatenate([by_split[s][k] for s in splits]) for k in by_split[splits[0]]}
+        summ["total"] = summarize(total, dt, cfg.seed)
+        summaries[name] = summ
+    report = {"tables": format_tables(summaries, splits)}
+    details = [format_details(n, summaries[n], splits) for n in labels]
+    files = {}
+    rail = {s: np.asarray(sets[s].rail_start) for s in sets}
+    heat = out / "heatmap.png"
+    heatmap(heat, np.concatenate([rail[s] for s in splits]),
+            np.concatenate([results[labels[0]][s]["score"] for s in splits]),
+            f"{labels[0]}: mean score over the start position ({cfg.grid} layouts, env {cfg.environment})")
+    files["heatmap"] = str(heat)
+    sweep = None
+    if "sweep" in sets:
+        _, dxdz = env.offset_sweep(cfg.sweep, environment=cfg.environment, seed=cfg.seed)
+        dxdz = np.asarray(dxdz)
+        sweep = {}
+        for label in labels:
+            path = out / (f"sweep_{labels.index(label)}.png" if len(labels) > 1 else "sweep.png")
+            sweep[label] = sweep_plot(path, dxdz, results[label]["sweep"]["success"],
+                                      f"{label}: success vs start offset")
+            files[f"sweep:{label}"] = str(path)
+    comparison = None
+    if len(policies) > 1:
+        comparison = {}
+        first = results[labels[0]]
+        for other in labels[1:]:
+            comparison[other] = {}
+            for s in (*splits,):
+                a, b = first[s], results[other][s]
+                comparison[other][s] = {
+                    "score_difference": intervals.paired_difference(a["score"], b["score"]).to_dict(),
+                    "success_mcnemar": intervals.mcnemar(a["success"], b["success"])}
+        path = out / "compare.png"
+        compare_plot(path, {n: summaries[n] for n in labels}, splits)
+        files["compare"] = str(path)
+    if cfg.videos:
+        s0 = splits[-1]
+        files["videos"] = write_videos(out / "videos", policies[0], env, cfg, sets[s0], keys[s0],
+                                       results[labels[0]][s0], steps, log)
+    doc = {
+        "manifest": manifest(cfg, policies, keys),
+        "config": cfg.to_dict(),
+        "summaries": summaries,
+        "comparison": comparison,
+        "sweep": sweep,
+        "files": files,
+        "episodes": {name: {s: {k: v.tolist() for k, v in r.items()} for s, r in by.items()}
+                     for name, by in results.items()},
+        "layouts": {s: {f: np.asarray(getattr(l, f)).tolist() for f in l._fields}
+                    for s, l in sets.items()},
+        "tables": report["tables"],
+    }
+    _atomic_text(out / "eval.json", json.dumps(doc, indent=1, sort_keys=True))
+    log("")
+    log(report["tables"])
+    log("")
+    for d in details:
+        log(d)
+    if comparison:
+        for other, by in comparison.items():
+            for s, c in by.items():
+                d = _est(c["score_difference"])
+                m = c["success_mcnemar"]
+                log(f"  {labels[0]} - {other} [{s}]: score {d.fmt()}; success McNemar "
+                    f"{m['a_only']} vs {m['b_only']} discordant, p = {m['p_value']:.3g}")
+    log(f"\nwrote {out / 'eval.json'}, " + ", ".join(
+        v if isinstance(v, str) else f"{len(v)} videos" for v in files.values()))
+    return doc
+
+
+def main(argv=None) -> int:
+    cfg = None
+    try:
+        cfg = parse_args(argv)
+        evaluate(cfg)
+    except ValueError as e:
+        print(f"jaxact.evaluate: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,239 @@
+"""Policies inside vmapped simulator episodes: N worlds, one jit, scored with the 0-4 rubric.
+
+```python
+from jaxact import policy, rollout
+import sims
+pol = policy.load("runs/quickstart", exec="chunk:10")
+env = sims.make("bottle_recovery", image_size=None)
+layouts = env.eval_layouts(0, 256, split="ood")
+ep = rollout.run(pol, env, layouts, jax.random.PRNGKey(0))    # an Episodes of (256, ...) arrays
+```
+
+Semantics (pinned by tests): world i resets with `jax.random.split(rng, N)[i]`; then every
+control step: observe -> policy -> `env.step`. The cameras render through the training path
+(`env.observe_as_trained`: kinematics from qpos, at the training data's image size, then the
+chain's resize inside the policy). An episode ends at its first stage 4 (as the paper's
+evaluators stopped) or at the timeout (`env.episode_length` control steps); an ended world is
+frozen, so divergence after a success cannot erase it.
+
+Structure: the time loop is outside the vmap over worlds, so the schedule of queries is plain
+control flow, not a per-world `lax.cond` (which under vmap runs both branches every step). A
+`while_loop` over query blocks (it stops once every world has ended) holds a `scan` over the K
+control steps of a block (K = 1 for `ensemble`, K for `chunk:K`): the policy and the cameras run
+once per block, the K inner steps only emit targets and step the physics.
+`latency_steps=L` delays each query's result by L control steps, as an asynchronous robot
+would: the chunk queried at step q is absorbed at q + L without its first L actions, and until
+then the robot executes what it had (or holds still at the episode's start).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple, Sequence
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from jaxact import execution
+from jaxact.policy import Policy, PolicyCore
+
+STAGES = 4
+
+
+class Episodes(NamedTuple):
+    """Per-world outcomes (leading axis: worlds)."""
+
+    score: jax.Array  # int32 0-4 (0 for a world whose physics diverged before its success)
+    success: jax.Array  # bool: score 4
+    stage_step: jax.Array  # (N, 4) int32: control steps until stage k+1 was first reached; -1 never
+    steps: jax.Array  # int32: control steps until the episode ended
+    upright_at_end: jax.Array  # bool: the bottle stands (within the rubric's tilt) at the end
+    clamps: jax.Array  # (N, D) int32: envelope clamps per joint
+    clamp_steps: jax.Array  # int32: control steps with at least one clamped joint
+    contact_steps: jax.Array  # int32: control steps with an arm link inside shelf geometry
+    upper_board_steps: jax.Array  # int32: ... inside the board above the bottle's level
+    max_contact_depth: jax.Array  # f32 (m): the deepest such penetration (<= 0: none)
+    diverged: jax.Array  # bool
+    queries: jax.Array  # int32: network queries made while the episode ran
+    final_qpos: jax.Array  # (N, nq)
+    trajectories: jax.Array  # (R, T, nq) qpos of the recorded worlds at every control step
+
+
+class _Track(NamedTuple):
+    done: jax.Array
+    steps: jax.Array
+    stage_step: jax.Array
+    clamp_steps: jax.Array
+    contact_steps: jax.Array
+    upper_board_steps: jax.Array
+    max_depth: jax.Array
+    queries: jax.Array
+    success_diverged: jax.Array  # a world that succeeded, then diverged: keep its success
+
+
+def _where_worlds(mask, new, old):
+    """Per-world select over a batched pytree (mask (N,))."""
+    def sel(n, o):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), n, o)
+    return jax.tree_util.tree_map(sel, new, old)
+
+
+def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: int,
+           contacts: bool, flat: bool):
+    mode = core.mode
+    k = mode.k
+    h = core.chunk
+    if latency >= h:
+        raise ValueError(f"latency_steps {latency} must be < the chunk length {h}")
+    n_blocks = -(-steps // k)
+    fifo_len = latency // k + 1  # chunks in flight: queried at most latency//k blocks ago
+    absorb_at = latency % k  # position in the block where the delayed chunk lands
+    rec = np.asarray(record, np.int32)
+
+    def observe(states):
+        return jax.vmap(lambda s: env.observe_as_trained(s, core.input_image_shape, core.cameras))(states)
+
+    def lowdim(states):
+        return {"state": jax.vmap(env.joint_state)(states)}
+
+    emit = jax.vmap(core.emit, in_axes=(None, 0, 0))
+    predict = jax.vmap(core.predict, in_axes=(None, 0, 0))
+    absorb = jax.vmap(lambda c, ch: execution.absorb(c, ch, mode, jnp, delay=latency))
+
+    def control_step(params, states, pcarry, track, t):
+        live = ~track.done
+        new_carry, action = emit(params, pcarry, lowdim(states))
+        new_states = jax.vmap(env.step)(states, action)
+        states = _where_worlds(live, new_states, states)
+        clamped = (new_carry["clamps"] != pcarry["clamps"]).any(-1)
+        pcarry = _where_worlds(live, new_carry, pcarry)
+        stage = jnp.where(states.diverged, 0, states.score.stage)
+        reached = (stage[:, None] >= jnp.arange(1, STAGES + 1)) & (track.stage_step < 0)
+        stage_step = jnp.where(reached & live[:, None], t + 1, track.stage_step)
+        ended = live & ((stage >= STAGES) | (t + 1 >= steps) | states.diverged)
+        if contacts:
+            c = jax.vmap(env.shelf_contacts)(states)
+            contact_steps = track.contact_steps + (live & c.any)
+            upper = track.upper_board_steps + (live & c.upper_board)
+            depth = jnp.where(live, jnp.maximum(track.max_depth, c.max_depth), track.max_depth)
+        else:
+            contact_steps, upper, depth = track.contact_steps, track.upper_board_steps, track.max_depth
+        track = track._replace(
+            done=track.done | ended, steps=jnp.where(live, t + 1, track.steps),
+            stage_step=stage_step, clamp_steps=track.clamp_steps + (live & clamped),
+            contact_steps=contact_steps, upper_board_steps=upper, max_depth=depth)
+        return states, pcarry, track
+
+    def block(params, carry, b):
+        states, pcarry, track, fifo, traj = carry
+        chunk = predict(params, pcarry, observe(states))
+        fifo = jnp.concatenate([fifo[1:], chunk[None]])
+        track = track._replace(queries=track.queries + ~track.done)
+
+        def inner(c, pos):
+            states, pcarry, track, fifo = c
+            t = b * k + pos
+            # The chunk queried latency steps ago lands now (real control flow: `pos` is not
+            # batched over worlds).
+            landing = (pos == absorb_at) & (b * k + pos >= latency)
+            pcarry = jax.lax.cond(landing, lambda pc: absorb(pc, fifo[0]), lambda pc: pc, pcarry)
+            states, pcarry, track = jax.lax.cond(
+                t < steps, lambda a: control_step(params, *a, t), lambda a: a,
+                (states, pcarry, track))
+            return (states, pcarry, track, fifo), states.data.qpos[rec]
+
+        (states, pcarry, track, fifo), qpos = jax.lax.scan(
+            inner, (states, pcarry, track, fifo), jnp.arange(k))
+        traj = jax.lax.dynamic_update_slice_in_dim(traj, jnp.swapaxes(qpos, 0, 1), b * k, axis=1)
+        return states, pcarry, track, fifo, traj
+
+    def rollout(params, keys, layouts):
+        n = keys.shape[0]
+        states = jax.vmap(env.reset)(keys, layouts)
+        pcarry = jax.vmap(core.init)(observe(states))
+        d = pcarry["acc"].shape[-1]
+        track = _Track(
+            done=jnp.zeros(n, bool), steps=jnp.zeros(n, jnp.int32),
+            stage_step=jnp.full((n, STAGES), -1, jnp.int32),
+            clamp_steps=jnp.zeros(n, jnp.int32), contact_steps=jnp.zeros(n, jnp.int32),
+            upper_board_steps=jnp.zeros(n, jnp.int32), max_depth=jnp.full(n, -jnp.inf),
+            queries=jnp.zeros(n, jnp.int32), success_diverged=jnp.zeros(n, bool))
+        fifo = jnp.zeros((fifo_len, n, h, d), jnp.float32)
+        nq = states.data.qpos.shape[-1]
+        traj = jnp.zeros((len(rec), n_blocks * k, nq), jnp.float32)
+        carry = (states, pcarry, track, fifo, traj)
+        if flat:  # every block, no early exit (the reference schedule for tests)
+            carry = jax.lax.fori_loop(0, n_blocks, lambda b, c: block(params, c, b), carry)
+        else:
+            def cond(bc):
+                b, c = bc
+                return (b < n_blocks) & ~jnp.all(c[2].done)
+            _, carry = jax.lax.while_loop(cond, lambda bc: (bc[0] + 1, block(params, bc[1], bc[0])),
+                                          (jnp.int32(0), carry))
+        states, pcarry, track, _, traj = carry
+        stage = jnp.where(states.diverged, 0, states.score.stage)
+        axis = jax.vmap(lambda s: s.data.xmat[env.bottle_body_id][:, 2])(states)
+        from sims import scoring  # the rubric's tilt threshold
+
+        upright = axis[:, 2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
+        return Episodes(
+            score=stage.astype(jnp.int32), success=stage >= STAGES, stage_step=track.stage_step,
+            steps=track.steps, upright_at_end=upright & ~states.diverged,
+            clamps=pcarry["clamps"], clamp_steps=track.clamp_steps,
+            contact_steps=track.contact_steps, upper_board_steps=track.upper_board_steps,
+            max_contact_depth=track.max_depth, diverged=states.diverged, queries=track.queries,
+            final_qpos=states.data.qpos, trajectories=traj[:, :steps])
+
+    return jax.jit(rollout)
+
+
+@functools.lru_cache(maxsize=16)
+def _compiled(core, env, steps, record, latency, contacts, flat):
+    return _build(core, env, steps, record, latency, contacts, flat)
+
+
+def reset_keys(rng, n: int) -> jax.Array:
+    """The reset key of each of n worlds: world i resets with split(rng, n)[i]."""
+    return jax.random.split(rng, n)
+
+
+def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Sequence[int] = (),
+        latency_steps: int = 0, contacts: bool = True, keys=None, flat: bool = False,
+        params=None) -> Episodes:
+    """Roll `policy` in one world per layout (a batched `Layout`), all inside one jit.
+
+    `steps` defaults to the env's timeout (`env.episode_length` control steps); `record`: world
+    indices whose qpos at every control step come back in `Episodes.trajectories` (replayable
+    into videos with `env.render_qpos`); `keys` overrides the reset keys (N, 2); `params`
+    another checkpoint's params for the same configuration (no recompilation).
+    """
+    n = int(jax.tree_util.tree_leaves(layouts)[0].shape[0])
+    steps = env.episode_length if steps is None else int(steps)
+    if steps < 1:
+        raise ValueError(f"rollout: steps must be >= 1, got {steps}")
+    record = tuple(int(i) for i in record)
+    bad = [i for i in record if not 0 <= i < n]
+    if bad:
+        raise ValueError(f"rollout: record indices {bad} out of range for {n} worlds")
+    if latency_steps < 0:
+        raise ValueError(f"rollout: latency_steps must be >= 0, got {latency_steps}")
+    keys = reset_keys(rng, n) if keys is None else keys
+    fn = _compiled(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat))
+    keys, layouts = _shard((keys, layouts), n)
+    return fn(policy.params if params is None else params, keys, layouts)
+
+
+def _shard(tree, n: int):
+    """Split the world axis over this host's devices when it divides evenly."""
+    devices = jax.local_devices()
+    if len(devices) == 1 or n % len(devices):
+        return tree
+    sharding = NamedSharding(Mesh(np.asarray(devices), ("worlds",)), P("worlds"))
+    return jax.device_put(tree, sharding)
+
+
+def to_numpy(ep: Episodes) -> dict[str, Any]:
+    return {k: np.asarray(v) for k, v in ep._asdict().items()}

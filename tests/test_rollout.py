@@ -1,0 +1,114 @@
+"""jaxact.rollout and jaxact.evaluate on CPU: a tiny real checkpoint in the real MJX simulator.
+
+Every test here shares ONE compiled rollout (4 worlds, chunk:4, 12 control steps, arm-shelf
+contacts on): a rollout compile costs minutes on a 2-core CPU.
+"""
+
+import json
+
+import jaxact  # noqa: F401
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxact import evaluate, intervals, policy as policy_lib, rollout
+
+N, STEPS, EXEC = 4, 12, "chunk:4"
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_checkpoint):
+    import sims
+
+    pol = policy_lib.load(tiny_checkpoint("eps"), exec=EXEC)
+    env = sims.make("bottle_recovery", image_size=None)
+    layouts = env.eval_layouts(0, N, split="id")
+    ep = rollout.run(pol, env, layouts, jax.random.PRNGKey(7), steps=STEPS)
+    return pol, env, layouts, jax.device_get(ep)
+
+
+def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
+    """World i resets with split(rng, N)[i], then obs -> policy -> env.step each control step;
+    Policy.act schedules queries with its own lax.cond (the one-level schedule), the rollout
+    with its scan over queries around a scan over K steps (the two-level one)."""
+    pol, env, layouts, ep = setup
+    i = 2
+    key = jax.random.split(jax.random.PRNGKey(7), N)[i]
+    lay = jax.tree_util.tree_map(lambda x: x[i], layouts)
+    state = jax.jit(env.reset)(key, lay)
+    observe = jax.jit(lambda s: env.observe_as_trained(s, pol.core.input_image_shape, pol.cameras))
+    step = jax.jit(env.step)
+    pol.reset()
+    for _ in range(STEPS):
+        state = step(state, pol.act(jax.device_get(observe(state))))
+    np.testing.assert_allclose(np.asarray(state.data.qpos), ep.final_qpos[i], atol=1e-4)
+    assert int(jnp.where(state.diverged, 0, state.score.stage)) == int(ep.score[i])
+    np.testing.assert_array_equal(pol.clamp_counts, ep.clamps[i])
+    assert ep.queries[i] == -(-STEPS // 4)  # chunk:4 -> a query every 4 steps
+    assert np.all(ep.steps == STEPS)  # nobody succeeds in 12 steps: the cut-off ends them
+
+
+def test_a_diverged_world_leaves_the_others_bit_identical(setup):
+    pol, env, layouts, ep = setup
+    bad = layouts._replace(bottle_pos=layouts.bottle_pos.at[1].set(jnp.nan))
+    ep2 = jax.device_get(rollout.run(pol, env, bad, jax.random.PRNGKey(7), steps=STEPS))
+    assert ep2.diverged[1] and ep2.score[1] == 0
+    others = [0, 2, 3]
+    np.testing.assert_array_equal(ep2.final_qpos[others], ep.final_qpos[others])
+    np.testing.assert_array_equal(ep2.score[others], ep.score[others])
+
+
+def test_record_arguments_are_checked(setup):
+    pol, env, layouts, _ = setup
+    with pytest.raises(ValueError, match="record indices \\[9\\] out of range"):
+        rollout.run(pol, env, layouts, jax.random.PRNGKey(0), steps=STEPS, record=(9,))
+    with pytest.raises(ValueError, match="latency_steps 8 must be < the chunk length 8"):
+        rollout.run(pol, env, layouts, jax.random.PRNGKey(0), steps=STEPS, latency_steps=8)
+
+
+def test_cluster_bootstrap_and_mcnemar_against_independent_formulas():
+    rng = np.random.default_rng(0)
+    x = rng.binomial(1, 0.3, 400).astype(float)
+    e = intervals.cluster_bootstrap(x, resamples=4000)
+    se = np.sqrt(x.mean() * (1 - x.mean()) / len(x))  # the normal approximation
+    assert abs((e.hi - e.lo) / 2 - 1.96 * se) < 0.15 * 1.96 * se
+    # clusters of identical repeats carry one layout's information, not four
+    xc = np.repeat(x[:100], 4)
+    wide = intervals.cluster_bootstrap(xc, clusters=np.repeat(np.arange(100), 4))
+    narrow = intervals.cluster_bootstrap(xc)
+    assert (wide.hi - wide.lo) > 1.6 * (narrow.hi - narrow.lo)
+    m = intervals.mcnemar([1, 1, 1, 1, 1, 0, 0], [0, 0, 0, 0, 0, 0, 1])
+    assert (m["a_only"], m["b_only"]) == (5, 1)
+    assert abs(m["p_value"] - 2 * (1 + 6) / 2 ** 6) < 1e-12  # exact two-sided binomial
+
+
+def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
+    pol, *_ = setup
+    out = tmp_path / "eval"
+    args = ["--checkpoint", pol.source, "--episodes", str(N), "--batch", str(N), "--steps",
+            str(STEPS), "--exec", EXEC, "--no-expert", "--no-progress", "--out", str(out)]
+    assert evaluate.main(args) == 0
+    text = capsys.readouterr().out
+    assert "Table I" in text and "Table II" in text and "(n=4)" in text
+    doc = json.loads((out / "eval.json").read_text())
+    assert doc["manifest"]["schema_version"] == evaluate.EVAL_SCHEMA
+    assert doc["manifest"]["policies"][0]["exec"] == EXEC
+    assert len(doc["manifest"]["reset_keys"]["id"]) == N
+    assert (out / "heatmap.png").stat().st_size > 1000
+    label = next(iter(doc["summaries"]))
+    assert doc["summaries"][label]["id"]["episodes"] == N
+    assert doc["summaries"][label]["total"]["episodes"] == 2 * N
+    # resumable: a rerun reuses the finished batches
+    parts = sorted(p.name for p in (out / "parts").glob("*.npz"))
+    assert parts == ["p0_id_0000.npz", "p0_ood_0000.npz"]
+    mtimes = [(out / "parts" / p).stat().st_mtime_ns for p in parts]
+    assert evaluate.main(args) == 0
+    assert [(out / "parts" / p).stat().st_mtime_ns for p in parts] == mtimes
+    # CLI mistakes: one line on stderr, exit 2
+    capsys.readouterr()
+    assert evaluate.main(["--checkpoint", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such run" in err[0]
+    assert evaluate.main(["--checkpoint", pol.source, "--exec", "sometimes"]) == 2
+    assert evaluate.main(["--checkpoint", pol.source, "--episodes", "0"]) == 2
