@@ -237,6 +237,7 @@ def test_sigkill_during_an_overwrite_leaves_the_old_or_the_new_dataset(tmp_path,
 # ====================================================================== SIGKILL: sims.collect
 
 
+@pytest.mark.slow
 def test_sigkill_during_sims_collect_keeps_the_previous_dataset_and_a_rerun_completes(tmp_path):
     """`python -m sims.collect --overwrite` over an existing dataset, killed once it is
     compiling (after 4 s of CPU: imports done): the old dataset is untouched and valid, nothing

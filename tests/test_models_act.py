@@ -1,6 +1,8 @@
 """ACT: shapes, the zero latent at inference, every decoder layer shaping the output, padding,
 and the loss terms against formulas computed independently in numpy."""
 
+import dataclasses
+
 import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
@@ -115,3 +117,75 @@ def test_loss_terms_match_numpy_formulas():
     loss, m = act_loss(jnp.asarray(pred), mu, logvar, {"actions": target, "action_mask": mask}, 10.0)
     np.testing.assert_allclose(loss, l1 + 10 * kl, rtol=1e-5)
     np.testing.assert_allclose(m["l1"], l1, rtol=1e-5)
+
+
+# ------------------------------------------------------------------ dropout > 0 (issue 18)
+CFG_DROP = dataclasses.replace(CFG, dropout=0.3)  # the same params as CFG: dropout has none
+
+
+@pytest.fixture(scope="module")
+def dropout_model(model):
+    params = model[0]
+    train = jax.jit(lambda p, b, d: ACT(CFG_DROP).apply(
+        {"params": p}, b, train=True, rngs={"dropout": d, "latent": jax.random.PRNGKey(2)}))
+    infer = jax.jit(lambda p, b, d: ACT(CFG_DROP).apply(
+        {"params": p}, b, train=False, rngs={"dropout": d}))
+    return params, train, infer
+
+
+def test_no_dropout_at_inference(model, dropout_model):
+    """With dropout 0.3, inference (train=False) ignores the dropout rng and equals the
+    dropout-free model bit for bit; training draws a different mask per rng."""
+    params, train, infer = dropout_model
+    b = _batch()
+    # rbg keys: threefry's dropout-mask kernels take minutes to compile on a loaded 2-core CPU.
+    k1, k2 = jax.random.key(11, impl="rbg"), jax.random.key(12, impl="rbg")
+    a1, a2 = infer(params, b, k1)[0], infer(params, b, k2)[0]
+    np.testing.assert_array_equal(a1, a2)
+    np.testing.assert_array_equal(a1, model[2](params, b)[0])  # CFG's inference, dropout 0.0
+    t1, t1_again, t2 = train(params, b, k1)[0], train(params, b, k1)[0], train(params, b, k2)[0]
+    np.testing.assert_array_equal(t1, t1_again)  # the same rng, the same mask
+    assert float(jnp.abs(t1 - t2).max()) > 1e-3  # another rng, another mask
+    # Dropout is really applied while training: it differs from the dropout-free forward pass
+    # with the same latent draw.
+    t0 = model[1](params, b)[0]
+    assert float(jnp.abs(t1 - t0).max()) > 1e-3
+
+
+# ------------------------------------------------------- the paper's 9 decoder layers (tiny)
+CFG_9 = ACTConfig(hidden=16, ff=32, heads=2, enc_layers=1, dec_layers=9, cvae_layers=1, latent=4,
+                  chunk=4, n_cameras=3, backbone="small_cnn", freeze_backbone=True, dropout=0.0)
+
+
+def _random_params(cfg, image_hw, seed=0):
+    """Params of `cfg` with random values, shaped by tracing ACT.init (no compile: a real init
+    of a 9-layer model costs ~20 s of XLA compile on a loaded 2-core CPU)."""
+    batch = {"images": jnp.zeros((1, cfg.n_cameras, *image_hw, 3), jnp.uint8),
+             "state": jnp.zeros((1, 10)), "ft": jnp.zeros((1, 6)),
+             "actions": jnp.zeros((1, cfg.chunk, 10)), "action_mask": jnp.ones((1, cfg.chunk), bool)}
+    shapes = jax.eval_shape(lambda: ACT(cfg).init(
+        {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1),
+         "latent": jax.random.PRNGKey(2)}, batch, train=True))["params"]
+    rng = np.random.default_rng(seed)
+
+    def fill(path, x):
+        noise = rng.standard_normal(x.shape).astype(np.float32)
+        return 1.0 + 0.1 * noise if path[-1].key == "scale" else 0.2 * noise  # norms near 1
+
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def test_nine_decoder_layers_run_and_every_one_shapes_the_output():
+    b = {k: (v[:, :, :16, :16] if k == "images" else v[:, :CFG_9.chunk] if k in (
+        "actions", "action_mask") else v) for k, v in _batch(5).items()}
+    params = _random_params(CFG_9, (16, 16))
+    assert sorted(k for k in params if k.startswith("dec_layer_")) == [
+        f"dec_layer_{i}" for i in range(9)]
+    infer = jax.jit(lambda p: ACT(CFG_9).apply({"params": p}, b, train=False)[0])
+    base = infer(params)
+    assert base.shape == (B, CFG_9.chunk, 10) and bool(jnp.isfinite(base).all())
+    rng = np.random.default_rng(1)
+    for i in range(9):  # the output is read after the last layer, and every layer shapes it
+        layer = jax.tree_util.tree_map(lambda x: x + 0.5 * rng.standard_normal(x.shape, np.float32),
+                                       params[f"dec_layer_{i}"])
+        assert float(jnp.abs(infer({**params, f"dec_layer_{i}": layer}) - base).max()) > 1e-4, i
