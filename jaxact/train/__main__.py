@@ -1,6 +1,8 @@
 """`python -m jaxact.train`: the training CLI (an entry point: the top layer, which may use the
 simulator). With no flags it is the CPU quickstart, the README's main job: it makes the small
-quickstart dataset with the embedded simulator if it is missing, then trains.
+quickstart dataset with the embedded simulator if it is missing, trains, evaluates the policy
+on a small ID + OOD sample of simulated episodes (Tables I and II with the scripted expert's row
+beside them) and exports it to a numpy-only policy file.
 
     python -m jaxact.train                          # the CPU quickstart on the simulator's data
     python -m jaxact.train --preset paper --dataset DIR --vit-weights dinov2-small.safetensors
@@ -56,10 +58,36 @@ def main(argv=None) -> int:
             cfg = dataclasses.replace(cfg, resume=True)
         ensure_quickstart_dataset(cfg)
         result = train.run(cfg)
+        if _is_main_job(dataclasses.replace(cfg, resume=False)) and result.status == "done":
+            finish_main_job(cfg)
     except ValueError as e:
         print(f"jaxact.train: {e}", file=sys.stderr)
         return 2
     return result.exit_code
+
+
+# The main job's evaluation: small enough for 2 CPU cores (each split's episodes run as one
+# batch; a rollout compiles in a few minutes there). 500 control steps = 10 s of simulated time,
+# the scripted task's nominal duration (the full timeout is 30 s).
+QUICKSTART_EVAL = dict(episodes=8, batch=8, exec="chunk:10", steps=500, split="all")
+
+
+def finish_main_job(cfg: TrainConfig, log=print) -> None:
+    """Evaluate the quickstart policy in the simulator and export it for the robot."""
+    from jaxact import evaluate, export
+
+    out = Path(cfg.out)
+    log(f"
+jaxact.train: evaluating {out} in the simulator "
+        f"({QUICKSTART_EVAL['episodes']} ID + {QUICKSTART_EVAL['episodes']} OOD episodes, "
+        f"{QUICKSTART_EVAL['exec']}, {QUICKSTART_EVAL['steps']} control steps each) ...")
+    evaluate.evaluate(evaluate.EvalConfig(checkpoint=str(out), out=str(out / "eval"),
+                                          **QUICKSTART_EVAL), log=log)
+    path = out / "policy.npz"
+    result = export.export(out, path, exec=QUICKSTART_EVAL["exec"])
+    log(f"jaxact.train: exported the policy to {path} ({result.bytes / 1e6:.2f} MB, numpy "
+        f"only; targets within {result.parity['targets_max_abs_diff']:.2g} of the JAX policy). "
+        f"Run it on the robot with jaxact.numpy_policy.NumpyPolicy.load('{path}')")
 
 
 if __name__ == "__main__":
