@@ -77,8 +77,7 @@ def finish_main_job(cfg: TrainConfig, log=print) -> None:
     from jaxact import evaluate, export
 
     out = Path(cfg.out)
-    log(f"
-jaxact.train: evaluating {out} in the simulator "
+    log(f"\njaxact.train: evaluating {out} in the simulator "
         f"({QUICKSTART_EVAL['episodes']} ID + {QUICKSTART_EVAL['episodes']} OOD episodes, "
         f"{QUICKSTART_EVAL['exec']}, {QUICKSTART_EVAL['steps']} control steps each) ...")
     evaluate.evaluate(evaluate.EvalConfig(checkpoint=str(out), out=str(out / "eval"),
