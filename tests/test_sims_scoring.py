@@ -1,13 +1,17 @@
-"""The rubric's stage logic (sims.scoring.update) on hand-made flag sequences."""
+"""The rubric's stage logic (sims.scoring.update) on hand-made flag sequences, and the timeout
+cut-off of a real (tiny-timeout) env."""
 
 import numpy as np
+import pytest
 
 import sims  # noqa: F401  (sets XLA flags before jax)
+import jax
 import jax.numpy as jnp
 
-from sims import scoring
+from sims import layouts, scoring
 
 SETTLE = 5
+B = 4  # worlds per batch: the batch size of tests/test_sims_env.py's reset (shared compile cache)
 
 
 def _flags(grasped=False, upright=False, on_shelf=False, released=False, at_rest=False):
@@ -63,8 +67,56 @@ def test_stage_never_decreases_and_freezes_when_not_live():
     assert _run([GRASP, GRASP_UP], live=False) == [0, 0]
 
 
-def test_timeout_is_scaled_from_the_paper():
-    # 5 min over a ~100 s mean teleoperated episode = ~3x; 3x the ~10 s sim task = 30 s.
-    assert scoring.PAPER_MEAN_EPISODE_S == 70 * 3600 / 2500
-    assert scoring.TIMEOUT_S == round(scoring.NOMINAL_TASK_S * 300 / scoring.PAPER_MEAN_EPISODE_S)
-    assert np.isclose(scoring.TIMEOUT_S, 30.0)
+@pytest.fixture(scope="module")
+def settled_standing_bottle():
+    """An env whose episodes time out after 5 control steps, and 4 copies of one world whose
+    bottle stands upright on its board, released (gripper open) and at rest."""
+    env = sims.make("bottle_recovery", image_size=None, timeout_s=0.1)
+    assert env.episode_length == 5
+    lay = layouts.make_layout(0, 1, 2, 0, 0.0, 0.0)
+    lay = jax.tree_util.tree_map(lambda x: jnp.repeat(x[None], B, 0), lay)
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    s = reset(jax.random.split(jax.random.PRNGKey(0), B), lay)
+    top = jax.vmap(layouts.board_top)(lay.environment, lay.level)
+    bq = env.bottle_qpos_id
+    q = s.data.qpos.at[:, bq + 2].set(top + env.bottle_half_height[lay.bottle_type] + 0.0005)
+    q = q.at[:, bq + 3:bq + 7].set(jnp.array([1.0, 0.0, 0.0, 0.0]))
+    s = s._replace(data=s.data.replace(qpos=q))
+    hold = jax.vmap(env.joint_state)(s)
+    for _ in range(25):  # settle (the episode has long timed out: nothing is scored)
+        s = step(s, hold)
+    assert (np.asarray(s.score.stage) == 0).all()
+    return env, step, s, hold
+
+
+def test_scoring_stops_at_the_timeout(settled_standing_bottle):
+    """Stage 4 needs `settle_steps` consecutive settled steps; with the count one step short of
+    it at t = episode_length - 1 the last live step completes it, one more step short it can
+    only complete after the cut-off (t < episode_length), which never counts."""
+    env, step, settled, hold = settled_standing_bottle
+    n, short = env.episode_length, env.settle_steps
+    # world: (first t, settled steps still missing for stage 4)
+    start_t = jnp.array([0, 0, -1, n], jnp.int32)
+    missing = jnp.array([n, n + 1, n + 1, 1], jnp.int32)
+    s = settled._replace(t=start_t, score=scoring.ScoreState(
+        jnp.full(B, 3, jnp.int32), (short - missing).astype(jnp.int32)))
+    stages, counts = [], []
+    for _ in range(n + 3):
+        s = step(s, hold)
+        stages.append(np.asarray(s.score.stage))
+        counts.append(np.asarray(s.score.settle_count))
+    stages, counts = np.stack(stages), np.stack(counts)
+    assert not np.asarray(s.diverged).any()
+    # World 0: n live steps, n settled steps missing: stage 4 on the last live step.
+    assert stages[:, 0].tolist() == [3] * (n - 1) + [4] * 4
+    # World 2 (one step further from its timeout) needs n + 1 and gets them: the bottle stays
+    # settled, so world 1's only difference is that its last step came after the cut-off.
+    assert stages[:, 2].tolist() == [3] * n + [4] * 3
+    # World 1 stops one short; after the timeout its count is frozen (neither counted on nor
+    # reset), and so is its stage.
+    assert (stages[:, 1] == 3).all()
+    assert counts[n - 1:, 1].tolist() == [short - 1] * 4
+    # World 3 starts timed out: nothing changes, not even by one step.
+    assert (stages[:, 3] == 3).all() and (counts[:, 3] == short - 1).all()
+    assert np.asarray(s.t).tolist() == (np.asarray(start_t) + n + 3).tolist()
+
