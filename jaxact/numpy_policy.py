@@ -110,9 +110,21 @@ def erf(x) -> np.ndarray:
     return 1.0 - erfc(x)
 
 
+# GELU runs over blocks this long: erfc is ~60 elementwise passes, which stay in the cache for
+# a block (2x faster than whole-array passes over ViT-S's 3 x 257 x 1536 activations here).
+_GELU_BLOCK = 1 << 15
+
+
 def gelu(x: np.ndarray) -> np.ndarray:
-    """Exact GELU as jax.nn.gelu(approximate=False): 0.5 x erfc(-x / sqrt 2), in float64."""
-    return (0.5 * x * erfc(-np.asarray(x, np.float64) * math.sqrt(0.5))).astype(x.dtype)
+    """Exact GELU as jax.nn.gelu(approximate=False): 0.5 x erfc(-x / sqrt 2), evaluated in
+    float64 and rounded to x's dtype."""
+    x = np.asarray(x)
+    flat = x.reshape(-1)
+    out = np.empty_like(flat)
+    for start in range(0, flat.size, _GELU_BLOCK):
+        v = flat[start:start + _GELU_BLOCK].astype(np.float64)
+        out[start:start + _GELU_BLOCK] = 0.5 * v * erfc(v * -math.sqrt(0.5))
+    return out.reshape(x.shape)
 
 
 def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -157,9 +169,10 @@ def group_norm(w: Weights, prefix: str, x: np.ndarray, groups: int,
     axes = (1, 2, 4)
     mean = g.mean(axes, keepdims=True)
     var = np.maximum((g * g).mean(axes, keepdims=True) - mean * mean, 0.0)
-    mean = np.broadcast_to(mean, g.shape).reshape(x.shape)
-    var = np.broadcast_to(var, g.shape).reshape(x.shape)
-    return _normalize(x, mean, var, _get(w, f"{prefix}/scale"), _get(w, f"{prefix}/bias"), eps)
+    # on the grouped view: the per-(sample, channel) factors stay small (no full-size copies)
+    scale = _get(w, f"{prefix}/scale").reshape(groups, c // groups)
+    bias = _get(w, f"{prefix}/bias").reshape(groups, c // groups)
+    return _normalize(g, mean, var, scale, bias, eps).reshape(x.shape)
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:

@@ -85,26 +85,33 @@ def test_the_npz_holds_the_policy_and_loads_without_pickle(exports):
     assert meta["source"]["step"] == jax_pol.step_number
 
 
-def test_cli_prints_size_and_parity_and_rejects_mistakes(tiny_checkpoint, tmp_path):
+def test_cli_prints_size_and_parity_and_rejects_mistakes(tiny_checkpoint, tmp_path, capsys):
     run = tiny_checkpoint("eps")
     out = tmp_path / "p.npz"
-    cmd = [sys.executable, "-m", "jaxact.export"]
-    done = subprocess.run(cmd + ["--checkpoint", str(run), "--out", str(out), "--exec", "chunk:4"],
+    done = subprocess.run([sys.executable, "-m", "jaxact.export", "--checkpoint", str(run),
+                           "--out", str(out), "--exec", "chunk:4"],
                           capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert done.returncode == 0, done.stderr
     assert f"wrote {out} (npz, " in done.stdout and " MB, step " in done.stdout
     assert "parity vs the JAX policy over 8 random observations" in done.stdout
     assert npp.NumpyPolicy.load(out).mode.name == "chunk:4"
     assert not list(tmp_path.glob(".*tmp*"))  # the temporary file was renamed away
-    for args, message in (
+    before = out.read_bytes()
+    for args, message in (  # in-process: the same main() as `python -m jaxact.export`
         (["--out", str(out)], "the following arguments are required: --checkpoint"),
         (["--checkpoint", str(tmp_path / "nope"), "--out", str(out)], "no such run"),
         (["--checkpoint", str(run), "--out", str(out), "--exec", "chunk:999"], "K must be in"),
+        (["--checkpoint", str(run), "--out", str(out), "--step", "7"], "no step 7"),
         (["--checkpoint", str(run), "--out", str(tmp_path / "no" / "p.npz")], "does not exist"),
     ):
-        bad = subprocess.run(cmd + args, capture_output=True, text=True, cwd=ROOT, timeout=600)
-        assert bad.returncode == 2, (args, bad.stderr)
-        assert message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        try:
+            code = ex.main(args)
+        except SystemExit as e:  # argparse's own usage errors
+            code = e.code
+        err = capsys.readouterr().err
+        assert code == 2, (args, err)
+        assert message in err and len(err.strip().splitlines()) == 1, err
+    assert out.read_bytes() == before  # a failed export leaves the old file alone
 
 
 NO_JAX = """
