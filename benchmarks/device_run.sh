@@ -88,6 +88,7 @@ item() {  # one benchmark entry; D is its output folder
             if [ -n "$prof" ]; then a+=(--steps 5 --warmup 1 --no-cache --profile /tmp/prof_$PHASE --profile-top 30)
             elif [ "$model$prec" = resnetbf16 ]; then a+=(--steps ${T15_LOSS_STEPS:-200} --warmup 3)
             else a+=(--steps ${T15_STEPS:-20} --warmup 3); fi
+            local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;
