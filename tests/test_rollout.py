@@ -112,3 +112,55 @@ def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     assert len(err) == 1 and "no such run" in err[0]
     assert evaluate.main(["--checkpoint", pol.source, "--exec", "sometimes"]) == 2
     assert evaluate.main(["--checkpoint", pol.source, "--episodes", "0"]) == 2
+
+
+def test_expert_actions_replayed_through_encode_decode_score_as_the_expert(tmp_path):
+    """The chain's round trip in closed loop: the expert's recorded actions, encoded and
+    normalized as training targets and then unnormalized and decoded against the *live* state
+    (as a policy's output is), drive the robot to the expert's score in every encoding."""
+    import sims
+    from sims import collect
+
+    import jaxact.datasets as jd
+    from jaxact import encodings
+    from jaxact.spec import GHOST
+
+    # The same shapes as tests/test_collect.py: its compiled expert rollout is reused.
+    kept, _ = collect.collect_episodes(1, ("A", "B"), seed=5, batch=4, image_size=0, progress=False)
+    ep = kept[0]
+    assert ep["meta"]["score"] == 4
+    jd.write_dataset(tmp_path / "one", [ep], GHOST, source=collect.SOURCE)
+    ds = jd.open_dataset(tmp_path / "one")
+    env = sims.make("bottle_recovery", image_size=None)
+    layout = collect.layout_from_arrays(ep["sim_episode"])
+    key = collect.episode_keys_for(5, ep["meta"]["episode_key"], 1)[0]
+    k_reset = collect.episode_keys(key)[0]
+    h = 8
+    actions = np.asarray(ep["action"], np.float32)
+    padded = jnp.asarray(np.concatenate([actions, np.repeat(actions[-1:], h, 0)]))
+    chains = [jd.BatchPipeline(ds, encoding=e, chunk=h, batch_size=2, threads=0).chain
+              for e in encodings.names()]
+
+    def round_trip(chain):
+        def f(chunk, s, s0):
+            return chain.decode_actions(chain.model_targets(chunk, s, s0, jnp), s, s0, jnp)[0]
+        return f
+
+    @jax.jit
+    def replay(which):
+        state = env.reset(k_reset, layout)
+        s0 = env.joint_state(state)
+
+        def body(state, t):
+            chunk = jax.lax.dynamic_slice_in_dim(padded, t, h)
+            s = env.joint_state(state)
+            a = jax.lax.switch(which, [round_trip(c) for c in chains], chunk, s, s0)
+            return env.step(state, a), jnp.abs(a - chunk[0]).max()
+
+        state, err = jax.lax.scan(body, state, jnp.arange(len(actions)))
+        return env.episode_score(state), err.max()
+
+    for i, name in enumerate(encodings.names()):
+        score, err = replay(i)
+        assert int(score) == 4, name
+        assert float(err) < 1e-5, (name, float(err))  # the round trip moves targets by ulps

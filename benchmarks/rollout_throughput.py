@@ -1,0 +1,166 @@
+"""Policy-in-the-loop throughput: control steps per second of `jaxact.rollout.run`.
+
+    python benchmarks/rollout_throughput.py --quick                      # CPU smoke
+    python benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 sim:ensemble \
+        --steps 100 --json out.json                                      # GPU
+
+Each config is PRESET:EXEC (quickstart | sim; ensemble | chunk:K) at 64x64 cameras, with a
+policy of that preset's architecture and random weights (throughput does not depend on what
+the weights learned; statistics and envelope come from a synthetic dataset's pipeline).
+Episodes never end early (untrained), so every world runs every step. Beside them, the same
+run times the env alone (no policy, no cameras) and the renderer alone at the same world
+count. The inference precision is the preset's (`--precision` overrides). A rollout compiles
+once per (config, world count); its compile time is reported separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+import jaxact  # noqa: E402,F401  (XLA flags before jax)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+IMAGE = 64
+
+
+def make_policy(preset: str, exec_mode: str, precision: str | None = None):
+    """A Policy of `preset`'s architecture with random weights, built without training."""
+    import jaxact.datasets as jd
+    from jaxact import policy as policy_lib
+    from jaxact.checkpoint import CHECKPOINT_SCHEMA
+    from jaxact.config import preset as make_preset
+    from jaxact.datasets.synthetic import make_episodes
+    from jaxact.models.act import init_params
+    from jaxact.spec import GHOST
+
+    kw = {"precision": precision} if precision else {}
+    cfg = make_preset(preset, **kw)
+    act_cfg = cfg.act_config(len(GHOST.cameras), GHOST.state_dim, GHOST.ft_dim, GHOST.action_dim)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "ds")
+        jd.write_dataset(path, make_episodes(4, length=(60, 80), image_shape=(IMAGE, IMAGE),
+                                             seed=0), GHOST, source="synthetic")
+        pipe = jd.BatchPipeline(jd.open_dataset(path), encoding=cfg.encoding, chunk=cfg.chunk,
+                                batch_size=2, threads=0)
+        meta = {"schema_version": CHECKPOINT_SCHEMA, "config": cfg.to_dict(),
+                "act_config": dataclasses.asdict(act_cfg), "image_shape": [IMAGE, IMAGE],
+                "data": pipe.meta()}
+    params = init_params(act_cfg, 0, (IMAGE, IMAGE))
+    return policy_lib.from_checkpoint(params, meta, exec_mode, 0, f"random {preset}")
+
+
+def _layouts(env, n: int):
+    return env.eval_layouts(0, n, split="id")
+
+
+def time_rollout(pol, env, n: int, steps: int, contacts: bool) -> dict:
+    from jaxact import rollout
+
+    lay = _layouts(env, n)
+    key = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    ep = jax.block_until_ready(rollout.run(pol, env, lay, key, steps=steps, contacts=contacts))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ep = jax.block_until_ready(rollout.run(pol, env, lay, jax.random.PRNGKey(1), steps=steps,
+                                           contacts=contacts))
+    run_s = time.perf_counter() - t0
+    done_early = int(np.sum(np.asarray(ep.steps) < steps))
+    return {"compile_and_first_s": first, "run_s": run_s,
+            "control_steps_per_s": n * steps / run_s, "queries_per_world": int(np.asarray(ep.queries)[0]),
+            "episodes_ended_early": done_early, "diverged": int(np.sum(np.asarray(ep.diverged)))}
+
+
+def time_env_only(env, n: int, steps: int) -> dict:
+    lay = _layouts(env, n)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+
+    @jax.jit
+    def run(keys, lay):
+        s = jax.vmap(env.reset)(keys, lay)
+        hold = jax.vmap(env.joint_state)(s)
+
+        def body(s, _):
+            return jax.vmap(env.step)(s, hold), None
+
+        return jax.lax.scan(body, s, None, length=steps)[0].data.qpos
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(keys, lay))
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(keys, lay))
+    dt = time.perf_counter() - t0
+    return {"compile_and_first_s": first, "run_s": dt, "control_steps_per_s": n * steps / dt}
+
+
+def time_render_only(env, n: int, repeats: int, cameras) -> dict:
+    lay = _layouts(env, n)
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    s = jax.jit(jax.vmap(env.reset))(keys, lay)
+    fn = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, (IMAGE, IMAGE), cameras)["images"]))
+    jax.block_until_ready(fn(s))
+    t0 = time.perf_counter()
+    for _ in range(repeats):
+        jax.block_until_ready(fn(s))
+    dt = (time.perf_counter() - t0) / repeats
+    return {"frames_per_s": n * len(cameras) / dt, "observations_per_s": n / dt}
+
+
+def main(argv=None) -> int:
+    import sims
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--worlds", type=int, nargs="+", default=[4096])
+    p.add_argument("--configs", nargs="+", default=["sim:chunk:10", "sim:ensemble"],
+                   help="PRESET:EXEC entries, e.g. sim:chunk:10 quickstart:ensemble")
+    p.add_argument("--steps", type=int, default=100, help="control steps per rollout")
+    p.add_argument("--precision", default=None, help="override the presets' precision")
+    p.add_argument("--no-contacts", action="store_true", help="skip the arm-shelf contact checks")
+    p.add_argument("--baselines", action="store_true", help="also time env-only and render-only")
+    p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    if a.quick:
+        a.worlds, a.steps, a.configs, a.baselines = [8], 10, ["quickstart:chunk:5"], True
+    env = sims.make("bottle_recovery", image_size=None)
+    rows = []
+    info = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
+            "jax": jax.__version__, "python": platform.python_version(), "image": IMAGE,
+            "steps": a.steps, "contacts": not a.no_contacts}
+    print(json.dumps(info))
+    for n in a.worlds:
+        if a.baselines:
+            r = {"config": "env only", "worlds": n, **time_env_only(env, n, a.steps)}
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+            r = {"config": "render only (3 cameras, training path)", "worlds": n,
+                 **time_render_only(env, n, 5, sims.env.GHOST.cameras)}
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+        for c in a.configs:
+            preset, exec_mode = c.split(":", 1)
+            pol = make_policy(preset, exec_mode, a.precision)
+            r = {"config": c, "worlds": n, "precision": pol.meta["config"]["precision"],
+                 **time_rollout(pol, env, n, a.steps, not a.no_contacts)}
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"info": info, "rows": rows}, f, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
