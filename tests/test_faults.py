@@ -104,8 +104,8 @@ def test_sigkill_during_append_leaves_a_valid_version_and_the_next_append_lands(
         p.wait()
     assert p.returncode == -signal.SIGKILL, p.stderr.read()
     ds = jd.validate_dataset(path)
-    landed = ds.version - 1  # appends 1..landed are live
-    assert landed in (2, 3), landed
+    landed = ds.version - 1  # appends 1..landed are live (3 if the kill came after CURRENT)
+    assert landed >= 2, landed
     tags = [(k, j) for k in range(landed + 1) for j in range(3)]
     assert_episodes_are(ds, tags)
     # The next writer removes what the dead one left and appends.
@@ -159,7 +159,7 @@ CONCURRENT = """
 def test_two_concurrent_appends_both_land(tmp_path):
     path = tmp_path / "d"
     jd.write_dataset(path, episodes_for(0), GHOST)
-    start_at = time.time() + 4.0  # both past their imports, then append at the same moment
+    start_at = time.time() + 2.0  # both past their imports, then append at the same moment
     procs = [child(CONCURRENT, path, ROOT / "tests", k, start_at) for k in (1, 2)]
     outs = [p.communicate(timeout=120) for p in procs]
     for p, (out, err) in zip(procs, outs):

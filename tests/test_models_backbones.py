@@ -166,3 +166,128 @@ def test_position_interpolation_keeps_cls_and_resamples_grid():
     expect = np.einsum("ij,jkd->ikd", B.bicubic_matrix(g, 2), grid)
     expect = np.einsum("kj,ijd->ikd", B.bicubic_matrix(g, 3), expect)
     np.testing.assert_allclose(out[0, 1:], expect.reshape(6, d), atol=1e-5)
+
+
+# ------------------------------------------- DINOv2 against an independent implementation
+@pytest.fixture(scope="module")
+def dinov2_scaled_file(tmp_path_factory):
+    """Random weights at trained-like scales (norm gains ~1, linear weights ~1/sqrt(fan-in),
+    layer scales 0.2-1), so that every block changes the tokens and a wrong piece shows."""
+    from safetensors.numpy import save_file
+
+    rng = np.random.default_rng(1)
+    tensors = {}
+    for k, shape in _hf_shapes().items():
+        if k.endswith(("norm1.weight", "norm2.weight", "layernorm.weight")):
+            t = 1.0 + 0.1 * rng.standard_normal(shape)
+        elif "lambda1" in k:
+            t = rng.uniform(0.2, 1.0, shape)
+        elif k.endswith("weight"):
+            t = rng.standard_normal(shape) / np.sqrt(np.prod(shape[1:]))
+        elif k.endswith(("cls_token", "position_embeddings")):
+            t = 0.5 * rng.standard_normal(shape)
+        else:  # biases, mask token
+            t = 0.1 * rng.standard_normal(shape)
+        tensors[k] = t.astype(np.float32)
+    path = tmp_path_factory.mktemp("dinov2_scaled") / "model.safetensors"
+    save_file(tensors, str(path))
+    return path
+
+
+@pytest.mark.parametrize("hw", [28, 224])
+def test_dinov2_matches_transformers_on_the_same_weights(tmp_path, dinov2_scaled_file,
+                                                         vit_reference, hw):
+    """Our ViT-S/14 and `transformers`' Dinov2Model (PyTorch, CPU), both loaded from the same
+    random HF-layout safetensors file, give the same patch tokens after the final norm. 224²
+    (16² patches) also checks the bicubic resampling of the 37² position grid."""
+    torch = pytest.importorskip("torch")  # the `crosscheck` extra
+    transformers = pytest.importorskip("transformers")
+    import shutil
+
+    path = dinov2_scaled_file
+    # facebook/dinov2-small's config, and the weights file as a local model directory: the
+    # library reads the published key layout itself (transformers 5 renames keys on load).
+    transformers.Dinov2Config(
+        hidden_size=384, num_hidden_layers=12, num_attention_heads=6, intermediate_size=1536,
+        patch_size=14, image_size=518, layer_norm_eps=1e-6, hidden_act="gelu", qkv_bias=True,
+        layerscale_value=1.0, use_swiglu_ffn=False, drop_path_rate=0.0).save_pretrained(tmp_path)
+    shutil.copy(path, tmp_path / "model.safetensors")
+    ref, info = transformers.Dinov2Model.from_pretrained(
+        str(tmp_path), local_files_only=True, output_loading_info=True)
+    ref = ref.float().eval()
+    assert not info["missing_keys"] and not info["mismatched_keys"], info
+
+    x = np.random.default_rng(hw).standard_normal((2, hw, hw, 3)).astype(np.float32)
+    with torch.no_grad():
+        want = ref(pixel_values=torch.from_numpy(x.transpose(0, 3, 1, 2))).last_hidden_state
+    g = hw // 14
+    want = want[:, 1:].numpy().reshape(2, g, g, 384)  # patch tokens, row-major like ours
+
+    params = B.load_dinov2_safetensors(str(path), vit_reference)
+    got = np.asarray(jax.jit(B.DinoV2().apply)({"params": params}, jnp.asarray(x)))
+    assert got.shape == want.shape
+    assert want.std() > 0.5  # O(1) tokens after the final norm: a comparison of substance
+    # float32 through 12 blocks in two libraries (XLA vs PyTorch kernels): measured max error
+    # 3.3e-6 (28²) and 4.3e-6 (224²) on tokens up to 4.5. The bound is ~12x that; the subtlest
+    # wrong piece tried, the tanh-approximate GELU instead of the exact one, is off by 7e-4.
+    err = np.abs(got - want)
+    assert err.max() < 5e-5, (err.max(), np.abs(want).max())
+
+
+# ------------------------------------ the paper preset's frozen vit_s14, trained end to end
+def test_paper_preset_frozen_vit_stays_bit_identical_while_the_rest_trains(dinov2_file):
+    """The paper preset (frozen DINOv2 ViT-S/14 from a weights file), shrunk where it does not
+    matter (28² images, hidden 32, a 2-layer transformer, chunk 8), trained 3 steps with the
+    real step function: every backbone parameter is bit-identical to the file's, every other
+    parameter moved (weight decay off, so a move is the gradient's doing)."""
+    from jaxact import config
+    from jaxact.models import ACT
+    from jaxact.train import make_train_step, step_key
+
+    path, tensors = dinov2_file
+    cfg = config.preset("paper", image_size=28, hidden=32, ff=64, heads=4, enc_layers=1,
+                        dec_layers=2, cvae_layers=1, chunk=8, batch_size=2, weight_decay=0.0,
+                        vit_weights=str(path))
+    assert cfg.backbone == "vit_s14" and cfg.freeze_backbone
+    act_cfg = config.TrainConfig.act_config(cfg, n_cameras=3)
+    step_fn, optimizer = make_train_step(*step_key(cfg, act_cfg))
+    # The state init_state builds (ACT params, the file's backbone, the optimizer's state),
+    # with the ACT part drawn in numpy from traced shapes: compiling the ViT's initialiser
+    # would double this test's time for values the file replaces anyway.
+    zeros = {"images": jnp.zeros((1, 3, 28, 28, 3), jnp.uint8), "state": jnp.zeros((1, 10)),
+             "ft": jnp.zeros((1, 6)), "actions": jnp.zeros((1, 8, 10)),
+             "action_mask": jnp.ones((1, 8), bool)}
+    shapes = jax.eval_shape(lambda: ACT(act_cfg).init(
+        {"params": jax.random.PRNGKey(0), "dropout": jax.random.PRNGKey(1),
+         "latent": jax.random.PRNGKey(2)}, zeros, train=True))["params"]
+    r = np.random.default_rng(0)
+    params = {k: jax.tree_util.tree_map(
+        lambda x: jnp.asarray(0.1 * r.standard_normal(x.shape), jnp.float32), v)
+        for k, v in shapes.items() if k != "backbone"}
+    params["backbone"] = B.load_dinov2_safetensors(str(path), shapes["backbone"])
+    state = {"step": jnp.zeros((), jnp.int32), "params": params,
+             "opt_state": optimizer(params).init(params)}
+    before = jax.tree_util.tree_map(np.array, state["params"])
+    np.testing.assert_array_equal(before["backbone"]["layer_0"]["fc1"]["kernel"],
+                                  tensors["encoder.layer.0.mlp.fc1.weight"].T)
+    for i in range(3):
+        batch = {"images": jnp.asarray(r.integers(0, 256, (2, 3, 28, 28, 3)), jnp.uint8),
+                 "state": jnp.asarray(r.standard_normal((2, 10)), jnp.float32),
+                 "ft": jnp.asarray(r.standard_normal((2, 6)), jnp.float32),
+                 "actions": jnp.asarray(r.standard_normal((2, 8, 10)), jnp.float32),
+                 "action_mask": jnp.ones((2, 8), bool)}
+        state, metrics = step_fn(state, batch, jax.random.PRNGKey(0), 1e-3)
+        assert bool(metrics["finite"])
+    after = jax.tree_util.tree_map(np.array, state["params"])
+    flat_b = jax.tree_util.tree_flatten_with_path(before)[0]
+    flat_a = dict(jax.tree_util.tree_flatten_with_path(after)[0])
+    frozen = moved = 0
+    for key, old in flat_b:
+        name = "/".join(str(getattr(k, "key", k)) for k in key)
+        if name.startswith("backbone/"):
+            np.testing.assert_array_equal(flat_a[key], old, err_msg=name)
+            frozen += 1
+        else:
+            assert not np.array_equal(flat_a[key], old), f"{name} did not train"
+            moved += 1
+    assert frozen == len(tensors) - 1 and moved > 20  # every file tensor but the mask token

@@ -19,8 +19,21 @@ from jaxact.datasets.format import (
     validate_dataset,
     write_dataset,
 )
-from jaxact.datasets.image_augment import AugmentConfig, augment_images
-from jaxact.datasets.pipeline import BatchPipeline, split_episodes, stats_from_meta
+
+# The batch pipeline and augmentation need jax; the format, validation, importers and the
+# `python -m jaxact.datasets` tools do not, so those names load on first use (1.8 s of jax
+# import saved for every tool that only reads or writes data).
+_LAZY = {"AugmentConfig": "image_augment", "augment_images": "image_augment",
+         "BatchPipeline": "pipeline", "split_episodes": "pipeline", "stats_from_meta": "pipeline"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"jaxact.datasets.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'jaxact.datasets' has no attribute {name!r}")
+
 
 __all__ = [
     "FORMAT_VERSION",
