@@ -200,6 +200,9 @@ def test_dinov2_matches_transformers_on_the_same_weights(tmp_path, dinov2_scaled
     """Our ViT-S/14 and `transformers`' Dinov2Model (PyTorch, CPU), both loaded from the same
     random HF-layout safetensors file, give the same patch tokens after the final norm. 224²
     (16² patches) also checks the bicubic resampling of the 37² position grid."""
+    import os
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")  # everything is local; never ask a hub
     torch = pytest.importorskip("torch")  # the `crosscheck` extra
     transformers = pytest.importorskip("transformers")
     import shutil
