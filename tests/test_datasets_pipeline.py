@@ -310,3 +310,64 @@ def test_render_fn_draws_images_from_sim_state_on_device(tmp_path):
         np.testing.assert_array_equal(b["images"][i], want)
     with pytest.raises(ValueError, match=r"render_fn returned \(16, 3, 12, 12, 3\) float32"):
         _pipe(ds, None, "eps", render_fn=lambda s: square_render(s).astype(jnp.float32))
+
+
+# ------------------------------------------------------------- every encoding (issue 18)
+def np_encode_every(name, s, s0, actions):
+    """Independent numpy statement of all four encodings (seed paper §III, plus statefree)."""
+    s_in, a_in = s.copy(), actions.copy()
+    if name == "abs":
+        pass
+    elif name == "eps":
+        s_in[..., RAILS] -= s0[..., RAILS]
+        a_in[..., RAILS] -= s0[..., None, RAILS]
+    elif name == "chunk":
+        s_in[..., RAILS] = 0
+        a_in[..., RAILS] -= s[..., None, RAILS]
+    elif name == "statefree":
+        s_in[...] = 0  # no proprioception at all
+        a_in[..., RAILS] -= s[..., None, RAILS]
+    else:
+        raise AssertionError(name)
+    return s_in, a_in
+
+
+@pytest.mark.parametrize("name", ["abs", "eps", "chunk", "statefree"])
+def test_batch_of_every_encoding_equals_numpy(name, dataset, split):
+    """Each encoding's batch, unnormalized with its own statistics, equals the numpy encoding of
+    the sampled frames; its statistics are those of the encoded training split. (statefree's
+    F/T input is left to its own test: what it should see is being decided separately.)"""
+    from jaxact import encodings
+
+    assert set(encodings.names()) == {"abs", "eps", "chunk", "statefree"}
+    pipe = _pipe(dataset, split[0], name)
+    st, mode = pipe.stats, pipe.norm_mode
+    # Statistics over the encoded training split, padding excluded.
+    states, actions, masks = [], [], []
+    for e in split[0]:
+        for t in range(int(dataset.episode_lengths[e])):
+            s, s0, _, act, mask, _ = _expected_sample(dataset, e, t)
+            s_in, a_in = np_encode_every(name, s, s0, act)
+            states.append(s_in), actions.append(a_in), masks.append(mask)
+    states, actions, masks = np.array(states), np.array(actions), np.array(masks)
+    np.testing.assert_allclose(st["state"].mean, states.mean(0), atol=1e-6)
+    np.testing.assert_allclose(st["action"].mean, actions[masks].mean(0), atol=1e-6)
+    np.testing.assert_allclose(st["action"].std, actions[masks].std(0), atol=1e-6)
+    b = jax.device_get(pipe.batch(4))
+    state = normalize.unnormalize(b["state"], st["state"], mode, xp=np)
+    acts = normalize.unnormalize(b["actions"], st["action"], mode, xp=np)
+    for i, (e, t) in enumerate(zip(b["episode_index"], b["frame_index"])):
+        s, s0, ft_want, act, mask, images = _expected_sample(dataset, e, t)
+        s_in, a_in = np_encode_every(name, s, s0, act)
+        np.testing.assert_allclose(state[i], s_in, atol=1e-5)
+        np.testing.assert_allclose(acts[i], a_in, atol=1e-5)
+        np.testing.assert_array_equal(b["action_mask"][i], mask)
+        np.testing.assert_array_equal(b["state_raw"][i], s)
+        np.testing.assert_array_equal(b["state0"][i], s0)
+        np.testing.assert_array_equal(b["images"][i, 1], images[GHOST.cameras[1]][t])
+        if name != "statefree":
+            ft = normalize.unnormalize(b["ft"][i], st["ft"], mode, xp=np)
+            np.testing.assert_allclose(ft, ft_want, atol=1e-4)
+    if name in ("chunk", "statefree"):  # the hidden state reaches the model as exactly zero
+        hidden = RAILS if name == "chunk" else slice(None)
+        assert np.all(np.asarray(b["state"])[:, hidden] == 0)

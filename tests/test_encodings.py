@@ -177,3 +177,47 @@ def test_non_rail_dims_pass_through_bit_for_bit_even_subnormals(name):
     np.testing.assert_array_equal(back[:, 1:], np.asarray(actions)[:, 1:])
     if name in ("abs", "eps"):
         np.testing.assert_array_equal(np.asarray(enc.encode_state(state, state))[1:], np.asarray(state)[1:])
+
+
+# ------------------------------------------- the real bound of decode(encode(a)) (issue 18)
+U32 = 2.0 ** -24  # float32 unit roundoff: fl(x) = x (1 + d), |d| <= u
+
+
+@pytest.mark.parametrize("name", ["eps", "chunk", "statefree"])
+def test_decode_error_is_two_roundings_and_zero_where_sterbenz_applies(name):
+    """decode(encode(a)) computes fl(fl(a - r) + r) in float32 (r: the rail reference, s_0 or
+    s_t). With d = fl(a - r) = (a - r)(1 + d1) and fl(d + r) = (d + r)(1 + d2), |di| <= u:
+        error = (a - r) d1 + (a + (a - r) d1) d2,   |error| <= (2u + u^2)(|a| + |r|).
+    It is exactly zero when a and r are within a factor 2 of each other (Sterbenz: a - r is then
+    exact, and d + r = a is representable). Values: rail positions over the sim's ranges (X
+    -0.25..3.85 m, Z 0..2 m) with targets near and far from the reference, crossing zero."""
+    rng = np.random.default_rng(7)
+    n, horizon = 4000, 8
+    lo, hi = np.array([-0.25, 0.0]), np.array([3.85, 2.0])
+    state0 = np.zeros((n, 10), np.float32)
+    state0[:, :2] = rng.uniform(lo, hi, (n, 2))
+    state = state0.copy()
+    state[:, :2] += rng.normal(0, 0.05, (n, 2))  # a few cm from the episode's start
+    actions = np.repeat(state[:, None], horizon, 1)
+    actions[..., :2] += rng.normal(0, 0.02, (n, horizon, 2)) * rng.choice([1, 30], (n, horizon, 1))
+    actions = actions.astype(np.float32)
+    state, state0 = state.astype(np.float32), state0.astype(np.float32)
+    enc = encodings.get(name, RAILS)
+    decoded = np.asarray(enc.decode_actions(enc.encode_actions(actions, state, state0, xp=np),
+                                            state, state0, xp=np))
+    a = actions[..., :2].astype(np.float64)
+    r = np.broadcast_to(np.asarray(enc.reference(state, state0, xp=np))[:, None, :2], a.shape)
+    r = r.astype(np.float64)
+    err = np.abs(decoded[..., :2].astype(np.float64) - a)
+    bound = (2 * U32 + U32**2) * (np.abs(a) + np.abs(r))
+    assert np.all(err <= bound), float((err / bound).max())
+    sterbenz = (a * r > 0) & (np.abs(r) / 2 <= np.abs(a)) & (np.abs(a) <= 2 * np.abs(r))
+    assert np.all(err[sterbenz] == 0)
+    # The inverse is not exact in general: some entries are off, by up to the bound's order.
+    assert (err > 0).any() and float((err / bound).max()) > 0.1
+    # The non-rail components are untouched, bit for bit.
+    np.testing.assert_array_equal(decoded[..., 2:], actions[..., 2:])
+    # The same through jax.numpy (XLA on the CPU keeps float32 rounding: no reassociation).
+    dec_j = np.asarray(enc.decode_actions(enc.encode_actions(jnp.asarray(actions), state, state0),
+                                          state, state0))
+    np.testing.assert_array_equal(dec_j, decoded)
