@@ -78,17 +78,20 @@ def _save_npy(path: Path, arrays: Sequence[np.ndarray], dtype, shape: tuple[int,
             h.update(b)
             return self.f.write(b)
 
-    with open(path, "wb") as f:
-        out = _Hashing(f)
-        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
-                  "shape": tuple(int(v) for v in shape)}
-        np.lib.format.write_array_header_1_0(out, header)
-        for a in arrays:
-            flat = np.ascontiguousarray(a, dtype=dtype).reshape(-1).view(np.uint8)
-            for s in range(0, flat.size, 1 << 22):
-                out.write(flat[s : s + (1 << 22)].data)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(path, "wb") as f:
+            out = _Hashing(f)
+            header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False,
+                      "shape": tuple(int(v) for v in shape)}
+            np.lib.format.write_array_header_1_0(out, header)
+            for a in arrays:
+                flat = np.ascontiguousarray(a, dtype=dtype).reshape(-1).view(np.uint8)
+                for s in range(0, flat.size, 1 << 22):
+                    out.write(flat[s : s + (1 << 22)].data)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:  # write() errors carry no file name: add it
+        raise OSError(e.errno, e.strerror or str(e), str(path)) from e
     return h.hexdigest()
 
 
