@@ -535,6 +535,8 @@ class NumpyPolicy:
                 magic = f.read(4)
         except FileNotFoundError:
             raise ValueError(f"{path}: no such file") from None
+        except OSError as e:  # a directory, no permission, ...
+            raise ValueError(f"{path}: cannot read a policy export from it ({e.strerror})") from None
         if magic == b"PK\x03\x04":  # a zip: the npz format
             weights, meta = read_npz(path)
             return cls.from_weights(weights, meta, str(path))

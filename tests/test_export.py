@@ -211,6 +211,8 @@ def test_damaged_tampered_foreign_and_newer_files_are_refused(exports, tmp_path)
         npp.NumpyPolicy.load(tmp_path / "pickled.npz")
     with pytest.raises(ValueError, match="no such file"):
         npp.NumpyPolicy.load(tmp_path / "missing.npz")
+    with pytest.raises(ValueError, match="cannot read a policy export from it"):
+        npp.NumpyPolicy.load(tmp_path)
 
 
 def test_bad_observations_get_clear_errors(exports, train_dataset):
