@@ -91,6 +91,12 @@ item() {  # one benchmark entry; D is its output folder
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
+  # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2
+  # cameras through the training path, arm-shelf contacts on); env-only and render-only beside.
+  rollout_sim)   run rollout_sim 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --baselines --json "$D/rollout_sim.json" ;;
+  rollout_ens)   run rollout_ens 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:ensemble --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_ens.json" ;;
+  rollout_more)  run rollout_more 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs quickstart:chunk:10 sim:chunk:50 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_more.json" ;;
+  rollout_scale) run rollout_scale 300 python3 benchmarks/rollout_throughput.py --worlds 1024 16384 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_scale.json" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.

@@ -212,7 +212,11 @@ def _expert_fn(env, steps: int):
     from sims import collect
 
     bot = collect.expert_for(env)
-    n_steps = min(bot.max_steps + collect.TAIL_STEPS, steps)
+    # The expert's whole budget (it is sized for the slowest operator style, within the timeout)
+    # whatever --steps the policy gets; the same length as sims.collect's rollouts, so a process
+    # that just collected data reuses that compiled rollout.
+    n_steps = min(bot.max_steps + collect.TAIL_STEPS, env.episode_length)
+    del steps
 
     def fn(layouts, keys):
         traj = collect.run_episodes(env, bot, keys, layouts, n_steps)
