@@ -69,7 +69,7 @@ class ResNet18(nn.Module):
     def __call__(self, x):
         x = nn.Conv(64, (7, 7), (2, 2), padding=3, use_bias=False, dtype=self.dtype, name="stem")(x)
         x = nn.relu(nn.GroupNorm(num_groups=32, dtype=self.dtype, name="stem_norm")(x))
-        x = nn.max_pool(x, (3, 3), (2, 2), padding="SAME")
+        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="SAME")
         for stage, width in enumerate((64, 128, 256, 512)):
             for block in range(2):
                 stride = 2 if stage > 0 and block == 0 else 1
