@@ -15,14 +15,14 @@ c.max_depth        # deepest penetration (m); <= 0: clear
 contacts.arm_parts(env).body_names   # the bodies behind c.bodies
 ```
 
-Arm = every drawn geom (groups 0-2) of the bodies from `link0` down to the fingers, tested in
-its own shape: capsules and spheres exactly (the minimum of the box's signed distance along the
-capsule's segment, a convex function, by ternary search; depth = how deep the deepest point
-reaches), boxes exactly (separating axes of two oriented boxes: the depth is the smallest
-overlap over the 15 axes), cylinders by separating axes with the cylinder's support function
-(rim-edge axes sampled every 7.5 deg: the overlap can be overestimated by < 0.1 mm for the
-4 cm wrist cylinder, a real overlap is never missed). Checked against MuJoCo C's
-`mj_geomDistance` and a brute-force support-function search (tests/test_sims_contacts.py).
+Arm = every drawn geom (groups 0-2) of the bodies from `link0` down to the fingers, each in its
+own shape, tested by separating axes with the shape's support function. Depth = the overlap
+along the best axis, i.e. the smallest translation that separates the two; <= 0: apart by at
+least that much. Exact for capsules and spheres (overlap and distance: every closest-feature
+direction is a candidate axis) and for boxes (overlap: the 15 axes); cylinders sample their
+rim-edge axes every 7.5 deg (overlap overestimated by < 0.1 mm for the 4 cm wrist cylinder; a
+real overlap is never missed). Checked against MuJoCo C's `mj_geomDistance`
+(tests/test_sims_contacts.py).
 Shelf = the drawn boards and side walls of every cabinet, as posed in `data` (the environment's
 geometry), classed as the bottle's level board, the board above it, or other.
 
@@ -44,7 +44,7 @@ import numpy as np
 from sims import world
 
 PENETRATION_TOL = 0.002  # m: shallower overlaps are not counted (soft contacts sink ~1 mm)
-_TERNARY_ITERS = 30  # (2/3)^30 of a <= 0.3 m segment: < 2 um
+_VERTEX_SIGNS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], np.float32)
 
 
 class ArmParts(NamedTuple):
@@ -52,6 +52,8 @@ class ArmParts(NamedTuple):
 
     body_names: tuple[str, ...]  # the arm bodies, in the order of ShelfContacts.bodies
     geom_body: np.ndarray  # (G,) index into body_names of each arm geom
+    geom_ids: np.ndarray  # (G,) the arm geoms (rows of `depths`)
+    geom_bound: np.ndarray  # (G,) radius of a sphere about each geom's centre that holds it
     capsule_geoms: np.ndarray  # (Gc,) geom ids of the capsules and spheres
     capsule_rows: np.ndarray  # (Gc,) their rows among the arm geoms
     capsule_half: np.ndarray  # (Gc,) segment half-length along the geom's z (0: sphere)
@@ -135,6 +137,8 @@ def arm_parts(env) -> ArmParts:
     return ArmParts(
         body_names=tuple(name(mujoco.mjtObj.mjOBJ_BODY, b) for b in arm_bodies),
         geom_body=np.asarray([body_index[int(m.geom_bodyid[g])] for g in geoms], np.int32),
+        geom_ids=np.asarray(geoms, np.int32),
+        geom_bound=np.asarray([_bound(int(m.geom_type[g]), m.geom_size[g]) for g in geoms], np.float32),
         capsule_geoms=f(caps, 0).astype(np.int32), capsule_rows=f(caps, 1).astype(np.int32),
         capsule_half=f(caps, 2).astype(np.float32), capsule_radius=f(caps, 3).astype(np.float32),
         box_geoms=f(boxes, 0).astype(np.int32), box_rows=f(boxes, 1).astype(np.int32),
@@ -146,28 +150,26 @@ def arm_parts(env) -> ArmParts:
     )
 
 
-def _box_sd(p, c, rot, half):
-    """Signed distance from point p to the box (centre c, rotation rot whose columns are the
-    box axes, half sizes half): negative inside."""
-    q = jnp.abs(rot.T @ (p - c)) - half
-    return jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2)) + jnp.minimum(q.max(), 0.0)
-
-
 def capsule_box_depth(a, b, radius, c, rot, half):
-    """Penetration of a capsule (segment a-b, radius) into a box (m): radius minus the box's
-    smallest signed distance along the segment, i.e. how deep the capsule's deepest point
-    reaches (<= 0: the distance between them, negated). The signed distance of a box is convex,
-    so its minimum along the segment is found by ternary search."""
-    f = lambda t: _box_sd(a + t * (b - a), c, rot, half)  # noqa: E731
+    """Overlap of a capsule (segment a-b, radius) and an oriented box by separating axes (m;
+    <= 0: their distance, negated). Axes: the box's faces, segment x box edges, the radial
+    directions from the segment to the box's vertices, and each endpoint's direction from its
+    closest point on the box: every closest-feature pair of a segment and a box, so the
+    distance is exact, and the overlap is the smallest translation that separates them."""
+    seg = b - a
+    half_len = 0.5 * jnp.linalg.norm(seg)
+    z = seg / jnp.maximum(2.0 * half_len, 1e-9)  # (0 for a sphere: those axes drop out)
+    verts = c + (_VERTEX_SIGNS * half) @ rot.T
+    rel = verts - a
+    radial = rel - (rel @ z)[:, None] * z
+    closest = lambda p: c + rot @ jnp.clip(rot.T @ (p - c), -half, half)  # noqa: E731
+    axes = jnp.concatenate([rot.T, jnp.cross(z, rot.T), radial,
+                            (a - closest(a))[None], (b - closest(b))[None]])
 
-    def shrink(_, bounds):
-        lo, hi = bounds
-        m1, m2 = lo + (hi - lo) / 3, hi - (hi - lo) / 3
-        left = f(m1) < f(m2)  # the minimum lies in [lo, m2]
-        return jnp.where(left, lo, m1), jnp.where(left, m2, hi)
+    def extent(u):
+        return half_len * jnp.abs(u @ z) + radius + _box_extent(u, rot, half)
 
-    lo, hi = jax.lax.fori_loop(0, _TERNARY_ITERS, shrink, (jnp.float32(0.0), jnp.float32(1.0)))
-    return radius - jnp.minimum(jnp.minimum(f(0.0), f(1.0)), f((lo + hi) / 2))
+    return _sat(axes, extent, c - 0.5 * (a + b))
 
 
 def _sat(axes, extent, offset):
@@ -191,7 +193,6 @@ def box_box_depth(c1, r1, h1, c2, r2, h2):
 
 
 _RIM_ANGLES = 24  # rim-edge axes every 7.5 deg: the overlap is overestimated by < r (1 - cos 3.75 deg)
-_VERTEX_SIGNS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], np.float32)
 
 
 def cylinder_box_depth(c1, r1, radius, half_len, c2, r2, h2):
@@ -220,29 +221,66 @@ def cylinder_box_depth(c1, r1, radius, half_len, c2, r2, h2):
     return _sat(axes, extent, c2 - c1)
 
 
-def _all_pairs(fn, n_part_args):
-    """fn(part args..., shelf args...) -> (n_parts, n_shelf) by two vmaps."""
+def _bound(geom_type: int, size) -> float:
+    G = mujoco.mjtGeom
+    if geom_type == G.mjGEOM_SPHERE:
+        return float(size[0])
+    if geom_type == G.mjGEOM_CAPSULE:
+        return float(size[0] + size[1])
+    if geom_type == G.mjGEOM_CYLINDER:
+        return float(np.hypot(size[0], size[1]))
+    return float(np.linalg.norm(size[:3]))  # box
+
+
+def _box_sd(p, c, rot, half):
+    """Signed distance from point p to a box (centre c, rotation rot, half sizes): < 0 inside."""
+    q = jnp.abs(rot.T @ (p - c)) - half
+    return jnp.sqrt(jnp.sum(jnp.maximum(q, 0.0) ** 2)) + jnp.minimum(q.max(), 0.0)
+
+
+def _pairs(fn, n_part_args):
+    """fn(part args..., shelf args...) over (n_parts, K) pairs: parts (n, ...), shelf (n, K, ...)."""
     inner = jax.vmap(fn, in_axes=(None,) * n_part_args + (0, 0, 0))
-    return jax.vmap(inner, in_axes=(0,) * n_part_args + (None, None, None))
+    return jax.vmap(inner)
+
+
+# Each arm geom is tested exactly against the CANDIDATES shelf boxes nearest to its bounding
+# sphere (a geom touches at most a board, a wall and the next board at once); for the others the
+# bounding sphere's clearance stands in (an upper bound on their depth, <= 0 unless more than
+# CANDIDATES boxes reach into the sphere). On CPU (64 worlds) 14 ms per call instead of 134 ms
+# for all pairs, ~1/5 of an env.step.
+CANDIDATES = 4
 
 
 def depths(env, data) -> jax.Array:
-    """(n_arm_geoms, n_shelf_geoms) penetration depth of each arm geom into each shelf box (m)."""
+    """(n_arm_geoms, n_shelf_geoms) overlap of each arm geom with each shelf box (m; <= 0: apart
+    by at least that much): exact for the CANDIDATES boxes nearest to each geom, a bounding-sphere
+    bound for the rest."""
     p = arm_parts(env)
     xpos, xmat = data.geom_xpos, data.geom_xmat.reshape(-1, 3, 3)
-    shelf = (xpos[p.shelf_geoms], xmat[p.shelf_geoms], jnp.asarray(p.shelf_half))
+    sc, sr, sh = xpos[p.shelf_geoms], xmat[p.shelf_geoms], jnp.asarray(p.shelf_half)
+    centre = xpos[p.geom_ids]
+    sphere_sd = jax.vmap(jax.vmap(_box_sd, (None, 0, 0, 0)), (0, None, None, None))(centre, sc, sr, sh)
+    bound = sphere_sd - jnp.asarray(p.geom_bound)[:, None]  # (G, S): clearance of the bounding sphere
+    _, near = jax.lax.top_k(-bound, min(CANDIDATES, len(p.shelf_geoms)))  # (G, K)
+
+    def shelf(rows):
+        k = near[rows]
+        return sc[k], sr[k], sh[k]
+
     half_axis = xmat[p.capsule_geoms][:, :, 2] * jnp.asarray(p.capsule_half)[:, None]
-    centre = xpos[p.capsule_geoms]
-    cap = _all_pairs(capsule_box_depth, 3)(centre - half_axis, centre + half_axis,
-                                           jnp.asarray(p.capsule_radius), *shelf)
-    box = _all_pairs(box_box_depth, 3)(xpos[p.box_geoms], xmat[p.box_geoms],
-                                       jnp.asarray(p.box_half), *shelf)
-    cyl = _all_pairs(cylinder_box_depth, 4)(xpos[p.cylinder_geoms], xmat[p.cylinder_geoms],
-                                            jnp.asarray(p.cylinder_radius),
-                                            jnp.asarray(p.cylinder_half), *shelf)
-    out = jnp.zeros((len(p.geom_body), len(p.shelf_geoms)))
-    out = out.at[p.capsule_rows].set(cap).at[p.box_rows].set(box)
-    return out.at[p.cylinder_rows].set(cyl)
+    cc = xpos[p.capsule_geoms]
+    cap = _pairs(capsule_box_depth, 3)(cc - half_axis, cc + half_axis, jnp.asarray(p.capsule_radius),
+                                       *shelf(p.capsule_rows))
+    box = _pairs(box_box_depth, 3)(xpos[p.box_geoms], xmat[p.box_geoms], jnp.asarray(p.box_half),
+                                   *shelf(p.box_rows))
+    cyl = _pairs(cylinder_box_depth, 4)(xpos[p.cylinder_geoms], xmat[p.cylinder_geoms],
+                                        jnp.asarray(p.cylinder_radius), jnp.asarray(p.cylinder_half),
+                                        *shelf(p.cylinder_rows))
+    out = -bound
+    for rows, value in ((p.capsule_rows, cap), (p.box_rows, box), (p.cylinder_rows, cyl)):
+        out = out.at[np.asarray(rows)[:, None], near[rows]].set(value)
+    return out
 
 
 def shelf_contacts(env, data, layout, tol: float = PENETRATION_TOL) -> ShelfContacts:

@@ -70,15 +70,19 @@ def _mujoco_depths(env, layout, qpos):
 
 def _check_against_mujoco(ours, ref, arm_rows_exact):
     """Overlap flags agree everywhere; depths agree where MuJoCo reports a shallow overlap
-    (< 1 cm: for a capsule piercing a board, depth here is its deepest point's, not the
-    translation that would free it), and we never report more clearance than there is."""
+    (< 1 cm: for a capsule piercing a board MuJoCo's depth is less than the translation that
+    separates them, which is ours), and we never report more clearance than there is (box and
+    cylinder distances are separating-axis lower bounds); capsule distances are exact."""
     valid = ~np.isnan(ref)
     assert ((ours > TOL) == (ref > TOL))[valid].all()
     shallow = valid & (ref > 0) & (ref < 0.01)
     np.testing.assert_allclose(ours[shallow], ref[shallow], atol=3e-4)
     apart = valid & (ref < 0) & (ref > -0.4)  # (mj_geomDistance stops at distmax 0.5)
     assert (ours[apart] >= ref[apart] - 1e-5).all()
-    exact = apart & arm_rows_exact[None, :, None]  # capsules and spheres: the exact distance
+    # Capsules and spheres: the exact distance to the boxes near them (farther boxes are only
+    # bounded: contacts.CANDIDATES).
+    exact = apart & (ref > -0.05) & arm_rows_exact[None, :, None]
+    assert exact.any()
     np.testing.assert_allclose(ours[exact], ref[exact], atol=1e-4)
 
 
@@ -188,10 +192,10 @@ def test_expert_frames_agree_with_mujoco(env, at_qpos, expert_run):
     _check_against_mujoco(np.asarray(d), _mujoco_depths(env, lay_i, q), _rows_exact(env))
 
 
-@pytest.mark.xfail(strict=True, reason=(
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
     "the expert's forearm and wrist (links 4-7) pass through the board above the bottle's level "
-    "while it grasps top-down (elbow above that board; up to 5.5 cm deep; 4 of 4 episodes), "
-    "which the physics allows because the links are visual only"))
+    "from the approach to the way home (elbow above that board; overlap up to 7.4 cm; 4 of 4 "
+    "episodes), which the physics allows because the links are visual only"))
 def test_successful_expert_episodes_keep_the_arm_out_of_the_shelf(env, at_qpos, expert_run):
     traj, lay, ok, lengths = expert_run
     n, steps = traj.qpos.shape[:2]
