@@ -171,7 +171,9 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
     chunks = []
     starts = list(range(0, n, batch))
     bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)
-    compiled = False
+    # The compile is its own phase: shown once per rollout function (splits of the same size
+    # share it), and not counted in the progress bar's rate.
+    compiled = getattr(fn, "compiled", False)
     for i, lo in enumerate(starts):
         path = parts / f"{name}_{i:04d}.npz"
         hi = min(lo + batch, n)
@@ -186,9 +188,11 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
             out = {k: np.asarray(v)[: hi - lo] for k, v in out.items()}
             if not compiled:
                 log(f"{bar_desc}: compiled and ran the first batch in {time.perf_counter() - t0:.1f} s")
+                bar.reset(total=n)
+                bar.update(lo)
             _atomic_save(path, out)
             chunks.append(out)
-        compiled = True
+        compiled = fn.compiled = True
         bar.update(hi - lo)
     bar.close()
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}

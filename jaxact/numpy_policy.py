@@ -615,45 +615,10 @@ class NumpyPolicy:
         self._carry = None
 
     def check_obs(self, obs: Mapping[str, Any]) -> dict:
-        """The observation as float32 / uint8 arrays, or a clear error for what is wrong."""
-        spec = self.spec
-        if not isinstance(obs, Mapping):
-            raise ValueError(f"policy: an observation is a dict with 'state', 'ft', 'images'; "
-                             f"got {type(obs).__name__}")
-        need = ["state", "images"] + (["ft"] if spec.has_ft else [])
-        missing = [k for k in need if k not in obs]
-        if missing:
-            raise ValueError(f"policy: observation lacks {missing} (expected keys {need})")
-        out: dict[str, Any] = {}
-        for key, dim, what in (("state", spec.state_dim, "joints " + ", ".join(spec.joint_names)),
-                               ("ft", spec.ft_dim, "force + torque")):
-            if key not in need:
-                out[key] = np.zeros((0,), np.float32)
-                continue
-            a = np.asarray(obs[key])
-            if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
-                raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array ({what}), "
-                                 f"got {a.dtype} {a.shape}")
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
-            out[key] = a.astype(np.float32)
-        imgs = obs["images"]
-        if not isinstance(imgs, Mapping):
-            raise ValueError(f"policy: obs['images'] must map camera names to images, got "
-                             f"{type(imgs).__name__}")
-        absent = [c for c in self.cameras if c not in imgs]
-        if absent:
-            raise ValueError(f"policy: obs['images'] lacks cameras {absent} (the policy was "
-                             f"trained on {list(self.cameras)}; got {sorted(imgs)})")
-        want = (*self.input_image_shape, 3)
-        for c in self.cameras:
-            a = np.asarray(imgs[c])
-            if a.dtype != np.uint8:
-                raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
-            if a.shape != want:
-                raise ValueError(f"policy: obs['images'][{c!r}] must be {want} (the training "
-                                 f"data's image size), got {a.shape}")
-        out["images"] = np.stack([np.asarray(imgs[c]) for c in self.cameras])
+        """The observation as float32 / uint8 arrays (cameras stacked in the policy's order),
+        or a clear error for what is wrong (`jaxact.transforms.check_observation`)."""
+        out = transforms.check_observation(obs, self.spec, self.cameras, self.input_image_shape)
+        out["images"] = np.stack([out["images"][c] for c in self.cameras])
         return out
 
     def model_inputs(self, carry: Mapping[str, Any], obs: Mapping[str, Any]) -> dict:

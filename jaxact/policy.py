@@ -201,46 +201,8 @@ class Policy:
 
     def check_obs(self, obs: Mapping[str, Any]) -> dict:
         """The observation as arrays, or a clear error for what is missing or malformed."""
-        spec, core = self.core.spec, self.core
-        if not isinstance(obs, Mapping):
-            raise ValueError(f"policy: an observation is a dict with 'state', 'ft', 'images'; got "
-                             f"{type(obs).__name__}")
-        need = ["state", "images"] + (["ft"] if spec.has_ft else [])
-        missing = [k for k in need if k not in obs]
-        if missing:
-            raise ValueError(f"policy: observation lacks {missing} (expected keys {need})")
-        out = {}
-        for key, dim in (("state", spec.state_dim), ("ft", spec.ft_dim)):
-            if key not in need:
-                continue
-            a = np.asarray(obs[key])
-            if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
-                raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array "
-                                 f"({'joints ' + ', '.join(spec.joint_names) if key == 'state' else 'force + torque'}), "
-                                 f"got {a.dtype} {a.shape}")
-            if not np.all(np.isfinite(a)):
-                raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
-            out[key] = a.astype(np.float32)
-        imgs = obs["images"]
-        if not isinstance(imgs, Mapping):
-            raise ValueError(f"policy: obs['images'] must map camera names to images, got "
-                             f"{type(imgs).__name__}")
-        absent = [c for c in core.cameras if c not in imgs]
-        if absent:
-            raise ValueError(f"policy: obs['images'] lacks cameras {absent} (the policy was "
-                             f"trained on {list(core.cameras)}; got {sorted(imgs)})")
-        want = (*core.input_image_shape, 3)
-        images = {}
-        for c in core.cameras:
-            a = np.asarray(imgs[c])
-            if a.dtype != np.uint8:
-                raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
-            if a.shape != want:
-                raise ValueError(f"policy: obs['images'][{c!r}] must be {want} (the training "
-                                 f"data's image size), got {a.shape}")
-            images[c] = a
-        out["images"] = images
-        return out
+        return transforms.check_observation(obs, self.core.spec, self.core.cameras,
+                                            self.core.input_image_shape)
 
     def act(self, obs: Mapping[str, Any]) -> np.ndarray:
         """The (D,) absolute joint targets for this observation of the current episode."""

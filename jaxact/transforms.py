@@ -17,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -211,3 +211,52 @@ class Chain:
         decoded with the reference of the step it was predicted at (`state`, `state0`)."""
         encoded = normalize.unnormalize(actions_n, self._stats("action"), self.norm_mode, xp)
         return self.encoding.decode_actions(encoded, state, state0, xp)
+
+
+# ---------------------------------------------------------------------------- observations
+
+def check_observation(obs: Any, spec: RobotSpec, cameras: Sequence[str],
+                      image_shape: tuple[int, int]) -> dict[str, Any]:
+    """One world's observation {"state", "ft", "images": {camera: uint8 (H, W, 3)}} as float32 /
+    uint8 numpy arrays, or a clear error naming what is missing or malformed. Both policies (JAX
+    and numpy) check what they are fed with this."""
+    if not isinstance(obs, Mapping):
+        raise ValueError(f"policy: an observation is a dict with 'state', 'ft', 'images'; got "
+                         f"{type(obs).__name__}")
+    need = ["state", "images"] + (["ft"] if spec.has_ft else [])
+    missing = [k for k in need if k not in obs]
+    if missing:
+        raise ValueError(f"policy: observation lacks {missing} (expected keys {need})")
+    out: dict[str, Any] = {}
+    for key, dim, what in (("state", spec.state_dim, "joints " + ", ".join(spec.joint_names)),
+                           ("ft", spec.ft_dim, "force + torque")):
+        if key not in need:
+            out[key] = np.zeros((0,), np.float32)
+            continue
+        a = np.asarray(obs[key])
+        if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
+            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array ({what}), "
+                             f"got {a.dtype} {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
+        out[key] = a.astype(np.float32)
+    imgs = obs["images"]
+    if not isinstance(imgs, Mapping):
+        raise ValueError(f"policy: obs['images'] must map camera names to images, got "
+                         f"{type(imgs).__name__}")
+    absent = [c for c in cameras if c not in imgs]
+    if absent:
+        raise ValueError(f"policy: obs['images'] lacks cameras {absent} (the policy was trained "
+                         f"on {list(cameras)}; got {sorted(imgs)})")
+    want = (*image_shape, 3)
+    images = {}
+    for c in cameras:
+        a = np.asarray(imgs[c])
+        if a.dtype != np.uint8:
+            raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
+        if a.shape != want:
+            raise ValueError(f"policy: obs['images'][{c!r}] must be {want} (the training data's "
+                             f"image size), got {a.shape}")
+        images[c] = a
+    out["images"] = images
+    return out
