@@ -382,7 +382,7 @@ def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None
                         ha="center", va="center", fontsize=6, color="w")
     ax.set_xlabel("carriage start X (m)")
     ax.set_ylabel("carriage start Z (m)")
-    ax.set_title(title)
+    ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="mean score (0-4); numbers: episodes")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
