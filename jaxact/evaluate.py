@@ -94,10 +94,9 @@ class EvalConfig:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
-    import argparse
+    from jaxact.config import OneLineParser
 
-    p = argparse.ArgumentParser(prog="python -m jaxact.evaluate",
-                                description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="python -m jaxact.evaluate", description=__doc__.split("\n\n")[0])
     add_dataclass_flags(p, EvalConfig, EvalConfig(), "default")
     return EvalConfig(**vars(p.parse_args(argv)))
 
@@ -228,6 +227,12 @@ def _expert_fn(env, steps: int):
         return {"score": score, "success": score >= 4, "diverged": np.asarray(traj.diverged)}
 
     return fn
+
+
+# Public names for the top layer's other users (jaxact.feedback scores its probe layouts with
+# them: resumable atomic parts, the rollout's per-episode fields).
+run_batches = _run_batches
+policy_fn = _policy_fn
 
 
 # ------------------------------------------------------------------------------ summaries
