@@ -39,6 +39,12 @@ class TrainConfig:
     steps: int = _f(2000, "total optimizer steps")
     batch_size: int = _f(16, "GLOBAL batch size, split over every device of every process")
     resume: bool = _f(False, "continue from the latest complete checkpoint in --out")
+    init_from: str = _f("", "start from the weights of this checkpoint (a run directory: its "
+                        "newest intact step, or RUN/checkpoints/STEP): weights only, a fresh "
+                        "optimizer and learning-rate schedule from step 0")
+    feedback_rounds: int = _f(0, "CLI only: after training, run this many rounds of "
+                              "`python -m jaxact.feedback` on the run (evaluate -> add expert "
+                              "demonstrations where it fails -> train on); 0 = off")
     precision: str = _f("fp32", "fp32 (true FP32 matmuls/convs: precision 'highest'), tf32 (FP32 "
                         "storage, TF32 matmuls/convs on NVIDIA GPUs: XLA's default; FP32 on CPU) "
                         "or bf16 (bf16 compute, fp32 params/optimizer)",
@@ -91,6 +97,7 @@ class TrainConfig:
             (self.warmup >= 0 and self.decay_steps >= 1, "warmup >= 0 and decay_steps >= 1"),
             (self.ckpt_every >= 1 and self.ckpt_keep >= 1, "ckpt_every and ckpt_keep must be >= 1"),
             (self.log_every >= 1, "log_every must be >= 1"),
+            (self.feedback_rounds >= 0, "feedback_rounds must be >= 0"),
             (not self.cache_backbone_features or self.freeze_backbone,
              "--cache-backbone-features needs --freeze-backbone (trained features change)"),
             (not self.cache_backbone_features or self.augment_shift == 0,
@@ -154,6 +161,13 @@ def preset(name: str, **overrides) -> TrainConfig:
     return TrainConfig(**{**PRESETS[name], "preset": name, **overrides})
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with CLI mistakes reported as one line on stderr (exit 2), no usage dump."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def add_dataclass_flags(p: argparse.ArgumentParser, cls, defaults, default_label: str) -> None:
     """One --flag per field of the dataclass `cls` (its metadata: help, choices); flags not
     given are left out of the namespace (argparse.SUPPRESS), so the caller fills them from a
@@ -173,14 +187,16 @@ def add_dataclass_flags(p: argparse.ArgumentParser, cls, defaults, default_label
             kw["metavar"] = f.name.upper()
         if "choices" in f.metadata:
             kw["choices"] = f.metadata["choices"]
+            kw.pop("metavar", None)  # --help then lists the allowed values
         p.add_argument(flag, **kw)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = OneLineParser(
         prog="python -m jaxact.train",
         description="Train an ACT policy. With no flags: the CPU quickstart on the embedded "
-        "simulator's dataset. A --preset fills every field; other flags override it.",
+        "simulator's dataset. A --preset fills every field (the defaults shown below are the "
+        "quickstart preset's; --preset sim or paper fills others); other flags override it.",
     )
     add_dataclass_flags(p, TrainConfig, TrainConfig(), "quickstart")
     return p

@@ -7,6 +7,7 @@ beside them) and exports it to a numpy-only policy file.
     python -m jaxact.train                          # the CPU quickstart on the simulator's data
     python -m jaxact.train --preset paper --dataset DIR --vit-weights dinov2-small.safetensors
     python -m jaxact.train --out runs/x --resume    # continue exactly where runs/x stopped
+    python -m jaxact.train --feedback-rounds 2      # then 2 rounds of python -m jaxact.feedback
 
 Only the default quickstart dataset path is ever generated: any other --dataset that does not
 exist is an error (a mistyped path must not start a simulation).
@@ -25,7 +26,8 @@ QUICKSTART = TrainConfig()  # the dataclass defaults are the quickstart
 
 
 def _is_main_job(cfg: TrainConfig) -> bool:
-    return cfg == QUICKSTART
+    # --feedback-rounds K only adds feedback rounds after it.
+    return dataclasses.replace(cfg, feedback_rounds=0) == QUICKSTART
 
 
 def _has_checkpoints(out: str) -> list[int]:
@@ -47,8 +49,8 @@ def ensure_quickstart_dataset(cfg: TrainConfig, log=print) -> None:
 def main(argv=None) -> int:
     from jaxact import train
 
-    cfg = parse_args(argv)
     try:
+        cfg = parse_args(argv)
         if _is_main_job(cfg) and _has_checkpoints(cfg.out):
             # The README's main job is safe to run again: it continues (or finds finished) the
             # run it made before instead of refusing.
@@ -60,6 +62,12 @@ def main(argv=None) -> int:
         result = train.run(cfg)
         if _is_main_job(dataclasses.replace(cfg, resume=False)) and result.status == "done":
             finish_main_job(cfg)
+        if cfg.feedback_rounds and result.status == "done":
+            # The shortcut for `python -m jaxact.feedback --run OUT --rounds K` (its defaults).
+            from jaxact import feedback
+
+            feedback.run(feedback.FeedbackConfig(run=cfg.out, rounds=cfg.feedback_rounds,
+                                                 progress=cfg.progress))
     except ValueError as e:
         print(f"jaxact.train: {e}", file=sys.stderr)
         return 2
