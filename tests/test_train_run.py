@@ -262,3 +262,137 @@ def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, 
     a, b = _losses(uninterrupted[0]), _losses(tmp_path / "cached")
     for step in range(3):
         np.testing.assert_allclose(b[step], a[step], rtol=1e-5, err_msg=f"step {step}")
+
+
+# ================================================== resume / --init-from on a grown dataset
+
+def test_split_is_stable_under_appends(train_dataset, tmp_path):
+    """split_episodes(previous=...): the old episodes keep their side, appended ones train."""
+    from jaxact.datasets.synthetic import make_episodes
+
+    data = tmp_path / "d"
+    shutil.copytree(train_dataset, data)
+    tr, va = jd.split_episodes(jd.open_dataset(data), 0.3, seed=4)
+    jd.append_episodes(data, make_episodes(3, length=(20, 30), image_shape=(32, 32), seed=9))
+    ds = jd.open_dataset(data)
+    tr2, va2 = jd.split_episodes(ds, previous={"num_episodes": 8, "train": tr.tolist()})
+    assert va2.tolist() == va.tolist() and tr2.tolist() == tr.tolist() + [8, 9, 10]
+    with pytest.raises(ValueError, match="covered 12 episodes but .* has 11"):
+        jd.split_episodes(ds, previous={"num_episodes": 12, "train": tr.tolist()})
+
+
+@pytest.fixture(scope="module")
+def grown(base_cfg, tmp_path_factory):
+    """A 3-step run on a copy of the training dataset; then 2 episodes appended to the copy."""
+    from jaxact.datasets.synthetic import make_episodes
+
+    base = tmp_path_factory.mktemp("grown")
+    data = base / "data"
+    shutil.copytree(base_cfg.dataset, data)
+    cfg = dataclasses.replace(base_cfg, dataset=str(data), out=str(base / "run"), steps=3)
+    assert run(cfg, log=lambda *a: None).status == "done"
+    _, meta3 = checkpoint.load(base / "run", step=3)
+    jd.append_episodes(data, make_episodes(2, length=(20, 30), image_shape=(32, 32), seed=7))
+    return cfg, meta3
+
+
+def _eps_state_mean(ds, episodes) -> np.ndarray:
+    """Mean of the eps-encoded state over every frame of `episodes` (rails minus s0)."""
+    enc = []
+    for i in episodes:
+        s = np.asarray(ds.episode(i)["state"], np.float64)
+        e = s.copy()
+        e[:, list(GHOST.rail_dims)] -= s[0, list(GHOST.rail_dims)]
+        enc.append(e)
+    return np.concatenate(enc).mean(0)
+
+
+def test_resume_after_an_append_trains_the_new_episodes_with_new_statistics(grown, tmp_path):
+    cfg, meta3 = grown
+    run_dir = tmp_path / "run"
+    shutil.copytree(cfg.out, run_dir)
+    messages = []
+    result = run(dataclasses.replace(cfg, out=str(run_dir), steps=5, resume=True),
+                 log=messages.append)
+    assert (result.status, result.start_step, result.end_step) == ("done", 3, 5)
+    text = "\n".join(messages)
+    assert "grew from 8 to 10 episodes (version 1 -> 2)" in text, text
+    assert "statistics recomputed" in text
+    assert len(_losses(run_dir)) == 5  # 3 steps logged before, 2 after the resume
+    _, meta5 = checkpoint.load(run_dir, step=5)
+    old, new = meta3["data"]["dataset"], meta5["data"]["dataset"]
+    # The old episodes keep their side; the appended ones (8, 9) are trained on.
+    assert new["episodes"] == sorted(old["episodes"] + [8, 9])
+    assert new["split"]["val_episodes"] == old["split"]["val_episodes"] == sorted(
+        set(range(8)) - set(old["episodes"]))
+    assert (new["version"], new["total_episodes"], old["total_episodes"]) == (2, 10, 8)
+    assert new["split"]["rule"].startswith("stable-under-appends")
+    # The recorded statistics are those of the grown training split (checked against numpy),
+    # and differ from the checkpoint's.
+    ds = jd.open_dataset(cfg.dataset)
+    got = np.asarray(json.loads(meta5["data"]["stats"])["state"]["mean"])
+    np.testing.assert_allclose(got, _eps_state_mean(ds, new["episodes"]), rtol=1e-5, atol=1e-6)
+    was = np.asarray(json.loads(meta3["data"]["stats"])["state"]["mean"])
+    np.testing.assert_allclose(was, _eps_state_mean(ds, old["episodes"]), rtol=1e-5, atol=1e-6)
+    assert not np.allclose(got, was)
+
+
+def test_resume_refuses_another_or_a_rewritten_dataset_and_accepts_a_moved_copy(grown, tmp_path):
+    from jaxact.datasets.synthetic import make_episodes
+
+    cfg, _ = grown
+    run_dir = tmp_path / "run"
+    shutil.copytree(cfg.out, run_dir)
+    resume = dataclasses.replace(cfg, out=str(run_dir), steps=4, resume=True)
+    other = tmp_path / "other"
+    jd.write_dataset(other, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=3), GHOST)
+    with pytest.raises(ValueError, match="is not the dataset the checkpoint was trained on"):
+        run(dataclasses.replace(resume, dataset=str(other)))
+    moved = tmp_path / "moved"
+    shutil.copytree(cfg.dataset, moved)
+    jd.write_dataset(moved, make_episodes(10, length=(20, 30), image_shape=(32, 32), seed=4),
+                     GHOST, overwrite=True)  # rewritten in place: other parts
+    with pytest.raises(ValueError, match="differs from the checkpoint's part p000001"):
+        run(dataclasses.replace(resume, dataset=str(moved)))
+    shutil.rmtree(moved)
+    shutil.copytree(cfg.dataset, moved)  # the same data elsewhere: allowed, and said
+    messages = []
+    result = run(dataclasses.replace(resume, dataset=str(moved)), log=messages.append)
+    assert result.start_step == 3 and result.end_step == 4
+    assert any("the checkpoint recorded it at" in m and "same parts" in m for m in messages)
+
+
+def _adam_counts(state) -> list[int]:
+    return [int(np.asarray(leaf)) for path, leaf in
+            jax.tree_util.tree_flatten_with_path(state["opt_state"])[0]
+            if "count" in jax.tree_util.keystr(path)]
+
+
+def test_init_from_takes_the_weights_only_and_keeps_the_split(grown, tmp_path):
+    cfg, meta3 = grown
+    messages = []
+    # warm-up 2: lr(0) = 0, so after one step the weights are exactly the loaded ones.
+    out = tmp_path / "init"
+    result = run(dataclasses.replace(cfg, out=str(out), steps=1, warmup=2, init_from=cfg.out),
+                 log=messages.append)
+    assert (result.start_step, result.end_step) == (0, 1)
+    assert any(m.startswith("--init-from: weights of") for m in messages), messages
+    ck = checkpoint.Checkpointer(out)
+    _, state, meta1 = ck.restore_latest()
+    ck.close()
+    ck = checkpoint.Checkpointer(cfg.out)
+    _, src, _ = ck.restore_latest()
+    ck.close()
+    for a, b in zip(jax.tree_util.tree_leaves(state["params"]),
+                    jax.tree_util.tree_leaves(src["params"])):
+        np.testing.assert_array_equal(a, b)
+    # A fresh optimizer: Adam's step count restarted (1 step here, 3 in the source run).
+    assert set(_adam_counts(state)) == {1} and set(_adam_counts(src)) == {3}
+    assert meta1["init_from"]["step"] == 3 and meta1["init_from"]["path"].endswith("checkpoints/3")
+    # The split of the source run, with the appended episodes on the training side.
+    assert meta1["data"]["dataset"]["episodes"] == sorted(
+        meta3["data"]["dataset"]["episodes"] + [8, 9])
+    # Another model configuration is refused clearly and leaves nothing behind.
+    with pytest.raises(ValueError, match="its model does not match this configuration"):
+        run(dataclasses.replace(cfg, out=str(tmp_path / "wide"), hidden=64, init_from=cfg.out))
+    assert not (tmp_path / "wide").exists()

@@ -35,13 +35,36 @@ from jaxact.datasets.image_augment import AugmentConfig, augment_images
 STATS_KEYS = ("state", "ft", "action")
 
 
-def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0):
+# How split_episodes assigns episodes; recorded with every checkpoint's dataset record.
+SPLIT_RULE = ("stable-under-appends/1: a seeded permutation (seed, val_fraction) of the episodes "
+              "present when the split was first made; episodes appended since go to training")
+
+
+def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previous=None):
     """Episode-wise split: (train_ids, val_ids), sorted int arrays; no episode is in both.
 
     At least one episode goes to validation when val_fraction > 0 and there are two or more
     episodes, and at least one always stays in training.
+
+    Stable under appends (`SPLIT_RULE`): `previous` = {"num_episodes": N, "train": ids} is the
+    split made on an earlier version of this dataset (its first N episodes); those episodes
+    keep their side and the episodes appended since (N and up) all go to training, so a grown
+    dataset never turns trained-on data into validation data, nor new data into validation.
     """
     n = ds.num_episodes
+    if previous is not None:
+        base = int(previous["num_episodes"])
+        train = np.asarray(previous["train"], np.int64).reshape(-1)
+        if not 1 <= base <= n:
+            raise ValueError(f"split_episodes: the previous split covered {base} episodes but "
+                             f"{ds.root} has {n} (expected an append: at least as many)")
+        if train.size == 0 or train.min() < 0 or train.max() >= base or (
+                len(np.unique(train)) != train.size):
+            raise ValueError(f"split_episodes: the previous split's training ids must be distinct "
+                             f"episodes in [0, {base}), got {train[:5].tolist()}...")
+        val = np.setdiff1d(np.arange(base), train)
+        train = np.concatenate([np.sort(train), np.arange(base, n)])
+        return train.astype(np.int64), val.astype(np.int64)
     if not 0 <= val_fraction < 1:
         raise ValueError(f"split_episodes: val_fraction must be in [0, 1), got {val_fraction}")
     if n == 0:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import math
 import os
@@ -209,23 +210,120 @@ class RunResult:
 
 # Fields that may change between a run and its --resume; everything else must match.
 RESUMABLE_CHANGES = {"steps", "resume", "progress", "log_every", "ckpt_every", "ckpt_keep",
-                     "val_every", "out", "dataset"}
+                     "val_every", "out", "dataset", "feedback_rounds"}
 
 
-def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
+# ------------------------------------------------------------------ datasets that grow
+def dataset_fingerprint(ds) -> list[dict]:
+    """What identifies the data of one dataset version: its parts in order, each by name, size
+    and a digest of the per-file sha256 record meta.json keeps (None for parts written before
+    checksums existed). An append adds parts after these; a rewrite or compaction replaces
+    them."""
+    out = []
+    for p in ds.meta["parts"]:
+        sha = p.get("sha256")
+        digest = (hashlib.sha256(json.dumps(sha, sort_keys=True).encode()).hexdigest()
+                  if sha else None)
+        out.append({"name": p["name"], "num_frames": int(p["num_frames"]),
+                    "num_episodes": int(p["num_episodes"]), "sha256": digest})
+    return out
+
+
+def continuation(recorded: dict, ds, what: str) -> tuple[int, str]:
+    """How dataset `ds` relates to the one a checkpoint recorded (`meta["data"]["dataset"]`):
+    (episodes appended since, a note for the log). ValueError for anything but the same data
+    or an append to it (another dataset, a rewritten or compacted one)."""
+    was = f"version {recorded.get('version')} of {recorded.get('path')}"
+    parts = recorded.get("parts")
+    if parts is None:  # written before checkpoints fingerprinted their dataset
+        if ds.version == recorded.get("version"):
+            return 0, ""
+        raise ValueError(
+            f"{what}: the checkpoint was trained on {was} and records no part fingerprints (it "
+            f"predates the append check), so version {ds.version} of {ds.root} cannot be told "
+            f"apart from another dataset; start a new run from its weights with --init-from")
+    now = dataset_fingerprint(ds)
+    if now[:len(parts)] != parts:
+        if len(now) < len(parts):
+            reason = f"it has {len(now)} parts, the checkpoint's data had {len(parts)}"
+        else:
+            i = next(i for i, (a, b) in enumerate(zip(now, parts)) if a != b)
+            reason = (f"its part {now[i]['name']} differs from the checkpoint's part "
+                      f"{parts[i]['name']} (another dataset, or one rewritten or compacted since)")
+        raise ValueError(
+            f"{what}: {ds.root} (version {ds.version}) is not the dataset the checkpoint was "
+            f"trained on ({was}): {reason}. Only the same dataset, or appends to it, may "
+            f"continue a run; --init-from starts a new run from its weights on any dataset")
+    total = int(recorded["total_episodes"])
+    note = ""
+    here, there = str(ds.root.absolute()), recorded.get("abs_path", recorded.get("path"))
+    if there is not None and here != there:
+        note = f" (the checkpoint recorded it at {there}; same parts)"
+    return ds.num_episodes - total, note
+
+
+def _stats_shift(old: dict, new: dict) -> str:
+    """The largest change of a mean, in units of the old spread, per statistics key."""
+    out = []
+    for k in new:
+        if k in old:
+            d = np.abs(np.asarray(new[k].mean) - np.asarray(old[k].mean))
+            out.append(f"{k} {float(np.max(d / np.maximum(old[k].std, old[k].floor))):.3g}")
+    return ", ".join(out)
+
+
+def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict | None = None):
+    """(dataset, train pipeline, validation pipeline or None, the split's record).
+
+    The split (`jaxact.datasets.split_episodes`, stable under appends): a fresh run splits the
+    dataset; --resume keeps the checkpoint's split, and episodes appended since it was written
+    join the training side (the statistics are then recomputed over the grown training split);
+    --init-from inherits the split of the checkpoint it starts from when the dataset is that
+    checkpoint's (or an append to it), and splits afresh otherwise.
+    """
     import jaxact.datasets as jd
+    from jaxact.datasets.pipeline import SPLIT_RULE
 
     path = Path(cfg.dataset)
     if not path.exists():
         raise ValueError(f"--dataset {path}: no such directory")
     ds = jd.open_dataset(path)
+    stats = None
+    split = {"rule": SPLIT_RULE, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
+             "base_episodes": ds.num_episodes}
+    origin = None
     if resume_meta is not None:
-        data = resume_meta["data"]
-        train_ids = np.asarray(data["dataset"]["episodes"], np.int64)
-        stats = data["stats"]
+        rec = resume_meta["data"]["dataset"]
+        appended, note = continuation(rec, ds, "--resume")
+        prev_train = np.asarray(rec["episodes"], np.int64)
+        split = rec.get("split", split)
+        if appended == 0:  # exactly the data the checkpoint saw: its split and its statistics
+            train_ids, stats = prev_train, resume_meta["data"]["stats"]
+        else:
+            train_ids, _ = jd.split_episodes(ds, previous={"num_episodes": rec["total_episodes"],
+                                                           "train": prev_train})
+            origin = (f"--resume: {path} grew from {rec['total_episodes']} to {ds.num_episodes} "
+                      f"episodes (version {rec['version']} -> {ds.version}){note}: the "
+                      f"{appended} appended episodes join the training split, the old episodes "
+                      f"keep their side")
+        if note and appended == 0:
+            log(f"--resume: dataset {path}{note}")
+    elif init_meta is not None:
+        rec = init_meta["data"]["dataset"]
+        try:
+            appended, note = continuation(rec, ds, "--init-from")
+        except ValueError as e:
+            train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
+            log(f"--init-from: the checkpoint's split does not apply ({e}); split {path} afresh")
+        else:
+            train_ids, _ = jd.split_episodes(ds, previous={"num_episodes": rec["total_episodes"],
+                                                           "train": rec["episodes"]})
+            split = rec.get("split", split)
+            origin = (f"--init-from: {path} is the checkpoint's dataset{note} with {appended} "
+                      f"episodes appended (version {rec['version']} -> {ds.version}): its split "
+                      f"is kept, the appended episodes train")
     else:
         train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
-        stats = None
     all_ids = np.arange(ds.num_episodes)
     val_ids = np.setdiff1d(all_ids, train_ids)
     augment = {"shift": cfg.augment_shift} if cfg.augment_shift else None
@@ -238,12 +336,21 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log):
                             seed=cfg.seed, stats=stats, render_fn=render)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
+    if origin is not None:
+        old = (resume_meta or init_meta)["data"]["stats"]
+        shift = _stats_shift(jd.stats_from_meta({"stats": old}), pipe.stats)
+        log(f"{origin}; {len(train_ids)} training, {len(val_ids)} validation episodes. "
+            f"Normalization statistics recomputed over the training split (largest mean shift "
+            f"in old standard deviations: {shift}); the next checkpoint records them")
     val = None
     if val_ids.size and cfg.val_every:
         val = jd.BatchPipeline(ds, episodes=val_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                                batch_size=cfg.batch_size, norm_mode=cfg.norm_mode,
                                seed=cfg.seed + 1, stats=pipe.stats, render_fn=render)
-    return ds, pipe, val
+    record = {"abs_path": str(ds.root.absolute()), "total_episodes": int(ds.num_episodes),
+              "parts": dataset_fingerprint(ds),
+              "split": {**split, "val_episodes": val_ids.tolist()}}
+    return ds, pipe, val, record
 
 
 def _render_fn(ds, path):
@@ -286,8 +393,10 @@ def step_key(cfg: TrainConfig, act_cfg: ACTConfig) -> tuple:
 
 
 def _check_resume_config(saved: dict, cfg: TrainConfig) -> None:
-    diff = {k: (saved.get(k), v) for k, v in cfg.to_dict().items()
-            if k not in RESUMABLE_CHANGES and saved.get(k) != v}
+    # A field the checkpoint predates counts as its default (what that run effectively used).
+    defaults = TrainConfig().to_dict()
+    diff = {k: (saved.get(k, defaults[k]), v) for k, v in cfg.to_dict().items()
+            if k not in RESUMABLE_CHANGES and saved.get(k, defaults[k]) != v}
     if diff:
         raise ValueError("--resume with a config that differs from the checkpoint's in "
                          + ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items()))
@@ -343,7 +452,11 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             restored_meta = ckpt.latest_readable_meta()
             if restored_meta is not None:
                 _check_resume_config(restored_meta["config"], cfg)
-        ds, pipe, val_pipe = _open_data(cfg, restored_meta, log)
+        init = None
+        if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
+            init = load_init(cfg.init_from)
+        ds, pipe, val_pipe, data_record = _open_data(
+            cfg, restored_meta, log, init_meta=None if init is None else init["meta"])
     except ValueError:
         if created and primary:
             shutil.rmtree(out, ignore_errors=True)
@@ -354,7 +467,15 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     mesh = Mesh(np.asarray(jax.devices()), ("data",))
     feed = Feeder(mesh, cfg.batch_size)
 
-    state = init_state(cfg, act_cfg, image_shape, log)
+    try:
+        state = init_state(cfg, act_cfg, image_shape, log)
+        if init is not None:
+            state = {**state, "params": _init_params_from(init, state["params"])}
+    except ValueError:
+        ckpt.close()
+        if created and primary:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     state = jax.device_put(state, feed.replicated)
     start = 0
     if cfg.resume:
@@ -366,6 +487,10 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         else:
             start, state, _ = got
             log(f"resumed from {ckpt.step_dir(start)} (step {start})")
+    if init is not None and start == 0:
+        log(f"--init-from: weights of {init['path']} (step {init['step']}); fresh optimizer "
+            f"state and learning-rate schedule from step 0 (warm-up {cfg.warmup} steps to "
+            f"{cfg.lr:g}, cosine to {cfg.lr_end:g} over {cfg.decay_steps})")
     last_ckpt = start if start else None
 
     meta = {
@@ -376,6 +501,12 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         "data": pipe.meta(),
         "jaxact_version": jaxact.__version__,
     }
+    meta["data"]["dataset"].update(data_record)
+    if init is not None:
+        meta["init_from"] = {"path": init["path"], "step": init["step"],
+                             "state_checksum": init["meta"].get("state_checksum")}
+    elif restored_meta is not None and "init_from" in restored_meta:
+        meta["init_from"] = restored_meta["init_from"]
     out.mkdir(parents=True, exist_ok=True)
     if primary:
         _atomic_write(out / "config.json", json.dumps(meta["config"], indent=2, sort_keys=True))
@@ -399,8 +530,11 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     writer = _Writer(out, primary)
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.steps, initial=start, disable=not (cfg.progress and primary),
-               desc="train", unit="step", dynamic_ncols=True)
+    # Compilation is its own phase: the progress bar (and its ETA) starts after the first step.
+    bar = None
+    if start < cfg.steps:
+        log(f"jaxact.train: compiling the train step and running step {start + 1} ...")
+    compile_t0 = time.perf_counter()
     status, exit_code = "done", 0
     window_t, window_n = time.perf_counter(), 0
     step = start
@@ -413,8 +547,15 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             lr = np.float32(schedule(step))
             state, metrics = step_fn(state, feed(batch), base_rng, lr)
             m = jax.device_get(metrics)
-            bar.update(1)
-            window_n += 1
+            if bar is None:
+                log(f"jaxact.train: compiled and ran the first step in "
+                    f"{time.perf_counter() - compile_t0:.1f} s")
+                bar = tqdm(total=cfg.steps, initial=step + 1, desc="train", unit="step",
+                           disable=not (cfg.progress and primary), dynamic_ncols=True)
+                window_t = time.perf_counter()  # throughput excludes the compilation
+            else:
+                bar.update(1)
+                window_n += 1
             if not bool(m["finite"]):
                 status, exit_code = "nonfinite", EXIT_NONFINITE
                 where = (f"step {last_ckpt} in {ckpt.step_dir(last_ckpt)}" if last_ckpt
@@ -430,7 +571,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                 scalars["samples_per_s"] = window_n * cfg.batch_size / max(dt, 1e-9)
                 if val_fn is not None and done % cfg.val_every == 0:
                     scalars["val/l1"] = _validate(val_fn, val_pipe, state, feed, done)
-                writer.write(step, scalars)
+                writer.write(done, scalars)  # steps completed, as the checkpoint numbers them
                 bar.set_postfix(loss=f"{scalars['loss']:.4f}")
                 window_t, window_n = time.perf_counter(), 0
             if done % cfg.ckpt_every == 0 or done == cfg.steps or stop["sigterm"]:
@@ -443,7 +584,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                     f"--resume --out {out}")
                 break
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         writer.close()
         ckpt.close()
         if old_handler is not None:
@@ -455,6 +597,51 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             f"  TensorBoard: tensorboard --logdir {out / 'tb'}\n"
             f"  metrics:     {out / 'metrics.jsonl'}")
     return RunResult(out, start, end, status, last_ckpt, exit_code)
+
+
+def load_init(path: str) -> dict:
+    """The checkpoint `--init-from` names (a run directory: its newest intact step; or
+    RUN/checkpoints/STEP): {"params", "meta", "path" (the step directory), "step"}."""
+    from jaxact import checkpoint
+
+    p = Path(path).absolute()
+    step = None
+    if p.name.isdigit() and p.parent.name == "checkpoints":
+        run_dir, step = p.parent.parent, int(p.name)
+    else:
+        run_dir = p.parent if p.name == "checkpoints" else p
+    if not (run_dir / "checkpoints").is_dir():
+        raise ValueError(f"--init-from {path}: not a jaxact run or checkpoint (no checkpoints/ "
+                         f"in {run_dir})")
+    params, meta = checkpoint.load(run_dir, step)
+    step = int(meta["step"])
+    return {"params": params, "meta": meta, "step": step,
+            "path": str(run_dir / "checkpoints" / str(step))}
+
+
+def _init_params_from(init: dict, fresh) -> Any:
+    """`fresh` (this config's initial params) with every array replaced by the checkpoint's;
+    a clear error if the two models differ in any parameter's name or shape."""
+    def flat(tree):
+        return {"/".join(str(getattr(k, "key", k)) for k in path): leaf
+                for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+    got, want = flat(init["params"]), flat(fresh)
+    missing = sorted(set(want) - set(got))
+    extra = sorted(set(got) - set(want))
+    shapes = [f"{k}: {tuple(np.shape(got[k]))} vs {tuple(np.shape(want[k]))}"
+              for k in sorted(set(want) & set(got)) if np.shape(got[k]) != np.shape(want[k])]
+    if missing or extra or shapes:
+        raise ValueError(
+            f"--init-from {init['path']}: its model does not match this configuration ("
+            + "; ".join(x for x in (f"missing {missing[:4]}" if missing else "",
+                                    f"unexpected {extra[:4]}" if extra else "",
+                                    f"shapes (checkpoint vs config) {shapes[:4]}" if shapes else "")
+                        if x) + ")")
+    paths = [p for p, _ in jax.tree_util.tree_flatten_with_path(fresh)[0]]
+    leaves = [jnp.asarray(got["/".join(str(getattr(k, "key", k)) for k in p)], w.dtype)
+              for p, w in zip(paths, jax.tree_util.tree_leaves(fresh))]
+    return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(fresh), leaves)
 
 
 def _make_val_fn(act_cfg: ACTConfig, image_size: int):
