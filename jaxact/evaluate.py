@@ -612,7 +612,6 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
 
 
 def main(argv=None) -> int:
-    cfg = None
     try:
         cfg = parse_args(argv)
         evaluate(cfg)
