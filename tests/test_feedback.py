@@ -1,0 +1,253 @@
+"""jaxact.feedback on CPU: one real round (probe rollout -> selection -> expert demonstrations
+-> append -> training from the checkpoint -> monitor) on a tiny sims.collect dataset.
+
+Shapes are shared with the rest of the suite (a rollout compile costs minutes here): the dataset
+is collected like tests/test_collect.py's (batch 4, seed 5, environments A,B; 32x32 images), the
+run is trained with conftest's TINY_TRAIN (the tiny_checkpoint configuration: the same train
+step), and every policy rollout is tests/test_rollout.py's (4 worlds, chunk:4, 12 control steps).
+
+The round is run three times, as a user whose runs get killed would: (1) `python -m
+jaxact.feedback` SIGKILLed while it collects the demonstrations, (2) in-process, interrupted
+after the append, before training, (3) in-process to the end. Each test checks one claim on
+what these runs left.
+"""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import jaxact  # noqa: F401  (XLA flags before jax)
+import jaxact.datasets as jd
+from jaxact import feedback
+from jaxact.config import preset
+
+from conftest import TINY_TRAIN
+
+ROOT = Path(__file__).resolve().parents[1]
+COLLECT = dict(episodes=2, environments=("A", "B"), seed=5, batch=4, image_size=32,
+               progress=False)
+FLAGS = dict(rounds=1, episodes=2, probe_episodes=4, eval_episodes=4, batch=4, expert_batch=4,
+             exec="chunk:4", eval_steps=12, progress=False)
+
+
+def _digest(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _argv(cfg_kw: dict) -> list[str]:
+    out = []
+    for k, v in cfg_kw.items():
+        flag = "--" + k.replace("_", "-")
+        out += ([flag] if v is True else ["--no-" + k.replace("_", "-")] if v is False
+                else [flag, str(v)])
+    return out
+
+
+class Interrupted(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    from jaxact import train
+    from sims import collect
+
+    base = tmp_path_factory.mktemp("feedback")
+    data = collect.collect(base / "data", **COLLECT)
+    run_dir = base / "run"
+    result = train.run(preset("quickstart", dataset=str(data), out=str(run_dir), **TINY_TRAIN),
+                       log=lambda *a, **k: None)
+    assert result.status == "done"
+    facts = {"data": data, "run": run_dir, "out": run_dir / "feedback", "v1": _digest(data)}
+
+    # (1) the CLI, killed while it rolls the expert at the selected layouts
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen([sys.executable, "-m", "jaxact.feedback", "--run", str(run_dir),
+                          *_argv(FLAGS)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        for line in p.stdout:
+            lines.append(line)
+            if "collecting" in line:
+                break
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    assert any("collecting" in s for s in lines), "".join(lines[-40:])
+    facts["killed"] = {"digest": _digest(data), "siblings": sorted(q.name for q in base.iterdir()),
+                       "round_json": (facts["out"] / "round_01" / "round.json").exists(),
+                       "probe_parts": sorted(q.name for q in (facts["out"] / "round_01" / "probe")
+                                              .glob("*.npz"))}
+
+    # (2) in-process, interrupted once the round has appended, before it trains
+    cfg = feedback.FeedbackConfig(run=str(run_dir), **FLAGS)
+
+    def stop_at_training(msg, *a, **k):
+        if "training" in str(msg) and str(msg).startswith("round 1"):
+            raise Interrupted(msg)
+
+    with pytest.raises(Interrupted):
+        feedback.run(cfg, log=stop_at_training)
+    facts["after_append"] = jd.open_dataset(data).version
+
+    # (3) the rerun completes the round
+    messages = []
+    facts["result"] = feedback.run(cfg, log=lambda m="", *a, **k: messages.append(str(m)))
+    facts["messages"] = messages
+    facts["cfg"] = cfg
+    return facts
+
+
+def test_a_round_killed_midway_leaves_the_dataset_at_its_previous_version(scenario):
+    k = scenario["killed"]
+    assert k["digest"] == scenario["v1"]  # not a byte changed, nothing left inside
+    assert k["siblings"] == ["data", "run"]  # nothing left beside it
+    assert not k["round_json"] and k["probe_parts"] == ["probe_0000.npz"]
+    # the round's append is one atomic step: after it, the next version; a rerun never adds twice
+    assert scenario["after_append"] == 2
+    assert any("already in" in m and "not collected or appended again" in m
+               for m in scenario["messages"])
+    assert jd.open_dataset(scenario["data"]).version == 2
+
+
+def test_a_round_adds_demonstrations_only_at_failing_layouts(scenario):
+    ds = jd.validate_dataset(scenario["data"])
+    out = scenario["out"]
+    probe = np.load(out / "round_01" / "probe" / "probe_0000.npz")
+    layouts = feedback.probe_layouts(scenario["cfg"], 1)
+    new = list(range(2, ds.num_episodes))
+    assert new, "the round added no episode"
+    for i in new:
+        fb = ds.episode_meta(i)["feedback"]
+        j = fb["probe_index"]
+        assert fb["round"] == 1 and fb["strategy"] == "expert" and fb["run"] == str(out)
+        assert fb["policy_score"] == int(probe["score"][j]) < 4  # a failing layout
+        assert fb["probe_seed"] == feedback.probe_seed(scenario["cfg"], 1)
+        assert fb["policy"].endswith("checkpoints/2")
+        # the demonstration starts exactly where the probe did: its layout and rail offsets
+        ep = ds.episode(i)
+        for f in ("environment", "cabinet", "level", "bottle_type", "bottle_pos", "bottle_yaw",
+                  "rail_start"):
+            np.testing.assert_array_equal(np.asarray(ep["sim_episode"]["layout_" + f]),
+                                          np.asarray(getattr(layouts, f))[j], err_msg=f)
+        np.testing.assert_allclose(ep["state"][0, :2], np.asarray(layouts.rail_start)[j],
+                                   atol=1e-5)
+        assert ds.episode_meta(i)["score"] == 4  # only the expert's successes are kept
+
+
+def test_the_dataset_stays_valid_and_versioned(scenario):
+    ds = jd.validate_dataset(scenario["data"])
+    assert ds.version == 2 and ds.num_episodes > 2
+    old = jd.validate_dataset(scenario["data"], version=1)  # the old version still opens
+    assert old.num_episodes == 2 and old.meta["source"] == ds.meta["source"] == "sims.collect"
+    for i in range(2):
+        np.testing.assert_array_equal(old.episode(i)["action"], ds.episode(i)["action"])
+        assert "feedback" not in ds.episode_meta(i)
+
+
+def test_the_round_trains_from_the_checkpoint_on_the_new_version(scenario):
+    from jaxact import checkpoint
+
+    rec = json.loads((scenario["out"] / "round_01" / "round.json").read_text())
+    _, meta = checkpoint.load(scenario["out"] / "round_01" / "train")
+    _, base = checkpoint.load(scenario["run"])
+    assert meta["init_from"]["path"] == rec["init_from"] == str(scenario["run"] / "checkpoints" / "2")
+    assert meta["step"] == TINY_TRAIN["steps"] == rec["schedule"]["steps"]
+    d, b = meta["data"]["dataset"], base["data"]["dataset"]
+    assert d["version"] == 2 and b["version"] == 1
+    added = rec["added"]["episode_ids"]
+    assert added and d["episodes"] == sorted(b["episodes"] + added)  # new ones train
+    assert d["split"]["val_episodes"] == b["split"]["val_episodes"]  # old ones keep their side
+    assert meta["data"]["stats"] != base["data"]["stats"]  # recomputed over the grown split
+    assert any("statistics recomputed" in m for m in scenario["messages"])
+
+
+def test_each_round_logs_scores_with_intervals_and_the_spread(scenario):
+    out = scenario["out"]
+    lines = [json.loads(s) for s in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["round"] for r in lines] == [0, 1]
+    for r in lines:
+        for split in ("id", "ood"):
+            for k in ("score", "success"):
+                e = r[split][k]
+                assert e["n"] == 4 and e["lo"] <= e["value"] <= e["hi"]
+    a = lines[1]["added"]
+    assert a["added"] == len(a["episode_ids"]) == sum(a["cells"].values()) > 0
+    assert a["n_cells"] == len(a["cells"]) and 0 < a["max_cell_share"] <= 1
+    assert lines[1]["probe"]["episodes"] == 4 and lines[1]["probe"]["failures"] == 4
+    assert list((out / "tb").glob("events.out.tfevents.*"))
+    assert (out / "feedback.png").stat().st_size > 5000
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["resolved"]["steps_per_round"] == TINY_TRAIN["steps"]
+    assert saved["resolved"]["base_checkpoint"].endswith("checkpoints/2")
+    assert scenario["result"].rounds_done == 1 and scenario["result"].exit_code == 0
+    # a finished round is not redone; another config for the same directory is refused
+    again = feedback.run(scenario["cfg"], log=lambda *a, **k: None)
+    assert again.rounds_done == 1 and jd.open_dataset(scenario["data"]).version == 2
+    with pytest.raises(ValueError, match="another config .*episodes: saved 2, given 3"):
+        feedback.run(feedback.FeedbackConfig(**{**scenario["cfg"].to_dict(), "episodes": 3}))
+
+
+# ------------------------------------------------------------------ no simulator needed
+
+def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
+    scores = np.array([4, 0, 2, 3, 4, 4])
+    cells = np.array(["a", "b", "c", "d", "a", "b"])
+    counts = np.zeros(6)
+    for seed in range(3000):
+        counts[feedback.select_targets(scores, cells, 1, seed=seed)] += 1
+    assert counts[[0, 4, 5]].sum() == 0  # never a layout the policy solved
+    share = counts[[1, 2, 3]] / counts.sum()
+    np.testing.assert_allclose(share, np.array([4, 2, 1]) / 7, atol=0.03)  # weight 4 - score
+    # ten failures in one cell, one in another: the cell cap spreads the 8 new episodes
+    scores = np.zeros(11, int)
+    cells = np.array(["busy"] * 10 + ["rare"])
+    got = feedback.select_targets(scores, cells, 8, cell_cap=0.25, seed=0)
+    assert len(got) == 8 and np.sum(cells[got] == "busy") == 4 and np.sum(got == 10) == 4
+    np.testing.assert_array_equal(got, feedback.select_targets(scores, cells, 8, 0.25, seed=0))
+    assert feedback.select_targets(np.full(5, 4), np.arange(5), 8).size == 0  # nothing failed
+    u = feedback.uniform_targets(5, 7, seed=1)
+    assert len(u) == 7 and sorted(u[:5]) == list(range(5))
+
+
+def test_probe_layouts_are_the_training_distribution_not_the_benchmark():
+    import sims
+    from jaxact import evaluate
+    from sims import world
+
+    env = sims.make("bottle_recovery", image_size=None)
+    cfg = feedback.FeedbackConfig(probe_episodes=64)
+    probe = [feedback.probe_layouts(cfg, r) for r in (1, 2)]
+    bench = evaluate.layout_sets(env, evaluate.EvalConfig(episodes=64, seed=0))
+    monitor = evaluate.layout_sets(env, evaluate.EvalConfig(episodes=64, seed=cfg.monitor_seed))
+    for p in probe:
+        assert set(np.asarray(p.environment).tolist()) == {0, 1}  # A and B, as trained
+        assert set(np.asarray(p.level).tolist()) <= set(world.ID_LEVELS)
+        others = [np.asarray(s.bottle_pos) for s in (*bench.values(), *monitor.values(), probe[0]
+                                                      if p is probe[1] else probe[1])]
+        pos = np.asarray(p.bottle_pos)
+        for o in others:
+            assert not np.any(np.all(np.isclose(pos[:, None], o[None], atol=1e-6), -1))
+
+
+def test_cli_refuses_dagger_and_bad_flags_in_one_line(capsys, tmp_path):
+    assert feedback.main(["--run", str(tmp_path), "--strategy", "dagger"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--strategy dagger is not available" in err[0]
+    assert feedback.main(["--run", str(tmp_path / "none")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such run directory" in err[0]
+    assert feedback.main(["--run", str(tmp_path), "--cell-cap", "0"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    from jaxact.config import parse_args
+
+    assert parse_args(["--feedback-rounds", "2"]).feedback_rounds == 2
