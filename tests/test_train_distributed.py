@@ -55,7 +55,7 @@ def test_two_processes_match_one(train_dataset, tmp_path):
     for i, (p, text) in enumerate(zip(procs, outputs)):
         assert p.returncode == 0, f"process {i} failed:\n{text[-3000:]}"
     one, two = _losses(tmp_path / "one"), _losses(tmp_path / "two")
-    assert sorted(one) == sorted(two) == [0, 1, 2, 3]
+    assert sorted(one) == sorted(two) == [1, 2, 3, 4]  # steps completed, as checkpoints count
     for step in one:
         assert two[step] == pytest.approx(one[step], rel=1e-4), step
     # Both processes took part: the run's checkpoint is complete and loadable.

@@ -90,7 +90,7 @@ def test_run_writes_checkpoints_metadata_and_logs(uninterrupted, base_cfg):
     out, result = uninterrupted
     assert (result.status, result.start_step, result.end_step) == ("done", 0, 8)
     assert sorted(int(p.name) for p in (out / "checkpoints").iterdir()) == [3, 6, 8]
-    assert sorted(_losses(out)) == list(range(8))
+    assert sorted(_losses(out)) == list(range(1, 9))  # logged at the completed-step count
     rec = json.loads((out / "metrics.jsonl").read_text().splitlines()[-1])
     assert {"loss", "l1", "kl", "lr", "grad_norm", "samples_per_s"} <= set(rec)
     assert list((out / "tb").glob("events.out.tfevents.*"))
@@ -146,7 +146,7 @@ def test_sigkill_then_resume_reproduces_the_losses(killed_on_8_devices, uninterr
     result = run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True))
     assert result.status == "done" and result.start_step == max(complete) and result.end_step == 8
     resumed, one = _losses(run_dir), _losses(uninterrupted[0])
-    for step in range(result.start_step, 8):
+    for step in range(result.start_step + 1, 9):
         # The first steps ran on 8 devices (reduction order differs at ~1e-7): allclose.
         np.testing.assert_allclose(resumed[step], one[step], rtol=1e-4, err_msg=f"step {step}")
 
@@ -167,7 +167,7 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(uninterrupted, bas
     assert result.start_step == 6 and result.end_step == 8
     assert list((run_dir / "corrupt_checkpoints").iterdir())
     resumed, one = _losses(run_dir), _losses(src)
-    for step in (6, 7):
+    for step in (7, 8):
         assert resumed[step] == one[step]  # same device count: bit-exact continuation
     p_resumed, _ = checkpoint.load(run_dir, step=8)
     p_one, _ = checkpoint.load(src, step=8)
@@ -196,7 +196,7 @@ def test_sigterm_saves_then_resume_is_exact(uninterrupted, base_cfg, tmp_path):
     if result.end_step < 8:
         run(dataclasses.replace(cfg, steps=8, resume=True))
     got, one = _losses(run_dir), _losses(uninterrupted[0])
-    for step in range(8):
+    for step in range(1, 9):
         assert got[step] == one[step], step
 
 
@@ -260,7 +260,7 @@ def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, 
     assert any("feature cache: computing" in m for m in messages), messages
     assert list((tmp_path / "cached" / "feature_cache").glob("*.npy"))
     a, b = _losses(uninterrupted[0]), _losses(tmp_path / "cached")
-    for step in range(3):
+    for step in range(1, 4):
         np.testing.assert_allclose(b[step], a[step], rtol=1e-5, err_msg=f"step {step}")
 
 

@@ -530,8 +530,11 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     writer = _Writer(out, primary)
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.steps, initial=start, disable=not (cfg.progress and primary),
-               desc="train", unit="step", dynamic_ncols=True)
+    # Compilation is its own phase: the progress bar (and its ETA) starts after the first step.
+    bar = None
+    if start < cfg.steps:
+        log(f"jaxact.train: compiling the train step and running step {start + 1} ...")
+    compile_t0 = time.perf_counter()
     status, exit_code = "done", 0
     window_t, window_n = time.perf_counter(), 0
     step = start
@@ -544,8 +547,15 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             lr = np.float32(schedule(step))
             state, metrics = step_fn(state, feed(batch), base_rng, lr)
             m = jax.device_get(metrics)
-            bar.update(1)
-            window_n += 1
+            if bar is None:
+                log(f"jaxact.train: compiled and ran the first step in "
+                    f"{time.perf_counter() - compile_t0:.1f} s")
+                bar = tqdm(total=cfg.steps, initial=step + 1, desc="train", unit="step",
+                           disable=not (cfg.progress and primary), dynamic_ncols=True)
+                window_t = time.perf_counter()  # throughput excludes the compilation
+            else:
+                bar.update(1)
+                window_n += 1
             if not bool(m["finite"]):
                 status, exit_code = "nonfinite", EXIT_NONFINITE
                 where = (f"step {last_ckpt} in {ckpt.step_dir(last_ckpt)}" if last_ckpt
@@ -561,7 +571,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                 scalars["samples_per_s"] = window_n * cfg.batch_size / max(dt, 1e-9)
                 if val_fn is not None and done % cfg.val_every == 0:
                     scalars["val/l1"] = _validate(val_fn, val_pipe, state, feed, done)
-                writer.write(step, scalars)
+                writer.write(done, scalars)  # steps completed, as the checkpoint numbers them
                 bar.set_postfix(loss=f"{scalars['loss']:.4f}")
                 window_t, window_n = time.perf_counter(), 0
             if done % cfg.ckpt_every == 0 or done == cfg.steps or stop["sigterm"]:
@@ -574,7 +584,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                     f"--resume --out {out}")
                 break
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
         writer.close()
         ckpt.close()
         if old_handler is not None:
