@@ -15,8 +15,8 @@ run began) and runs, each step resumable:
    The benchmark (`python -m jaxact.evaluate`) and the monitor below draw environment-B layouts
    from fold_in(PRNGKey(1000 * its seed + split), i): other keys, so the probe never scores (or
    trains on) the benchmark's layouts.
-2. **Select.** The layouts that scored below 4, each drawn with weight 4 - score (halved each
-   time it is drawn again), at most `cell_cap` of the round's new episodes in one (environment,
+2. **Select.** The layouts that scored below 4, drawn with weight 4 - score (a layout again
+   only once every other failing one has been drawn), at most `cell_cap` of the round's new episodes in one (environment,
    cabinet, level, bottle type) cell (relaxed to ceil(M / failing cells) when fewer cells fail),
    so one failure mode cannot take every new episode. `--strategy uniform` (the control arm)
    draws the same number of probe layouts uniformly instead, without scoring the policy.
@@ -154,10 +154,11 @@ def select_targets(scores, cells, n: int, cell_cap: float = 0.25, seed: int = 0)
     """Indices of the probe layouts that get the round's `n` new demonstrations.
 
     Only layouts that scored below 4 are drawn, one at a time, with probability proportional
-    to (4 - score) x 0.5^(times already drawn), among the layouts whose cell (any hashable id per
-    layout in `cells`) holds fewer than max(ceil(cell_cap * n), ceil(n / failing cells)) of the
-    draws so far. A layout is drawn again only when the failures are fewer than n (each draw gets
-    its own expert episode). Empty when nothing failed. Deterministic given `seed`.
+    to 4 - score among the *open* layouts drawn least so far: a layout is open while its cell
+    (any hashable id per layout in `cells`) holds fewer than max(ceil(cell_cap * n),
+    ceil(n / failing cells)) of the draws, and it is drawn again only once every open failing
+    layout has been (each draw gets its own expert episode). Empty when nothing failed.
+    Deterministic given `seed`.
     """
     scores = np.asarray(scores)
     cells = np.asarray(cells)
@@ -175,9 +176,10 @@ def select_targets(scores, cells, n: int, cell_cap: float = 0.25, seed: int = 0)
     rng = np.random.default_rng([int(seed), 0xFEED])
     chosen = []
     for _ in range(n):
-        open_ = np.array([per_cell.get(c, 0) < cap for c in fail_cells])
-        w = weight * 0.5 ** drawn * open_
-        j = int(rng.choice(fail.size, p=w / w.sum()))  # cap x cells >= n: never all closed
+        open_ = np.array([per_cell.get(c, 0) < cap for c in fail_cells])  # cap x cells >= n
+        least = open_ & (drawn == drawn[open_].min())
+        w = weight * least
+        j = int(rng.choice(fail.size, p=w / w.sum()))
         chosen.append(int(fail[j]))
         drawn[j] += 1
         per_cell[fail_cells[j]] = per_cell.get(fail_cells[j], 0) + 1

@@ -215,6 +215,10 @@ def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
     assert len(got) == 8 and np.sum(cells[got] == "busy") == 4 and np.sum(got == 10) == 4
     np.testing.assert_array_equal(got, feedback.select_targets(scores, cells, 8, 0.25, seed=0))
     assert feedback.select_targets(np.full(5, 4), np.arange(5), 8).size == 0  # nothing failed
+    # as many distinct layouts as there are failures to cover before any repeats
+    for seed in range(20):
+        got = feedback.select_targets(np.r_[np.zeros(15, int), 3], np.arange(16), 8, seed=seed)
+        assert len(set(got.tolist())) == 8
     u = feedback.uniform_targets(5, 7, seed=1)
     assert len(u) == 7 and sorted(u[:5]) == list(range(5))
 

@@ -241,7 +241,7 @@ def continuation(recorded: dict, ds, what: str) -> tuple[int, str]:
         raise ValueError(
             f"{what}: the checkpoint was trained on {was} and records no part fingerprints (it "
             f"predates the append check), so version {ds.version} of {ds.root} cannot be told "
-            f"apart from another dataset; start a new run from its weights with --init-from")
+            f"apart from another dataset")
     now = dataset_fingerprint(ds)
     if now[:len(parts)] != parts:
         if len(now) < len(parts):
@@ -252,8 +252,7 @@ def continuation(recorded: dict, ds, what: str) -> tuple[int, str]:
                       f"{parts[i]['name']} (another dataset, or one rewritten or compacted since)")
         raise ValueError(
             f"{what}: {ds.root} (version {ds.version}) is not the dataset the checkpoint was "
-            f"trained on ({was}): {reason}. Only the same dataset, or appends to it, may "
-            f"continue a run; --init-from starts a new run from its weights on any dataset")
+            f"trained on ({was}): {reason}")
     total = int(recorded["total_episodes"])
     note = ""
     here, there = str(ds.root.absolute()), recorded.get("abs_path", recorded.get("path"))
@@ -294,7 +293,12 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
     origin = None
     if resume_meta is not None:
         rec = resume_meta["data"]["dataset"]
-        appended, note = continuation(rec, ds, "--resume")
+        try:
+            appended, note = continuation(rec, ds, "--resume")
+        except ValueError as e:
+            raise ValueError(f"{e}. Only the same dataset, or appends to it, may continue a "
+                             f"run; --init-from starts a new run from its weights on any "
+                             f"dataset") from None
         prev_train = np.asarray(rec["episodes"], np.int64)
         split = rec.get("split", split)
         if appended == 0:  # exactly the data the checkpoint saw: its split and its statistics
@@ -314,7 +318,7 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
             appended, note = continuation(rec, ds, "--init-from")
         except ValueError as e:
             train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
-            log(f"--init-from: the checkpoint's split does not apply ({e}); split {path} afresh")
+            log(f"{e}: its split does not apply; {path} is split afresh")
         else:
             train_ids, _ = jd.split_episodes(ds, previous={"num_episodes": rec["total_episodes"],
                                                            "train": rec["episodes"]})
