@@ -16,9 +16,10 @@ run began) and runs, each step resumable:
    from fold_in(PRNGKey(1000 * its seed + split), i): other keys, so the probe never scores (or
    trains on) the benchmark's layouts.
 2. **Select.** The layouts that scored below 4, drawn with weight 4 - score (a layout again
-   only once every other failing one has been drawn), at most `cell_cap` of the round's new episodes in one (environment,
-   cabinet, level, bottle type) cell (relaxed to ceil(M / failing cells) when fewer cells fail),
-   so one failure mode cannot take every new episode. `--strategy uniform` (the control arm)
+   only once every other open failing one has been drawn), at most `cell_cap` of the round's
+   new episodes in one (environment, cabinet, level, bottle type) cell (relaxed to
+   ceil(M / failing cells) when fewer cells fail), so one failure mode cannot take every new
+   episode. `--strategy uniform` (the control arm)
    draws the same number of probe layouts uniformly instead, without scoring the policy.
 3. **Demonstrate.** The scripted expert on exactly those layouts (bottle, pose and the carriage's
    start rails), rolled as sims.collect rolls it; only score-4 episodes are kept (up to
