@@ -290,6 +290,11 @@ def test_paper_preset_frozen_vit_stays_bit_identical_while_the_rest_trains(dinov
         if name.startswith("backbone/"):
             np.testing.assert_array_equal(flat_a[key], old, err_msg=name)
             frozen += 1
+        elif name.endswith("/key/bias"):
+            # A key bias adds q.b to every logit of a query: softmax ignores it, so its
+            # gradient is zero in exact arithmetic (only rounding can move it; weight decay is
+            # off here). Not evidence either way.
+            continue
         else:
             assert not np.array_equal(flat_a[key], old), f"{name} did not train"
             moved += 1
