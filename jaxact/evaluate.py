@@ -210,7 +210,7 @@ def _policy_fn(pol, env, cfg: EvalConfig, steps: int):
     return fn
 
 
-def _expert_fn(env, steps: int):
+def _expert_fn(env):
     """The scripted expert on the same layouts (sims.collect's rollout): the ceiling."""
     from sims import collect
 
@@ -219,7 +219,6 @@ def _expert_fn(env, steps: int):
     # whatever --steps the policy gets; the same length as sims.collect's rollouts, so a process
     # that just collected data reuses that compiled rollout.
     n_steps = min(bot.max_steps + collect.TAIL_STEPS, env.episode_length)
-    del steps
 
     def fn(layouts, keys):
         traj = collect.run_episodes(env, bot, keys, layouts, n_steps)
@@ -530,7 +529,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
         results[label] = {s: _run_batches(f"p{pi}_{s}", fn, sets[s], keys[s], cfg.batch, parts,
                                           f"{label} {s}", cfg.progress, log) for s in sets}
     if cfg.expert:
-        fn = _expert_fn(env, steps)
+        fn = _expert_fn(env)
         results["scripted expert"] = {
             s: _run_batches(f"expert_{s}", fn, sets[s], keys[s], cfg.batch, parts,
                             f"expert {s}", cfg.progress, log) for s in sets if s != "sweep"}

@@ -104,10 +104,9 @@ class Envelope:
     @classmethod
     def from_data(cls, max_abs_delta, lower, upper,
                   margin: float = DEFAULT_ENVELOPE_MARGIN, floor: float = 1e-3) -> "Envelope":
-        """From the training data's largest |a_t - s_t| per joint (times `margin`, at least
-        `floor` so a joint that never moved in the data can still be commanded a little)."""
-        d = np.maximum(np.asarray(max_abs_delta, np.float64) * margin, floor)
-        return cls(np.asarray(lower), np.asarray(upper), d)
+        """From the training data's largest |a_t - s_t| per joint and the joint limits."""
+        return cls(np.asarray(lower), np.asarray(upper),
+                   envelope_distance(max_abs_delta, margin, floor))
 
     def to_dict(self) -> dict[str, Any]:
         return {"lower": self.lower.astype(float).tolist(), "upper": self.upper.astype(float).tolist(),
@@ -128,6 +127,13 @@ class Envelope:
 
     def clamp(self, target, state, xp=None):
         return clamp(target, state, self.arrays(), xp)
+
+
+def envelope_distance(max_abs_delta, margin: float = DEFAULT_ENVELOPE_MARGIN,
+                      floor: float = 1e-3) -> np.ndarray:
+    """The envelope's per-joint distance: the data's largest |a_t - s_t| times `margin`, at
+    least `floor` so a joint that never moved in the data can still be commanded a little."""
+    return np.maximum(np.asarray(max_abs_delta, np.float64) * margin, floor)
 
 
 def clamp(target, state, envelope: Mapping[str, Any], xp=None):

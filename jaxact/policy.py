@@ -39,7 +39,7 @@ import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 
-from jaxact import execution, normalize, transforms
+from jaxact import execution, transforms
 from jaxact.checkpoint import CHECKPOINT_SCHEMA
 from jaxact.models.act import ACT, ACTConfig
 from jaxact.spec import RobotSpec
@@ -69,10 +69,9 @@ class PolicyCore:
 
     def chain(self, params) -> transforms.Chain:
         """The chain with the statistics of `params` (arrays, possibly traced)."""
-        floors = dict(self.stats_floors)
-        stats = {k: normalize.Stats(**v, count=0, floor=floors[k]) for k, v in params["stats"].items()}
+        stats = transforms.stats_from_arrays(params["stats"], dict(self.stats_floors))
         return transforms.Chain.make(self.spec, self.encoding, self.norm_mode, stats,
-                                     self.image_shape)  # = chain.with_stats_arrays(params["stats"])
+                                     self.image_shape)
 
     # ---- observations -------------------------------------------------------------------
     def _ft(self, obs):

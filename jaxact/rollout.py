@@ -81,8 +81,11 @@ def _where_worlds(mask, new, old):
     return jax.tree_util.tree_map(sel, new, old)
 
 
+@functools.lru_cache(maxsize=16)
 def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: int,
            contacts: bool, flat: bool):
+    """The jitted rollout of one static configuration (cached: every call with the same
+    policy configuration, env and schedule shares one compilation)."""
     mode = core.mode
     k = mode.k
     h = core.chunk
@@ -190,11 +193,6 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
     return jax.jit(rollout)
 
 
-@functools.lru_cache(maxsize=16)
-def _compiled(core, env, steps, record, latency, contacts, flat):
-    return _build(core, env, steps, record, latency, contacts, flat)
-
-
 def reset_keys(rng, n: int) -> jax.Array:
     """The reset key of each of n worlds: world i resets with split(rng, n)[i]."""
     return jax.random.split(rng, n)
@@ -221,7 +219,7 @@ def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Seq
     if latency_steps < 0:
         raise ValueError(f"rollout: latency_steps must be >= 0, got {latency_steps}")
     keys = reset_keys(rng, n) if keys is None else keys
-    fn = _compiled(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat))
+    fn = _build(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat))
     keys, layouts = _shard((keys, layouts), n)
     return fn(policy.params if params is None else params, keys, layouts)
 

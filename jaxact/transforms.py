@@ -81,6 +81,13 @@ def imagenet_normalize(images_uint8, xp=None, dtype=None):
 
 # ------------------------------------------------------------------------------------ chain
 
+def stats_from_arrays(arrays: Mapping[str, Mapping[str, Any]],
+                      floors: Mapping[str, float]) -> dict[str, normalize.Stats]:
+    """{key: Stats} from `Chain.stats_arrays()`-shaped arrays (possibly traced) and each key's
+    std floor (a static float): how jitted code rebuilds the statistics it was passed."""
+    return {k: normalize.Stats(**dict(v), count=0, floor=float(floors[k])) for k, v in arrays.items()}
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class Chain:
     """encode -> zero F/T -> normalize (and the inverse for actions); images -> model size.
@@ -160,8 +167,7 @@ class Chain:
     def with_stats_arrays(self, arrays: Mapping[str, Mapping[str, Any]]) -> "Chain":
         """This chain with statistics rebuilt from `stats_arrays()` (possibly traced)."""
         floors = {k: v.floor for k, v in self._all_stats().items()}
-        stats = {k: normalize.Stats(**dict(v), count=0, floor=floors[k]) for k, v in arrays.items()}
-        return dataclasses.replace(self, stats=stats)
+        return dataclasses.replace(self, stats=stats_from_arrays(arrays, floors))
 
     def _all_stats(self) -> Mapping[str, normalize.Stats]:
         if self.stats is None:

@@ -365,26 +365,23 @@ class BatchPipeline:
         rows = ds.episode_starts[ep] + t
         state = ds.columns["state"].take(rows).astype(np.float64)
         action = ds.columns["action"].take(rows).astype(np.float64)
-        delta = np.abs(action - state).max(0)
-        env = execution.Envelope.from_data(delta, np.zeros_like(delta), np.zeros_like(delta))
+        distance = execution.envelope_distance(np.abs(action - state).max(0))
         if self.spec.joint_limits is not None:
             lower, upper = np.asarray(self.spec.joint_limits, np.float64).T
         else:
             seen = np.concatenate([state, action])
-            lower, upper = seen.min(0) - env.max_delta, seen.max(0) + env.max_delta
-        return execution.Envelope(lower, upper, env.max_delta)
+            lower, upper = seen.min(0) - distance, seen.max(0) + distance
+        return execution.Envelope(lower, upper, distance)
 
     # ------------------------------------------------------------------------------------
 
     def meta(self) -> dict[str, Any]:
         """What a checkpoint must carry to rebuild the policy's pre/post-processing (JSON-able)."""
         return {
-            "spec": self.spec.to_dict(),
-            "encoding": self.encoding.name,
-            "rail_dims": list(self.encoding.rail_dims),
+            **self.chain.to_meta(),  # spec, encoding, rail_dims, norm_mode, stats
             "chunk": self.chunk,
-            "norm_mode": self.norm_mode,
-            "stats": normalize.to_json(self.stats),
+            # the dataset's frames (the chain here resizes nothing: the model's size is the
+            # trainer's choice, recorded beside this in the checkpoint)
             "image_shape": None if self.image_shape is None else list(self.image_shape),
             "cameras": list(self.spec.cameras),
             "fps": self.spec.fps,
