@@ -1,0 +1,275 @@
+"""The paper study (issue 17): every encoding trained on the same simulated data, evaluated on
+the same layouts, Tables I/II with intervals, from self-contained stages.
+
+    python benchmarks/paper_study.py stage --encoding eps --seed 0 --dataset data/study \
+        --out runs/paper_study --steps 16000 --eval-at 4000 8000 12000      # one GPU job
+    python benchmarks/paper_study.py run --encodings abs,eps,chunk,statefree --seeds 3 \
+        --episodes 2000 --out runs/paper_study                               # the whole study
+    python benchmarks/paper_study.py report --out runs/paper_study
+
+A stage trains one (encoding, seed) with `python -m jaxact.train` and, while it trains,
+evaluates the checkpoints named by `--eval-at` with `python -m jaxact.evaluate` (ID layouts,
+`--probe-episodes`), so one job measures success at several step counts (the pilot's question:
+how many steps does the task need). The last checkpoint — fixed in advance, never picked — is
+evaluated on `--episodes` independent layouts per split (ID and OOD, environment B, seed 0:
+the same layouts for every encoding and seed) in every `--final-exec` mode. The stage writes
+`<out>/<encoding>_s<seed>/stage.json` (JSON only: the figures, the checkpoint's hash, the
+timings) and is skipped when that file exists, so `run` resumes where it stopped. Everything
+runs in subprocesses with the JAX persistent compilation cache on, so the evaluator's
+compilation (CPU-bound on a GPU host) overlaps training, and later evaluations are cache hits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+STAGE_SCHEMA = 1
+ENCODINGS = ("abs", "eps", "chunk", "statefree")
+
+
+def _log(msg: str) -> None:
+    print(f"[paper_study {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
+    env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # Trainer and evaluator share one accelerator: allocate on demand, not 75% each.
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    env["PYTHONUNBUFFERED"] = "1"
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
+    return env
+
+
+def _atomic_json(path: Path, doc) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _done_steps(train_dir: Path) -> set[int]:
+    """Checkpoint steps Orbax has committed (it writes a temporary directory, then renames it
+    to the bare step number)."""
+    ck = train_dir / "checkpoints"
+    if not ck.is_dir():
+        return set()
+    return {int(p.name) for p in ck.iterdir() if p.is_dir() and p.name.isdigit()}
+
+
+def _train_cmd(a, train_dir: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "jaxact.train", "--preset", a.preset, "--encoding", a.encoding,
+           "--seed", str(a.seed), "--dataset", a.dataset, "--out", str(train_dir),
+           "--steps", str(a.steps), "--ckpt-every", str(a.ckpt_every), "--ckpt-keep", "1000",
+           "--log-every", str(a.log_every), "--no-progress"]
+    if a.image_size:
+        cmd += ["--image-size", str(a.image_size)]
+    if a.precision:
+        cmd += ["--precision", a.precision]
+    if a.decay_to_end:  # the cosine decay spans this job's steps (after the warm-up)
+        warm = a.warmup if a.warmup is not None else min(1000, a.steps // 10)
+        cmd += ["--warmup", str(warm), "--decay-steps", str(max(1, a.steps - warm))]
+    if a.batch_size:
+        cmd += ["--batch-size", str(a.batch_size)]
+    cmd += a.train_arg
+    if _done_steps(train_dir):
+        cmd.append("--resume")  # a stage cut short goes on from its last checkpoint
+    return cmd
+
+
+def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
+              out: Path, expert: bool) -> dict:
+    cmd = [sys.executable, "-m", "jaxact.evaluate", "--checkpoint", str(train_dir),
+           "--step", str(step), "--split", split, "--episodes", str(episodes),
+           "--batch", str(a.eval_batch), "--exec", exec_mode, "--seed", str(a.eval_seed),
+           "--environment", "B", "--out", str(out), "--no-progress"]
+    cmd.append("--expert" if expert else "--no-expert")
+    cmd += a.eval_arg
+    t0 = time.time()
+    _log(f"evaluate step {step} {split} x{episodes} {exec_mode}")
+    with open(out.parent / f"{out.name}.log", "w") as logf:
+        rc = subprocess.call(cmd, cwd=ROOT, env=_env(), stdout=logf, stderr=subprocess.STDOUT)
+    wall = time.time() - t0
+    row = {"step": step, "split": split, "episodes": episodes, "exec": exec_mode, "rc": rc,
+           "wall_s": round(wall, 1)}
+    doc_path = out / "eval.json"
+    if rc != 0 or not doc_path.exists():
+        _log(f"  evaluate failed (rc {rc}); see {out}.log")
+        return row
+    doc = json.loads(doc_path.read_text())
+    for name, summ in doc["summaries"].items():
+        key = "expert" if name == "scripted expert" else "policy"
+        row[key] = {s: {k: summ[s][k] for k in ("episodes", "score", "score_sd", "success",
+                                                "histogram", "failures", "time_to_stage_s",
+                                                "clamp_episodes", "link_contact_episodes")
+                        if k in summ[s]} for s in summ}
+    pol = row.get("policy", {})
+    brief = ", ".join(f"{s} success {100 * v['success']['value']:.1f}% "
+                      f"[{100 * v['success']['lo']:.1f}, {100 * v['success']['hi']:.1f}] "
+                      f"score {v['score']['value']:.2f} (n={v['episodes']})"
+                      for s, v in pol.items())
+    _log(f"  step {step} {exec_mode}: {brief} ({wall:.0f} s)")
+    return row
+
+
+def _train_summary(train_dir: Path) -> dict:
+    rows = []
+    mpath = train_dir / "metrics.jsonl"
+    if mpath.exists():
+        rows = [json.loads(line) for line in mpath.read_text().splitlines() if line.strip()]
+    out = {"logged": len(rows)}
+    if rows:
+        last = rows[-1]
+        out["last"] = last
+        out["loss_curve"] = [[r["step"], round(float(r["loss"]), 5)] for r in rows]
+        rates = [r["samples_per_s"] for r in rows[1:] if "samples_per_s" in r]
+        if rates:
+            rates.sort()
+            out["median_samples_per_s"] = rates[len(rates) // 2]
+    return out
+
+
+def stage(a) -> int:
+    name = f"{a.encoding}_s{a.seed}"
+    sdir = Path(a.out) / name
+    result = sdir / "stage.json"
+    if result.exists() and not a.force:
+        _log(f"{result} exists: stage done (--force to redo)")
+        return 0
+    sdir.mkdir(parents=True, exist_ok=True)
+    train_dir = sdir / "train"
+    t0 = time.time()
+    deadline = t0 + a.deadline_s if a.deadline_s else None
+    cmd = _train_cmd(a, train_dir)
+    _log("train: " + " ".join(cmd[2:]))
+    tlog = open(sdir / "train.log", "a")
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=tlog, stderr=subprocess.STDOUT)
+    probes = sorted({s for s in a.eval_at if 0 < s < a.steps})
+    evals, pending = [], list(probes)
+    cut = False
+    try:
+        while True:
+            done = _done_steps(train_dir)
+            if pending and pending[0] in done:
+                s = pending.pop(0)
+                if deadline and time.time() > deadline - a.final_reserve_s:
+                    _log(f"skip the step-{s} probe: the deadline is near")
+                    continue
+                evals.append(_evaluate(a, train_dir, s, "id", a.probe_episodes, a.probe_exec,
+                                       sdir / f"eval_{s}", expert=False))
+                continue
+            if proc.poll() is not None:
+                break
+            if a.train_budget_s and not cut and time.time() - t0 > a.train_budget_s:
+                # jaxact.train saves a checkpoint on SIGTERM and exits; the stage then
+                # evaluates that step as its last (recorded as cut short).
+                _log(f"train budget {a.train_budget_s:.0f} s spent: SIGTERM to the trainer")
+                proc.send_signal(signal.SIGTERM)
+                cut = True
+            time.sleep(3)
+    except KeyboardInterrupt:
+        proc.terminate()
+        proc.wait()
+        raise
+    rc = proc.wait()
+    tlog.close()
+    train_wall = time.time() - t0
+    _log(f"train exited rc {rc} after {train_wall:.0f} s; checkpoints {sorted(_done_steps(train_dir))}")
+    have = _done_steps(train_dir)
+    final = a.steps if a.steps in have else (max(have) if cut and have else None)
+    if final is not None:
+        for i, mode in enumerate(a.final_exec):
+            if deadline and i > 0 and time.time() > deadline:
+                _log(f"skip the final {mode} evaluation: past the deadline")
+                continue
+            evals.append(_evaluate(a, train_dir, final, a.final_split, a.episodes, mode,
+                                   sdir / f"final_{mode.replace(':', '')}",
+                                   expert=a.expert and i == 0))
+    ckmeta = {}
+    if final is not None:
+        from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
+        meta = ck.Checkpointer(train_dir).read_meta(final)
+        ckmeta = {"state_checksum": meta.get("state_checksum"), "step": final}
+    doc = {
+        "schema_version": STAGE_SCHEMA, "encoding": a.encoding, "seed": a.seed,
+        "dataset": a.dataset, "preset": a.preset, "steps": a.steps, "image_size": a.image_size,
+        "precision": a.precision, "train_rc": rc, "cut_short_at": final if cut else None, "train_wall_s": round(train_wall, 1),
+        "train": _train_summary(train_dir), "checkpoint": ckmeta, "evals": evals,
+        "wall_s": round(time.time() - t0, 1), "args": {k: v for k, v in vars(a).items()
+                                                        if k != "func"},
+    }
+    if final is None:
+        _log(f"the final checkpoint (step {a.steps}) is missing: stage.json not written, "
+             f"rerun to resume; partial figures in {sdir / 'stage.partial.json'}")
+        _atomic_json(sdir / "stage.partial.json", doc)
+        return 1
+    _atomic_json(result, doc)
+    _log(f"wrote {result} ({doc['wall_s']:.0f} s)")
+    return 0
+
+
+def _add_stage_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="data/study", help="the native dataset to train on")
+    p.add_argument("--out", default="runs/paper_study")
+    p.add_argument("--preset", default="sim")
+    p.add_argument("--steps", type=int, default=16000)
+    p.add_argument("--ckpt-every", type=int, default=4000)
+    p.add_argument("--log-every", type=int, default=200)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--precision", default="bf16")
+    p.add_argument("--batch-size", type=int, default=0, help="0: the preset's")
+    p.add_argument("--warmup", type=int, default=None)
+    p.add_argument("--decay-to-end", action=argparse.BooleanOptionalAction, default=True,
+                   help="cosine decay over this job's steps (default on)")
+    p.add_argument("--eval-at", type=int, nargs="*", default=[],
+                   help="probe these checkpoint steps on ID layouts while training runs")
+    p.add_argument("--probe-episodes", type=int, default=256)
+    p.add_argument("--probe-exec", default="chunk:10")
+    p.add_argument("--episodes", type=int, default=2000, help="final evaluation, per split")
+    p.add_argument("--final-split", default="all", choices=("id", "ood", "all"))
+    p.add_argument("--final-exec", nargs="+", default=["chunk:10"])
+    p.add_argument("--eval-batch", type=int, default=1024)
+    p.add_argument("--eval-seed", type=int, default=0, help="layouts of every evaluation")
+    p.add_argument("--expert", action=argparse.BooleanOptionalAction, default=True,
+                   help="the scripted expert's row beside the first final evaluation")
+    p.add_argument("--deadline-s", type=float, default=0.0,
+                   help="wall-clock budget of the job: later probes and extra final modes "
+                        "are skipped to keep it (0: none)")
+    p.add_argument("--final-reserve-s", type=float, default=120.0)
+    p.add_argument("--train-budget-s", type=float, default=0.0,
+                   help="stop training (SIGTERM: it checkpoints) after this many seconds and "
+                        "evaluate the step it reached as the last (a pilot's guard; 0: off)")
+    p.add_argument("--train-arg", action="append", default=[],
+                   help="extra argument for jaxact.train (repeatable, e.g. --train-arg=--lr=3e-4)")
+    p.add_argument("--eval-arg", action="append", default=[],
+                   help="extra argument for jaxact.evaluate (repeatable)")
+    p.add_argument("--force", action="store_true", help="redo a finished stage")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python benchmarks/paper_study.py",
+                                description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    ps = sub.add_parser("stage", help="train + evaluate one (encoding, seed): one GPU job")
+    ps.add_argument("--encoding", default="eps", choices=ENCODINGS)
+    ps.add_argument("--seed", type=int, default=0)
+    _add_stage_flags(ps)
+    ps.set_defaults(func=stage)
+    a = p.parse_args(argv)
+    try:
+        return a.func(a)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"paper_study: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
