@@ -27,6 +27,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -154,7 +155,18 @@ def stage(a) -> int:
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=tlog, stderr=subprocess.STDOUT)
     probes = sorted({s for s in a.eval_at if 0 < s < a.steps})
     evals, pending = [], list(probes)
-    cut = False
+    cut = threading.Event()
+
+    def stop_training():  # jaxact.train saves a checkpoint on SIGTERM and exits; that step is
+        if proc.poll() is None:  # then evaluated as the last (recorded as cut short)
+            _log(f"train budget {a.train_budget_s:.0f} s spent: SIGTERM to the trainer")
+            cut.set()
+            proc.send_signal(signal.SIGTERM)
+
+    timer = threading.Timer(a.train_budget_s, stop_training) if a.train_budget_s else None
+    if timer:
+        timer.daemon = True
+        timer.start()
     try:
         while True:
             done = _done_steps(train_dir)
@@ -168,27 +180,23 @@ def stage(a) -> int:
                 continue
             if proc.poll() is not None:
                 break
-            if a.train_budget_s and not cut and time.time() - t0 > a.train_budget_s:
-                # jaxact.train saves a checkpoint on SIGTERM and exits; the stage then
-                # evaluates that step as its last (recorded as cut short).
-                _log(f"train budget {a.train_budget_s:.0f} s spent: SIGTERM to the trainer")
-                proc.send_signal(signal.SIGTERM)
-                cut = True
             time.sleep(3)
     except KeyboardInterrupt:
         proc.terminate()
         proc.wait()
         raise
     rc = proc.wait()
+    if timer:
+        timer.cancel()
     tlog.close()
     train_wall = time.time() - t0
     _log(f"train exited rc {rc} after {train_wall:.0f} s; checkpoints {sorted(_done_steps(train_dir))}")
     have = _done_steps(train_dir)
-    final = a.steps if a.steps in have else (max(have) if cut and have else None)
+    final = a.steps if a.steps in have else (max(have) if cut.is_set() and have else None)
     if final is not None:
         for i, mode in enumerate(a.final_exec):
-            if deadline and i > 0 and time.time() > deadline:
-                _log(f"skip the final {mode} evaluation: past the deadline")
+            if deadline and i > 0 and time.time() > deadline - a.final_reserve_s:
+                _log(f"skip the final {mode} evaluation: the deadline is near")
                 continue
             evals.append(_evaluate(a, train_dir, final, a.final_split, a.episodes, mode,
                                    sdir / f"final_{mode.replace(':', '')}",
@@ -201,7 +209,8 @@ def stage(a) -> int:
     doc = {
         "schema_version": STAGE_SCHEMA, "encoding": a.encoding, "seed": a.seed,
         "dataset": a.dataset, "preset": a.preset, "steps": a.steps, "image_size": a.image_size,
-        "precision": a.precision, "train_rc": rc, "cut_short_at": final if cut else None, "train_wall_s": round(train_wall, 1),
+        "precision": a.precision, "train_rc": rc, "train_wall_s": round(train_wall, 1),
+        "cut_short_at": final if cut.is_set() else None,
         "train": _train_summary(train_dir), "checkpoint": ckmeta, "evals": evals,
         "wall_s": round(time.time() - t0, 1), "args": {k: v for k, v in vars(a).items()
                                                         if k != "func"},

@@ -26,5 +26,5 @@ if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xzf "$STUDY_DATA" -C dat
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null; }
-trap pack EXIT
+trap pack EXIT TERM
 python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" 2>&1 | tee "$OUT/stage.log"
