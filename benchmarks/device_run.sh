@@ -101,6 +101,9 @@ item() {  # one benchmark entry; D is its output folder
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.
   expert)   run expert 400 python3 benchmarks/expert_throughput.py --success 1024 --batch 1024 --json "$D/expert.json" ;;
+  # Issue 14: numpy / JAX-CPU / onnxruntime query latency on this host's CPUs (16 cores here),
+  # 1 and 4 threads pinned; CPU-only, so it is not run in the warm phase.
+  numpy_lat) [ "$PHASE" = warm ] || run numpy_lat 240 python3 benchmarks/numpy_latency.py --presets quickstart,sim,paper --threads 1,4 --reps 10 --json "$D/numpy_lat.json" ;;
   *) echo "unknown benchmark $w" ;;
   esac
 }

@@ -225,6 +225,196 @@ def stage(a) -> int:
     return 0
 
 
+# ----------------------------------------------------------------------------------- report
+
+# The paper's Tables I and II (real robot, ~40 episodes per policy; Abs/Abs halted OOD).
+PAPER_SCORE = {"abs": {"id": (0.75, 1.25), "ood": (0.00, 0.00), "total": (0.38, 0.99)},
+               "eps": {"id": (3.30, 0.80), "ood": (2.94, 0.85), "total": (3.12, 0.83)},
+               "chunk": {"id": (2.25, 1.52), "ood": (2.56, 0.96), "total": (2.41, 1.29)}}
+PAPER_SUCCESS = {"abs": {"id": 0.05, "ood": 0.0, "total": 0.025},
+                 "eps": {"id": 0.50, "ood": 0.25, "total": 0.375},
+                 "chunk": {"id": 0.20, "ood": 0.20, "total": 0.20}}
+SPLIT_ORDER = ("id", "ood", "total")
+
+
+def _final_row(doc: dict, exec_mode: str | None = None) -> dict | None:
+    """The stage's evaluation of its last checkpoint (in `exec_mode`, default the first)."""
+    last = doc["checkpoint"].get("step")
+    final_split = doc["args"].get("final_split", "all")
+    rows = [e for e in doc["evals"] if e["step"] == last and e.get("rc") == 0
+            and "policy" in e and e["split"] == final_split]
+    if exec_mode:
+        rows = [e for e in rows if e["exec"] == exec_mode]
+    return rows[0] if rows else None
+
+
+def _pooled(cells: list[dict]) -> tuple[int, float, float]:
+    """(episodes, mean, SD) of the union of per-seed episode sets from their n, mean and SD."""
+    n = sum(c["episodes"] for c in cells)
+    if n == 0:
+        return 0, float("nan"), float("nan")
+    mean = sum(c["episodes"] * c["score"]["value"] for c in cells) / n
+    ss = sum((c["episodes"] - 1) * c["score_sd"] ** 2 + c["episodes"] * (c["score"]["value"] - mean) ** 2
+             for c in cells)
+    return n, mean, (ss / (n - 1)) ** 0.5 if n > 1 else 0.0
+
+
+def _seed_interval(values: list[float]) -> tuple[float, float, float]:
+    """Mean over training seeds with a 95% t-interval (nan bounds with one seed)."""
+    import numpy as np
+    from scipy import stats
+
+    v = np.asarray(values, float)
+    m = float(v.mean())
+    if len(v) < 2:
+        return m, float("nan"), float("nan")
+    h = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+    return m, m - h, m + h
+
+
+def collect_results(out: Path, exec_mode: str | None = None) -> dict:
+    """{encoding: {"seeds": [...], split: {...}}} from every stage.json under `out`."""
+    res: dict = {}
+    for path in sorted(out.glob("*_s*/stage.json")):
+        doc = json.loads(path.read_text())
+        row = _final_row(doc, exec_mode)
+        if row is None:
+            continue
+        enc = res.setdefault(doc["encoding"], {"seeds": [], "rows": [], "probes": []})
+        enc["seeds"].append(doc["seed"])
+        enc["rows"].append(row["policy"])
+        enc["probes"].append([(e["step"], e["policy"]["id"]["success"]["value"])
+                              for e in doc["evals"] if e.get("rc") == 0 and "policy" in e
+                              and "id" in e["policy"] and e["exec"] == row["exec"]])
+        enc["exec"] = row["exec"]
+        if "expert" in row:
+            res.setdefault("_expert", row["expert"])
+    for name, enc in res.items():
+        if name.startswith("_"):
+            continue
+        for split in SPLIT_ORDER:
+            cells = [r[split] for r in enc["rows"] if split in r]
+            if not cells:
+                continue
+            n, mean, sd = _pooled(cells)
+            succ = [c["success"]["value"] for c in cells]
+            enc[split] = {
+                "episodes": n, "score_mean": mean, "score_sd": sd,
+                "score_seeds": _seed_interval([c["score"]["value"] for c in cells]),
+                "success_seeds": _seed_interval(succ),
+                "success_layouts": [c["success"] for c in cells],
+                "success": sum(c["episodes"] * c["success"]["value"] for c in cells) / n,
+            }
+    return res
+
+
+def _fmt_pct(x: float) -> str:
+    return "n/a" if x != x else f"{100 * x:.1f}%"
+
+
+def format_report(res: dict) -> str:
+    encs = [e for e in ENCODINGS if e in res]
+    lines = ["Table I: score (mean +- SD over every episode of every seed); [95% interval of the "
+             "mean over training seeds]; paper (real robot) beside", ""]
+    lines.append("| split | " + " | ".join(f"{e} (sim) | {e} (paper)" for e in encs) + " |")
+    lines.append("|---|" + "---|---|" * len(encs))
+    for split in SPLIT_ORDER:
+        cells = []
+        for e in encs:
+            r = res[e].get(split)
+            if r is None:
+                cells += ["n/a", "n/a"]
+                continue
+            m, lo, hi = r["score_seeds"]
+            ci = "" if lo != lo else f" [{lo:.2f}, {hi:.2f}]"
+            cells.append(f"{r['score_mean']:.2f} +- {r['score_sd']:.2f}{ci} (n={r['episodes']}, "
+                         f"{len(res[e]['seeds'])} seeds)")
+            pm = PAPER_SCORE.get(e, {}).get(split)
+            cells.append("-" if pm is None else f"{pm[0]:.2f} +- {pm[1]:.2f}")
+        lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    lines += ["", "Table II: full success (pooled); [95% interval over training seeds]; per-seed "
+              "95% intervals over layouts below", ""]
+    lines.append("| split | " + " | ".join(f"{e} (sim) | {e} (paper)" for e in encs) + " |")
+    lines.append("|---|" + "---|---|" * len(encs))
+    for split in SPLIT_ORDER:
+        cells = []
+        for e in encs:
+            r = res[e].get(split)
+            if r is None:
+                cells += ["n/a", "n/a"]
+                continue
+            m, lo, hi = r["success_seeds"]
+            ci = "" if lo != lo else f" [{_fmt_pct(lo)}, {_fmt_pct(hi)}]"
+            cells.append(f"{_fmt_pct(r['success'])}{ci} (n={r['episodes']})")
+            ps = PAPER_SUCCESS.get(e, {}).get(split)
+            cells.append("-" if ps is None else _fmt_pct(ps))
+        lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    lines.append("")
+    for e in encs:
+        r = res[e]
+        per_seed = "; ".join(
+            f"seed {s}: " + ", ".join(
+                f"{sp} {_fmt_pct(c['value'])} [{_fmt_pct(c['lo'])}, {_fmt_pct(c['hi'])}]"
+                for sp, c in zip(("id", "ood"), [row[sp]["success"] for sp in ("id", "ood")
+                                                  if sp in row]))
+            for s, row in zip(r["seeds"], r["rows"]))
+        change = ""
+        if "id" in r and "ood" in r and r["id"]["score_mean"] > 0:
+            change = (f"; ID->OOD score change "
+                      f"{100 * (r['ood']['score_mean'] / r['id']['score_mean'] - 1):+.0f}%")
+        lines.append(f"- {e} ({r['exec']}): {per_seed}{change}")
+        probes = "; ".join(", ".join(f"{st}: {_fmt_pct(v)}" for st, v in pr) for pr in r["probes"])
+        lines.append(f"  ID success by training step: {probes}")
+    if "_expert" in res:
+        ex = res["_expert"]
+        lines.append("- scripted expert (the ceiling), same layouts: " + ", ".join(
+            f"{sp} {_fmt_pct(ex[sp]['success']['value'])} score {ex[sp]['score']['value']:.2f}"
+            for sp in ("id", "ood") if sp in ex))
+    return "\n".join(lines)
+
+
+def bar_plot(path: Path, res: dict) -> None:
+    """Fig. 5 of the paper: mean score per encoding, ID / OOD / total, SD as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    encs = [e for e in ENCODINGS if e in res]
+    fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(encs), 3.2))
+    width = 0.26
+    for i, split in enumerate(SPLIT_ORDER):
+        xs = [j + (i - 1) * width for j in range(len(encs))]
+        ys = [res[e][split]["score_mean"] if split in res[e] else 0 for e in encs]
+        sd = [res[e][split]["score_sd"] if split in res[e] else 0 for e in encs]
+        ax.bar(xs, ys, width, yerr=sd, capsize=3, label=split.upper() if split != "total" else "Total")
+    ax.set_xticks(range(len(encs)), encs)
+    ax.set_ylim(0, 4.2)
+    ax.set_ylabel("score (0-4), mean +- SD")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def report(a) -> int:
+    out = Path(a.out)
+    res = collect_results(out, a.exec)
+    if not any(not k.startswith("_") for k in res):
+        raise ValueError(f"{out}: no finished stage (*_s*/stage.json with a final evaluation)")
+    text = format_report(res)
+    bar_plot(out / "scores.png", res)
+    doc = "# Paper study report\n\n" + text + f"\n\n![scores](scores.png)\n"
+    tmp = out / "report.md.tmp"
+    tmp.write_text(doc)
+    os.replace(tmp, out / "report.md")
+    print(text)
+    print(f"\nwrote {out / 'report.md'} and {out / 'scores.png'}")
+    return 0
+
+
 def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="data/study", help="the native dataset to train on")
     p.add_argument("--out", default="runs/paper_study")
@@ -272,6 +462,10 @@ def main(argv=None) -> int:
     ps.add_argument("--seed", type=int, default=0)
     _add_stage_flags(ps)
     ps.set_defaults(func=stage)
+    pr = sub.add_parser("report", help="Tables I/II, plots and report.md from finished stages")
+    pr.add_argument("--out", default="runs/paper_study")
+    pr.add_argument("--exec", default=None, help="which final evaluation (default: the first)")
+    pr.set_defaults(func=report)
     a = p.parse_args(argv)
     try:
         return a.func(a)
