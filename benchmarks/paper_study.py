@@ -415,6 +415,36 @@ def report(a) -> int:
     return 0
 
 
+def run_all(a) -> int:
+    """Collect (or reuse) the dataset, run every (encoding, seed) stage not done yet, report."""
+    ds = ROOT / a.dataset if not Path(a.dataset).is_absolute() else Path(a.dataset)
+    if not (ds / "CURRENT").exists():
+        cmd = [sys.executable, "-m", "sims.collect", "--episodes", str(a.demos),
+               "--environments", "A,B", "--seed", str(a.data_seed), "--image-size", "0",
+               "--render-size", str(a.image_size), "--batch", str(a.collect_batch),
+               "--out", str(ds), "--no-progress"]
+        _log("collect: " + " ".join(cmd[2:]))
+        rc = subprocess.call(cmd, cwd=ROOT, env=_env())
+        if rc != 0:
+            _log(f"collect failed (rc {rc})")
+            return rc
+    encodings = [e.strip() for e in a.encodings.split(",") if e.strip()]
+    bad = sorted(set(encodings) - set(ENCODINGS))
+    if bad:
+        raise ValueError(f"--encodings: unknown {bad}; expected some of {list(ENCODINGS)}")
+    jobs = [(e, s) for s in range(a.seeds) for e in encodings]
+    _log(f"{len(jobs)} stages ({len(encodings)} encodings x {a.seeds} seeds), one GPU job each")
+    failed = []
+    for enc, seed in jobs:
+        sa = argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed})
+        if stage(sa) != 0:
+            failed.append(f"{enc}_s{seed}")
+    if failed:
+        _log(f"unfinished stages: {failed}; rerun the same command to resume them")
+    report(argparse.Namespace(out=a.out, exec=None))
+    return 1 if failed else 0
+
+
 def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="data/study", help="the native dataset to train on")
     p.add_argument("--out", default="runs/paper_study")
@@ -462,6 +492,14 @@ def main(argv=None) -> int:
     ps.add_argument("--seed", type=int, default=0)
     _add_stage_flags(ps)
     ps.set_defaults(func=stage)
+    pa = sub.add_parser("run", help="the whole study: collect, every stage, report (resumes)")
+    pa.add_argument("--encodings", default="abs,eps,chunk,statefree")
+    pa.add_argument("--seeds", type=int, default=3, help="training seeds per encoding")
+    pa.add_argument("--demos", type=int, default=2500, help="expert demonstrations to collect")
+    pa.add_argument("--data-seed", type=int, default=0)
+    pa.add_argument("--collect-batch", type=int, default=512)
+    _add_stage_flags(pa)
+    pa.set_defaults(func=run_all)
     pr = sub.add_parser("report", help="Tables I/II, plots and report.md from finished stages")
     pr.add_argument("--out", default="runs/paper_study")
     pr.add_argument("--exec", default=None, help="which final evaluation (default: the first)")
