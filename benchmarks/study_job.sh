@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One paper-study stage as one device call (the device tool: carry [".whl", ".carry"]).
-#   STUDY_DATA=.carry/study_data.tgz bash benchmarks/study_job.sh --encoding eps --seed 0 \
+#   STUDY_DATA=.carry/study_data.txz bash benchmarks/study_job.sh --encoding eps --seed 0 \
 #       --dataset data/study ...            (the flags of `paper_study.py stage`)
 # Installs the carried wheels, registers the checkout's entry points (the dataset's renderer
 # is found by name, through `jaxact.renderers`) without pip-installing the repo, unpacks the
@@ -22,7 +22,7 @@ d = pathlib.Path("/tmp/site/jaxact_checkout-0.dist-info"); d.mkdir(parents=True,
 EOF
 export PYTHONPATH="/tmp/site:$PWD" PYTHONUNBUFFERED=1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xzf "$STUDY_DATA" -C data || exit 1; fi
+if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1; fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null; }
