@@ -63,6 +63,9 @@ class EvalConfig:
     videos: int = _f(0, "mp4 videos of the K best and K worst episodes")
     video_size: int = _f(128, "video frame size per camera (px)")
     expert: bool = _f(True, "also score the scripted expert on the same layouts (the ceiling)")
+    hold: bool = _f(False, "also score the floor: every world holds its start pose")
+    replay: bool = _f(False, "also score an open-loop replay of the nearest training "
+                      "demonstration in the episode-wise frame (does the policy need cameras?)")
     contacts: bool = _f(True, "count arm-link penetrations of the shelf")
     sweep: int = _f(0, "start-offset sweep: episodes per (dx, dz) cell (0: off)")
     compare: tuple = _f((), "more run directories evaluated on the same layouts and keys",
@@ -226,6 +229,69 @@ def _expert_fn(env):
         return {"score": score, "success": score >= 4, "diverged": np.asarray(traj.diverged)}
 
     return fn
+
+
+def _layout_features(lay) -> np.ndarray:
+    """Where the fallen bottle lies as seen from the carriage's start (metres; yaw as a 10 cm
+    unit vector): what an open-loop replay in the episode-wise frame must match."""
+    pos = np.asarray(lay["bottle_pos"], np.float64)
+    rail = np.asarray(lay["rail_start"], np.float64)
+    yaw = np.asarray(lay["bottle_yaw"], np.float64)
+    return np.stack([pos[:, 0] - rail[:, 0], pos[:, 1], pos[:, 2] - rail[:, 1],
+                     0.1 * np.cos(yaw), 0.1 * np.sin(yaw)], axis=1)
+
+
+def nearest_demonstrations(demo_layouts: dict, layouts) -> np.ndarray:
+    """Index into `demo_layouts` (arrays of Layout fields, one row per demonstration) of the
+    nearest demonstration to each layout: the bottle's pose relative to the start, the same
+    bottle type wherever a demonstration has it (a mismatch costs 1 m)."""
+    lay = {f: np.asarray(getattr(layouts, f)) for f in layouts._fields}
+    a, b = _layout_features(lay), _layout_features(demo_layouts)
+    d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
+    d += (lay["bottle_type"][:, None] != np.asarray(demo_layouts["bottle_type"])[None, :]) * 1.0
+    return np.argmin(d, axis=1)
+
+
+def _open_loop_fn(env, cfg: EvalConfig, steps: int, demos: dict | None = None):
+    """Reference rows scored like a policy: with `demos` ({"layouts", "plans", "state0"} of
+    the training demonstrations) the nearest one replayed open-loop; without, the floor."""
+    from jaxact import rollout
+
+    def fn(layouts, keys):
+        plan = state0 = None
+        if demos is not None:
+            idx = nearest_demonstrations(demos["layouts"], layouts)
+            plan, state0 = demos["plans"][idx], demos["state0"][idx]
+        ep = rollout.open_loop(env, layouts, keys, plan, state0, steps=steps,
+                               contacts=cfg.contacts)
+        return {k: getattr(ep, k) for k in FIELDS}
+
+    return fn
+
+
+def load_demonstrations(pol, log) -> dict:
+    """The training demonstrations of `pol`'s checkpoint (its dataset, its training episodes):
+    layouts, action plans padded with their last target, first states."""
+    import jaxact.datasets as jd
+
+    path = pol.meta["config"]["dataset"]
+    ds = jd.open_dataset(path)
+    want = {"layout_" + f for f in ("environment", "cabinet", "level", "bottle_type",
+                                    "bottle_pos", "bottle_yaw", "rail_start")}
+    if not want <= set(ds.sim_episode_keys):
+        raise ValueError(f"--replay: {path} records no simulator layouts (sim_episode keys "
+                         f"{sorted(ds.sim_episode_keys)}, expected {sorted(want)})")
+    ids = np.asarray(pol.meta["data"].get("episodes", range(ds.num_episodes)), np.int64)
+    eps = [ds.episode(int(i)) for i in ids]
+    t_max = max(len(e["action"]) for e in eps)
+    plans = np.stack([np.concatenate([e["action"], np.repeat(e["action"][-1:],
+                                                             t_max - len(e["action"]), 0)])
+                      for e in eps]).astype(np.float32)
+    lay = {k[len("layout_"):]: np.stack([np.asarray(e["sim_episode"][k]) for e in eps])
+           for k in want}
+    log(f"--replay: {len(eps)} training demonstrations of {path} (up to {t_max} steps)")
+    return {"layouts": lay, "plans": plans,
+            "state0": np.stack([e["state"][0] for e in eps]).astype(np.float32)}
 
 
 # Public names for the top layer's other users (jaxact.feedback scores its probe layouts with
@@ -533,6 +599,18 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
         results["scripted expert"] = {
             s: _run_batches(f"expert_{s}", fn, sets[s], keys[s], cfg.batch, parts,
                             f"expert {s}", cfg.progress, log) for s in sets if s != "sweep"}
+
+    references = []
+    if cfg.hold:
+        references.append(("hold start pose (floor)", "hold", _open_loop_fn(env, cfg, steps)))
+    if cfg.replay:
+        demos = load_demonstrations(policies[0], log)
+        references.append(("nearest demo, open loop (eps frame)", "replay",
+                           _open_loop_fn(env, cfg, steps, demos)))
+    for name, tag, fn in references:
+        results[name] = {s: _run_batches(f"{tag}_{s}", fn, sets[s], keys[s], cfg.batch, parts,
+                                         f"{tag} {s}", cfg.progress, log)
+                         for s in sets if s != "sweep"}
 
     splits = [s for s in sets if s != "sweep"]
     dt = env.control_dt

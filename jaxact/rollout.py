@@ -37,8 +37,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxact import execution
+from jaxact import encodings, execution
 from jaxact.policy import Policy, PolicyCore
+from jaxact.spec import GHOST
 
 STAGES = 4
 
@@ -81,6 +82,54 @@ def _where_worlds(mask, new, old):
     return jax.tree_util.tree_map(sel, new, old)
 
 
+def _new_track(n: int) -> _Track:
+    return _Track(
+        done=jnp.zeros(n, bool), steps=jnp.zeros(n, jnp.int32),
+        stage_step=jnp.full((n, STAGES), -1, jnp.int32),
+        clamp_steps=jnp.zeros(n, jnp.int32), contact_steps=jnp.zeros(n, jnp.int32),
+        upper_board_steps=jnp.zeros(n, jnp.int32), max_depth=jnp.full(n, -jnp.inf),
+        queries=jnp.zeros(n, jnp.int32), success_diverged=jnp.zeros(n, bool))
+
+
+def _advance(env, states, action, track: _Track, t, steps: int, contacts: bool, clamped):
+    """One control step of every live world (ended ones stay frozen) and the rubric's
+    bookkeeping: stage times, the end of the episode, clamps, arm-shelf contacts."""
+    live = ~track.done
+    new_states = jax.vmap(env.step)(states, action)
+    states = _where_worlds(live, new_states, states)
+    stage = jnp.where(states.diverged, 0, states.score.stage)
+    reached = (stage[:, None] >= jnp.arange(1, STAGES + 1)) & (track.stage_step < 0)
+    stage_step = jnp.where(reached & live[:, None], t + 1, track.stage_step)
+    ended = live & ((stage >= STAGES) | (t + 1 >= steps) | states.diverged)
+    if contacts:
+        c = jax.vmap(env.shelf_contacts)(states)
+        contact_steps = track.contact_steps + (live & c.any)
+        upper = track.upper_board_steps + (live & c.upper_board)
+        depth = jnp.where(live, jnp.maximum(track.max_depth, c.max_depth), track.max_depth)
+    else:
+        contact_steps, upper, depth = track.contact_steps, track.upper_board_steps, track.max_depth
+    track = track._replace(
+        done=track.done | ended, steps=jnp.where(live, t + 1, track.steps),
+        stage_step=stage_step, clamp_steps=track.clamp_steps + (live & clamped),
+        contact_steps=contact_steps, upper_board_steps=upper, max_depth=depth)
+    return states, track
+
+
+def _episodes(env, states, track: _Track, clamps, traj) -> Episodes:
+    stage = jnp.where(states.diverged, 0, states.score.stage)
+    axis = jax.vmap(lambda s: s.data.xmat[env.bottle_body_id][:, 2])(states)
+    from sims import scoring  # the rubric's tilt threshold
+
+    upright = axis[:, 2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
+    return Episodes(
+        score=stage.astype(jnp.int32), success=stage >= STAGES, stage_step=track.stage_step,
+        steps=track.steps, upright_at_end=upright & ~states.diverged,
+        clamps=clamps, clamp_steps=track.clamp_steps,
+        contact_steps=track.contact_steps, upper_board_steps=track.upper_board_steps,
+        max_contact_depth=track.max_depth, diverged=states.diverged, queries=track.queries,
+        final_qpos=states.data.qpos, trajectories=traj)
+
+
 @functools.lru_cache(maxsize=16)
 def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: int,
            contacts: bool, flat: bool):
@@ -109,25 +158,9 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
     def control_step(params, states, pcarry, track, t):
         live = ~track.done
         new_carry, action = emit(params, pcarry, lowdim(states))
-        new_states = jax.vmap(env.step)(states, action)
-        states = _where_worlds(live, new_states, states)
         clamped = (new_carry["clamps"] != pcarry["clamps"]).any(-1)
         pcarry = _where_worlds(live, new_carry, pcarry)
-        stage = jnp.where(states.diverged, 0, states.score.stage)
-        reached = (stage[:, None] >= jnp.arange(1, STAGES + 1)) & (track.stage_step < 0)
-        stage_step = jnp.where(reached & live[:, None], t + 1, track.stage_step)
-        ended = live & ((stage >= STAGES) | (t + 1 >= steps) | states.diverged)
-        if contacts:
-            c = jax.vmap(env.shelf_contacts)(states)
-            contact_steps = track.contact_steps + (live & c.any)
-            upper = track.upper_board_steps + (live & c.upper_board)
-            depth = jnp.where(live, jnp.maximum(track.max_depth, c.max_depth), track.max_depth)
-        else:
-            contact_steps, upper, depth = track.contact_steps, track.upper_board_steps, track.max_depth
-        track = track._replace(
-            done=track.done | ended, steps=jnp.where(live, t + 1, track.steps),
-            stage_step=stage_step, clamp_steps=track.clamp_steps + (live & clamped),
-            contact_steps=contact_steps, upper_board_steps=upper, max_depth=depth)
+        states, track = _advance(env, states, action, track, t, steps, contacts, clamped)
         return states, pcarry, track
 
     def block(params, carry, b):
@@ -158,12 +191,7 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
         states = jax.vmap(env.reset)(keys, layouts)
         pcarry = jax.vmap(core.init)(observe(states))
         d = pcarry["acc"].shape[-1]
-        track = _Track(
-            done=jnp.zeros(n, bool), steps=jnp.zeros(n, jnp.int32),
-            stage_step=jnp.full((n, STAGES), -1, jnp.int32),
-            clamp_steps=jnp.zeros(n, jnp.int32), contact_steps=jnp.zeros(n, jnp.int32),
-            upper_board_steps=jnp.zeros(n, jnp.int32), max_depth=jnp.full(n, -jnp.inf),
-            queries=jnp.zeros(n, jnp.int32), success_diverged=jnp.zeros(n, bool))
+        track = _new_track(n)
         fifo = jnp.zeros((fifo_len, n, h, d), jnp.float32)
         nq = states.data.qpos.shape[-1]
         traj = jnp.zeros((len(rec), n_blocks * k, nq), jnp.float32)
@@ -177,18 +205,7 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
             _, carry = jax.lax.while_loop(cond, lambda bc: (bc[0] + 1, block(params, bc[1], bc[0])),
                                           (jnp.int32(0), carry))
         states, pcarry, track, _, traj = carry
-        stage = jnp.where(states.diverged, 0, states.score.stage)
-        axis = jax.vmap(lambda s: s.data.xmat[env.bottle_body_id][:, 2])(states)
-        from sims import scoring  # the rubric's tilt threshold
-
-        upright = axis[:, 2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
-        return Episodes(
-            score=stage.astype(jnp.int32), success=stage >= STAGES, stage_step=track.stage_step,
-            steps=track.steps, upright_at_end=upright & ~states.diverged,
-            clamps=pcarry["clamps"], clamp_steps=track.clamp_steps,
-            contact_steps=track.contact_steps, upper_board_steps=track.upper_board_steps,
-            max_contact_depth=track.max_depth, diverged=states.diverged, queries=track.queries,
-            final_qpos=states.data.qpos, trajectories=traj[:, :steps])
+        return _episodes(env, states, track, pcarry["clamps"], traj[:, :steps])
 
     return jax.jit(rollout)
 
@@ -223,6 +240,63 @@ def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Seq
     keys, layouts = _shard((keys, layouts), n)
     return fn(policy.params if params is None else params, keys, layouts)
 
+
+@functools.lru_cache(maxsize=8)
+def _build_open_loop(env, steps: int, contacts: bool):
+    """The jitted open-loop rollout: a fixed action plan per world, no policy and no cameras."""
+    eps = encodings.get("eps", GHOST.rail_dims)
+
+    def rollout(keys, layouts, plan, plan_state0, hold):
+        n = keys.shape[0]
+        states = jax.vmap(env.reset)(keys, layouts)
+        s0 = jax.vmap(env.joint_state)(states)
+        # The plan in the episode-wise frame: a - s0_plan + s0_world on the rail dims.
+        rel = eps.encode_actions(plan, plan_state0, plan_state0)
+        actions = jnp.where(hold[:, None, None], s0[:, None, :], eps.decode_actions(rel, s0, s0))
+        t_plan = actions.shape[1]
+
+        def body(bc):
+            t, states, track = bc
+            a = jax.lax.dynamic_index_in_dim(actions, jnp.minimum(t, t_plan - 1), 1, False)
+            states, track = _advance(env, states, a, track, t, steps, contacts,
+                                     jnp.zeros(n, bool))
+            return t + 1, states, track
+
+        _, states, track = jax.lax.while_loop(
+            lambda bc: (bc[0] < steps) & ~jnp.all(bc[2].done), body,
+            (jnp.int32(0), states, _new_track(n)))
+        return _episodes(env, states, track, jnp.zeros(s0.shape, jnp.int32),
+                         jnp.zeros((0, steps, states.data.qpos.shape[-1]), jnp.float32))
+
+    return jax.jit(rollout)
+
+
+def open_loop(env, layouts, keys, plan=None, plan_state0=None, hold=None,
+              steps: int | None = None, contacts: bool = True) -> Episodes:
+    """Reference rows of an evaluation, scored like a policy (same resets, rubric, contacts).
+
+    World i replays `plan[i]` ((N, T, D) absolute joint targets recorded in a demonstration
+    whose first state was `plan_state0[i]`) open-loop in the episode-wise frame: its rail
+    targets are shifted by the difference of the start states, and the last target is held
+    past the plan's end. Worlds with `hold[i]` (all of them without a plan) hold their start
+    pose instead: the floor. Every static shape shares one compilation.
+    """
+    n = int(keys.shape[0])
+    steps = env.episode_length if steps is None else int(steps)
+    if plan is None:
+        plan = np.zeros((n, 1, GHOST.state_dim), np.float32)
+        plan_state0 = np.zeros((n, GHOST.state_dim), np.float32)
+        hold = np.ones(n, bool)
+    hold = np.zeros(n, bool) if hold is None else np.asarray(hold, bool)
+    plan = jnp.asarray(plan, jnp.float32)
+    plan_state0 = jnp.asarray(plan_state0, jnp.float32)
+    if (plan.ndim != 3 or plan.shape[0] != n or plan_state0.shape != (n, plan.shape[-1])
+            or hold.shape != (n,)):
+        raise ValueError(f"open_loop: plan must be (N={n}, T, D) with plan_state0 (N, D) and "
+                         f"hold (N,); got {plan.shape}, {plan_state0.shape}, {hold.shape}")
+    fn = _build_open_loop(env, steps, bool(contacts))
+    args = _shard((keys, layouts, plan, plan_state0, jnp.asarray(hold)), n)
+    return fn(*args)
 
 def _shard(tree, n: int):
     """Split the world axis over this host's devices when it divides evenly."""

@@ -114,7 +114,21 @@ def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     assert evaluate.main(["--checkpoint", pol.source, "--episodes", "0"]) == 2
 
 
-def test_expert_actions_replayed_through_encode_decode_score_as_the_expert(tmp_path):
+@pytest.fixture(scope="module")
+def expert_demo():
+    """One successful expert episode, its layout and its reset key."""
+    from sims import collect
+
+    # The same shapes as tests/test_collect.py: its compiled expert rollout is reused.
+    kept, _ = collect.collect_episodes(1, ("A", "B"), seed=5, batch=4, image_size=0, progress=False)
+    ep = kept[0]
+    assert ep["meta"]["score"] == 4
+    layout = collect.layout_from_arrays(ep["sim_episode"])
+    key = collect.episode_keys_for(5, ep["meta"]["episode_key"], 1)[0]
+    return ep, layout, collect.episode_keys(key)[0]
+
+
+def test_expert_actions_replayed_through_encode_decode_score_as_the_expert(expert_demo, tmp_path):
     """The chain's round trip in closed loop: the expert's recorded actions, encoded and
     normalized as training targets and then unnormalized and decoded against the *live* state
     (as a policy's output is), drive the robot to the expert's score in every encoding."""
@@ -125,16 +139,10 @@ def test_expert_actions_replayed_through_encode_decode_score_as_the_expert(tmp_p
     from jaxact import encodings
     from jaxact.spec import GHOST
 
-    # The same shapes as tests/test_collect.py: its compiled expert rollout is reused.
-    kept, _ = collect.collect_episodes(1, ("A", "B"), seed=5, batch=4, image_size=0, progress=False)
-    ep = kept[0]
-    assert ep["meta"]["score"] == 4
+    ep, layout, k_reset = expert_demo
     jd.write_dataset(tmp_path / "one", [ep], GHOST, source=collect.SOURCE)
     ds = jd.open_dataset(tmp_path / "one")
     env = sims.make("bottle_recovery", image_size=None)
-    layout = collect.layout_from_arrays(ep["sim_episode"])
-    key = collect.episode_keys_for(5, ep["meta"]["episode_key"], 1)[0]
-    k_reset = collect.episode_keys(key)[0]
     h = 8
     actions = np.asarray(ep["action"], np.float32)
     padded = jnp.asarray(np.concatenate([actions, np.repeat(actions[-1:], h, 0)]))
@@ -164,3 +172,34 @@ def test_expert_actions_replayed_through_encode_decode_score_as_the_expert(tmp_p
         score, err = replay(i)
         assert int(score) == 4, name
         assert float(err) < 1e-5, (name, float(err))  # the round trip moves targets by ulps
+
+
+def test_open_loop_references_replay_a_demo_and_hold_the_floor(expert_demo):
+    """The study's reference rows: the demonstration replayed open-loop from its own layout
+    and reset scores as the expert did (the episode-wise shift is zero there); shifted to a
+    start 4 cm further along the rail, the same plan moves the rails by the same 4 cm; a
+    holding world scores 0 and ends where it started (one compilation for all three)."""
+    import sims
+
+    ep, layout, k_reset = expert_demo
+    env = sims.make("bottle_recovery", image_size=None)
+    shifted = layout._replace(rail_start=layout.rail_start + jnp.asarray([0.04, 0.0]))
+    lay = jax.tree_util.tree_map(lambda *x: jnp.stack(x), layout, shifted, layout)
+    keys = jnp.stack([k_reset] * 3)
+    actions = np.asarray(ep["action"], np.float32)
+    plan = np.stack([actions] * 3)
+    s0 = np.stack([np.asarray(ep["state"][0], np.float32)] * 3)
+    out = jax.device_get(rollout.open_loop(env, lay, keys, plan, s0, hold=[False, False, True],
+                                           steps=len(actions) + 50, contacts=False))
+    assert out.score[0] == ep["meta"]["score"] == 4 and out.success[0]
+    assert out.steps[0] <= len(actions)  # ended at its stage 4, like the recorded episode
+    assert out.score[2] == 0 and not out.success[2]
+    reset_state = jax.jit(env.reset)(k_reset, layout)
+    q0 = np.asarray(env.joint_state(reset_state))
+    q_end = out.final_qpos[2][np.asarray(env.qpos_ids)]
+    np.testing.assert_allclose(q_end[2:9], q0[2:9], atol=2e-3)  # held: the arm stays put
+    # the shifted world's rail follows the plan's targets, 4 cm further along
+    rail_x = int(env.qpos_ids[0])
+    t_end = int(out.steps[1])
+    target = actions[min(t_end, len(actions)) - 1, 0] + 0.04
+    assert abs(out.final_qpos[1][rail_x] - target) < 0.01
