@@ -56,7 +56,7 @@ def main(argv=None) -> None:
     frames = [jax.jit(jax.vmap(env.observe))(state)["images"]]
     # Reach over the bottle (8 cm above it, fingers open) so the wrist camera looks down at it.
     target = lay.bottle_pos.at[:, 2].add(0.08)
-    q = jax.jit(jax.vmap(lambda l, q, t: kin.solve_ik(env, env.world_model(l), q, t, kin.grasp_frame(
+    q = jax.jit(jax.vmap(lambda l, q, t: kin.solve_ik(env.facts, env.world_model(l), q, t, kin.grasp_frame(
         (0, 0, -1), (0, 1, 0)))))(lay, state.data.qpos, target)
     step = jax.jit(jax.vmap(env.step))
     a0, a1 = jax.vmap(env.joint_state)(state), q[:, env.qpos_ids]

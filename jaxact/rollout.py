@@ -178,9 +178,9 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
                                           (jnp.int32(0), carry))
         states, pcarry, track, _, traj = carry
         stage = jnp.where(states.diverged, 0, states.score.stage)
-        axis = jax.vmap(lambda s: s.data.xmat[env.bottle_body_id][:, 2])(states)
-        from sims import scoring  # the rubric's tilt threshold
+        from sims import scoring  # the rubric's bottle frame and tilt threshold
 
+        axis = jax.vmap(lambda s: scoring.bottle_frame(env.facts, s.data)[1])(states)
         upright = axis[:, 2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
         return Episodes(
             score=stage.astype(jnp.int32), success=stage >= STAGES, stage_step=track.stage_step,

@@ -100,7 +100,7 @@ _EXPERTS: dict = {}
 def expert_for(env) -> expert_lib.Expert:
     """One Expert per env, so every caller shares the compiled rollouts."""
     if id(env) not in _EXPERTS:
-        _EXPERTS[id(env)] = expert_lib.Expert(env)
+        _EXPERTS[id(env)] = expert_lib.Expert(env.facts, env.world_model)
     return _EXPERTS[id(env)]
 
 
@@ -161,18 +161,28 @@ def _render_episode(render, qpos: np.ndarray, layout_arrays: dict, chunk: int) -
 # ---- collection ----------------------------------------------------------------------------
 
 
+# Episode i of a seed draws everything from fold_in(fold_in(PRNGKey(seed), i), stream): its
+# layout from one stream, its rollout (reset, expert style, per-step draws) from the other.
+LAYOUT_STREAM = 0
+ROLLOUT_STREAM = 1
+
+
+def _episode_key(seed: int, i, stream: int = ROLLOUT_STREAM) -> jax.Array:
+    """Episode i's key of `stream` (i may be traced: vmap over episode indices)."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i), stream)
+
+
 def sample_layouts(seed: int, first: int, count: int, environments: Sequence[str],
                    split: str = "id") -> layouts_lib.Layout:
-    """Layouts of episodes first..first+count-1: episode i draws from fold_in(seed, i) in
+    """Layouts of episodes first..first+count-1: episode i draws from its LAYOUT_STREAM key in
     environment environments[i % len]."""
     envs = [world.ENV_INDEX[e] for e in environments]
     idx = np.arange(first, first + count)
-    base = jax.random.PRNGKey(seed)
     parts, order = [], []
     for j, e in enumerate(envs):  # one vmapped draw per environment, then back in episode order
         mine = idx[idx % len(envs) == j]
         if len(mine):
-            keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 0))(jnp.asarray(mine))
+            keys = jax.vmap(lambda i: _episode_key(seed, i, LAYOUT_STREAM))(jnp.asarray(mine))
             parts.append(jax.vmap(lambda k, e=e: layouts_lib.sample(k, split, e))(keys))
             order.append(mine)
     lay = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x), *parts)
@@ -180,15 +190,10 @@ def sample_layouts(seed: int, first: int, count: int, environments: Sequence[str
     return jax.tree_util.tree_map(lambda x: x[perm], lay)
 
 
-def _episode_key(seed: int, i: int) -> jax.Array:
-    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), i), 1)
-
-
 def episode_keys_for(seed: int, first: int, count: int) -> jax.Array:
     """(count, 2) keys of episodes first..first+count-1 (the per-episode rollout keys)."""
-    base = jax.random.PRNGKey(seed)
-    return jax.vmap(lambda i: jax.random.fold_in(jax.random.fold_in(base, i), 1))(
-        jnp.arange(first, first + count))
+    idx = jnp.arange(first, first + count)
+    return jax.vmap(lambda i: _episode_key(seed, i, ROLLOUT_STREAM))(idx)
 
 
 def _check_environments(environments) -> list[str]:

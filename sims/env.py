@@ -8,6 +8,7 @@ state = env.reset(rng, layout)
 state = env.step(state, action)          # action: (10,) absolute joint targets, GHOST order
 obs = env.observe(state)                 # {"state": (10,), "ft": (6,), "images": {cam: (H,W,3)}}
 obs = env.observe_as_trained(state, 32)  # images rendered like the dataset's (collect.render_fn)
+env.facts                                # ids and dimensions for scoring / kinematics / expert
 lay = env.eval_layouts(0, 1000, split="ood", ood="levels")  # independent evaluation layouts
 grid = env.eval_grid(split="id", seed=0)  # batched Layout: a paper-style grid (36 X x levels)
 lay, dxdz = env.offset_sweep(8)           # ID scenes at carriage offsets up to 20 cm / 8 cm
@@ -43,6 +44,7 @@ from mujoco import mjx
 
 from jaxact.spec import GHOST
 from sims import kinematics, layouts, mjcf, scoring, world
+from sims.facts import JOINTS, TaskFacts
 from sims.layouts import Layout
 
 CONTROL_DT = 1.0 / GHOST.fps
@@ -84,7 +86,6 @@ class BottleRecoveryEnv:
         self.dof_ids = m.jnt_dofadr[self.joint_ids]
         self.actuator_ids = np.array([name(mujoco.mjtObj.mjOBJ_ACTUATOR, "act_" + j) for j in self.joint_names])
         assert (m.actuator_trnid[self.actuator_ids, 0] == self.joint_ids).all()
-        self.arm_dof_ids = self.dof_ids[2:9]
         self.mirror_qpos_id = int(m.jnt_qposadr[name(mujoco.mjtObj.mjOBJ_JOINT, "gripper_mirror")])
         self.bottle_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "bottle")
         bottle_joint = name(mujoco.mjtObj.mjOBJ_JOINT, "bottle_free")
@@ -124,17 +125,24 @@ class BottleRecoveryEnv:
         self.mj_model.geom_rbound[:] = rbound
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self._bottle_geom_mask = (m.geom_bodyid == self.bottle_body_id)
-        self._bottle_half_height = jnp.asarray([b.height / 2 for b in world.BOTTLE_TYPES], jnp.float32)
-        self.bottle_half_height = self._bottle_half_height  # per bottle type, m
+        # What the rubric, the IK and the expert read (they take this, not the env).
+        self.facts = TaskFacts(
+            qpos_ids=self.qpos_ids, dof_ids=self.dof_ids, joint_range=m.jnt_range[self.joint_ids],
+            tcp_site_id=self.tcp_site_id, hand_body_id=self.hand_body_id,
+            bottle_body_id=self.bottle_body_id, bottle_dof_id=self.bottle_dof_id,
+            pad_geom_ids=(self.geom_ids["pad_left"], self.geom_ids["pad_right"]),
+            control_dt=self.control_dt)
+        f = self.facts
+        self.arm_dof_ids = f.arm_dofs
         self._home = np.asarray(m.qpos0, np.float32).copy()
-        self._home[self.qpos_ids[:2]] = 0.0
-        self._home[self.qpos_ids[2:9]] = PANDA_READY
+        self._home[f.rail_qpos] = 0.0
+        self._home[f.arm_qpos] = PANDA_READY
         lift0 = np.array([0.0, 0.0, layouts.CARRIAGE_BASE_Z])
         self._home = kinematics.solve_ik_numpy(
-            m, self._home, self.tcp_site_id, self.qpos_ids[2:9], self.arm_dof_ids, lift0 + HOME_TCP,
+            m, self._home, self.tcp_site_id, f.arm_qpos, f.arm_dofs, lift0 + HOME_TCP,
             np.asarray(kinematics.grasp_frame((0, 0, -1), (0, 1, 0)))).astype(np.float32)
-        self.home_arm = self._home[self.qpos_ids[2:9]].copy()
-        self._home[self.qpos_ids[9]] = mjcf.GRIPPER_OPEN
+        self.home_arm = self._home[f.arm_qpos].copy()
+        self._home[f.gripper_qpos] = mjcf.GRIPPER_OPEN
         self._home[self.mirror_qpos_id] = mjcf.GRIPPER_OPEN
         self._scene = None
 
@@ -172,9 +180,9 @@ class BottleRecoveryEnv:
     def reset(self, rng: jax.Array, layout: Layout) -> State:
         m = self.world_model(layout)
         qpos = jnp.asarray(self._home)
-        qpos = qpos.at[self.qpos_ids[:2]].set(layout.rail_start)
-        arm_noise = self.reset_noise * jax.random.normal(rng, (7,))
-        qpos = qpos.at[self.qpos_ids[2:9]].add(arm_noise)
+        qpos = qpos.at[self.facts.rail_qpos].set(layout.rail_start)
+        arm_noise = self.reset_noise * jax.random.normal(rng, (len(JOINTS.arm),))
+        qpos = qpos.at[self.facts.arm_qpos].add(arm_noise)
         qpos = qpos.at[self.bottle_qpos_id:self.bottle_qpos_id + 3].set(layout.bottle_pos)
         qpos = qpos.at[self.bottle_qpos_id + 3:self.bottle_qpos_id + 7].set(lying_quat(layout.bottle_yaw))
         data = mjx.make_data(m)
@@ -193,7 +201,7 @@ class BottleRecoveryEnv:
                 & (jnp.abs(data.qvel) < MAX_SPEED).all())
         diverged = state.diverged | bad
         data = jax.tree_util.tree_map(lambda new, old: jnp.where(diverged, old, new), data, state.data)
-        flags = scoring.stage_flags(self, m, data, state.layout)
+        flags = scoring.stage_flags(self.facts, data, state.layout)
         live = ~diverged & (state.t < self.episode_length)
         score = scoring.update(state.score, flags, live, self.settle_steps)
         return State(data, state.layout, state.t + 1, diverged, score)

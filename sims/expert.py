@@ -2,7 +2,7 @@
 
 ```python
 from sims import expert as ex
-bot = ex.Expert(env)                           # env: sims.env.BottleRecoveryEnv
+bot = ex.Expert(env.facts, env.world_model)    # env: sims.env.BottleRecoveryEnv
 es = bot.init(env_state, rng)                  # draws this episode's operator "style"
 action, es = bot.step(es, env_state, rng)      # (10,) absolute joint targets, GHOST order
 ```
@@ -52,13 +52,14 @@ machine is `jnp.where` over per-phase tables.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import kinematics, layouts, mjcf, world
+from sims import kinematics, layouts, mjcf, scoring, world
+from sims.facts import TaskFacts
 
 PHASES = ("wait", "approach", "descend", "close", "lift", "upright", "place", "release",
           "backoff", "home", "done")
@@ -263,25 +264,26 @@ def sample_style(rng: jax.Array) -> Style:
 class Expert:
     """Scripted bottle-recovery expert for one `BottleRecoveryEnv` (see the module doc).
 
-    `init` and `step` are pure functions of their arguments (the env only supplies static
-    indices and the model), so they jit and vmap over worlds.
+    `facts`: the env's static ids and dimensions (`env.facts`); `world_model`: layout -> that
+    world's MJX model (`env.world_model`, for the IK). `init` and `step` are pure functions of
+    their arguments, so they jit and vmap over worlds.
     """
 
-    def __init__(self, env, ik_iters: int = IK_ITERS):
-        self.env = env
+    def __init__(self, facts: TaskFacts, world_model: Callable[[Any], Any],
+                 ik_iters: int = IK_ITERS):
+        self.facts = facts
+        self.world_model = world_model
         self.ik_iters = int(ik_iters)
-        self.dt = float(env.control_dt)
+        self.dt = float(facts.control_dt)
         self.nominal_steps = NOMINAL_S / self.dt
         self.max_steps = max_episode_steps(self.dt)
 
     # -- privileged observations --------------------------------------------------------------
     def _bottle(self, env_state):
-        d, b = env_state.data, self.env.bottle_body_id
-        return d.xpos[b], d.xmat[b][:, 2]
+        return scoring.bottle_frame(self.facts, env_state.data)
 
     def _tcp(self, env_state):
-        d = env_state.data
-        return d.site_xpos[self.env.tcp_site_id], d.site_xmat[self.env.tcp_site_id]
+        return kinematics.tcp_frame(self.facts, env_state.data)
 
     def _draw_timing(self, key, phase, speed, pause_left):
         """Duration and trailing pause (steps) of `phase`, drawn when it starts."""
@@ -321,21 +323,21 @@ class Expert:
         return jnp.linalg.norm(radial) < radius + 0.012
 
     def init(self, env_state, rng: jax.Array) -> ExpertState:
-        env = self.env
+        facts = self.facts
         k_style, k_time = jax.random.split(rng)
         style = sample_style(k_style)
         centre, axis = self._bottle(env_state)
         sx, grasp_quat, upright_quat = self._frames(style, axis)
         pos, mat = self._tcp(env_state)
         quat = mat_to_quat(mat)
-        rail = env_state.data.qpos[env.qpos_ids[:2]]
+        rail = env_state.data.qpos[facts.rail_qpos]
         duration, pause, left = self._draw_timing(k_time, P["wait"], style.speed, MAX_PAUSES_S / self.dt)
         return ExpertState(
             phase=jnp.int32(P["wait"]), t_phase=jnp.int32(0), t=jnp.int32(0),
             duration=duration, pause=pause, pause_left=jnp.asarray(left, jnp.float32),
             start_pos=pos, start_quat=quat, start_rail=rail, start_grip=jnp.float32(GRIPPER_OPEN),
             cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=jnp.float32(GRIPPER_OPEN),
-            q_arm=env_state.data.qpos[env.qpos_ids[2:9]],
+            q_arm=env_state.data.qpos[facts.arm_qpos],
             home_pos=pos, home_quat=quat, rail0=rail, neck_sign=sx,
             grasp_quat=grasp_quat, upright_quat=upright_quat,
             pick_pos=centre, retries=jnp.int32(0), style=style,
@@ -344,10 +346,10 @@ class Expert:
     # -- per-phase targets ----------------------------------------------------------------------
     def _targets(self, es: ExpertState, env_state):
         """Target (pos, quat, rail, grip) of every phase, from the live privileged state."""
-        env, st, lay = self.env, es.style, env_state.layout
+        st, lay = es.style, env_state.layout
         centre, axis = self._bottle(env_state)
         top = layouts.board_top(lay.environment, lay.level)
-        half_h = env.bottle_half_height[lay.bottle_type]
+        half_h = layouts.bottle_half_height(lay.bottle_type)
         radius = layouts.bottle_radius(lay.bottle_type)
         grasp_mat = quat_to_mat(es.grasp_quat)
         z_g = grasp_mat[:, 2]
@@ -414,7 +416,7 @@ class Expert:
     # -- one control step -----------------------------------------------------------------------
     def step(self, es: ExpertState, env_state, rng: jax.Array):
         """One control step: (expert_state, env_state, rng) -> (action (10,), expert_state)."""
-        env = self.env
+        facts = self.facts
         # Phase change first (the previous step finished the phase's motion and pause).
         finished = (es.t_phase >= es.duration + es.pause) & (es.phase < P["done"])
         nxt = jnp.where(finished, es.phase + 1, es.phase)
@@ -459,10 +461,11 @@ class Expert:
         rail = es.start_rail + f * (rail_t[k] - es.start_rail)
         grip = es.start_grip + f * (grip_t[k] - es.start_grip)
 
-        model = env.world_model(env_state.layout)
-        q = env_state.data.qpos.at[env.qpos_ids[:2]].set(rail).at[env.qpos_ids[2:9]].set(es.q_arm)
-        q = kinematics.solve_ik(env, model, q, pos, quat_to_mat(quat), iters=self.ik_iters)
-        q_arm = q[env.qpos_ids[2:9]]
+        model = self.world_model(env_state.layout)
+        q = env_state.data.qpos.at[facts.rail_qpos].set(rail).at[facts.arm_qpos].set(es.q_arm)
+        q = kinematics.solve_ik(facts, model, q, pos, quat_to_mat(quat), iters=self.ik_iters)
+        q_arm = q[facts.arm_qpos]
+        # GHOST order is rails, arm, gripper (sims.facts.joint_groups checks it).
         action = jnp.concatenate([rail, q_arm, grip[None]]).astype(jnp.float32)
         es = es._replace(t_phase=es.t_phase + 1, t=es.t + 1, cmd_pos=pos, cmd_quat=quat,
                          cmd_rail=rail, cmd_grip=grip, q_arm=q_arm)

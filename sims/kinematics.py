@@ -6,8 +6,8 @@ joints stay where they are unless `use_rails=True` (the paper's episodes barely 
 
 ```python
 from sims import kinematics as kin
-pos, mat = kin.tcp_pose(env, model, qpos)
-q = kin.solve_ik(env, model, qpos, target_pos, target_mat)   # full qpos with new arm joints
+pos, mat = kin.tcp_pose(env.facts, model, qpos)
+q = kin.solve_ik(env.facts, model, qpos, target_pos, target_mat)   # full qpos, new arm joints
 R = kin.grasp_frame(down=(0, 0, -1), fingers=(0, 1, 0))         # hand orientation helper
 ```
 """
@@ -18,16 +18,23 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
+from sims.facts import JOINTS, TaskFacts
+
 
 def _kinematics(model: mjx.Model, qpos: jax.Array) -> mjx.Data:
     data = mjx.make_data(model).replace(qpos=qpos)
     return mjx.com_pos(model, mjx.kinematics(model, data))
 
 
-def tcp_pose(env, model: mjx.Model, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
+def tcp_frame(facts: TaskFacts, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+    """World position (3,) and rotation matrix (3, 3) of the grasp point in `data` (whose site
+    poses are computed: kinematics, forward or a step)."""
+    return data.site_xpos[facts.tcp_site_id], data.site_xmat[facts.tcp_site_id]
+
+
+def tcp_pose(facts: TaskFacts, model: mjx.Model, qpos: jax.Array) -> tuple[jax.Array, jax.Array]:
     """World position (3,) and rotation matrix (3, 3) of the grasp point between the pads."""
-    d = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
-    return d.site_xpos[env.tcp_site_id], d.site_xmat[env.tcp_site_id]
+    return tcp_frame(facts, mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos)))
 
 
 def grasp_frame(approach, fingers) -> jax.Array:
@@ -47,7 +54,7 @@ def rotation_error(mat: jax.Array, target: jax.Array) -> jax.Array:
                   + jnp.cross(mat[:, 2], target[:, 2]))
 
 
-def solve_ik(env, model: mjx.Model, qpos: jax.Array, target_pos: jax.Array,
+def solve_ik(facts: TaskFacts, model: mjx.Model, qpos: jax.Array, target_pos: jax.Array,
              target_mat: jax.Array | None = None, iters: int = 40, damping: float = 0.05,
              rot_weight: float = 0.3, max_step: float = 0.2, use_rails: bool = False) -> jax.Array:
     """Damped least squares on the MJX Jacobian of the grasp point.
@@ -57,15 +64,14 @@ def solve_ik(env, model: mjx.Model, qpos: jax.Array, target_pos: jax.Array,
     respected by clipping after every iteration; `max_step` bounds each iteration's joint change
     (rad or m) so far targets are approached along a well-conditioned path.
     """
-    dofs = env.dof_ids[:9] if use_rails else env.arm_dof_ids
-    qids = env.qpos_ids[:9] if use_rails else env.qpos_ids[2:9]
-    lo = jnp.asarray(env.mj_model.jnt_range[env.joint_ids[:9] if use_rails else env.joint_ids[2:9], 0])
-    hi = jnp.asarray(env.mj_model.jnt_range[env.joint_ids[:9] if use_rails else env.joint_ids[2:9], 1])
-    body = env.hand_body_id
+    joints = list(JOINTS.rails_and_arm if use_rails else JOINTS.arm)
+    dofs, qids = facts.dof_ids[joints], facts.qpos_ids[joints]
+    lo, hi = jnp.asarray(facts.joint_range[joints, 0]), jnp.asarray(facts.joint_range[joints, 1])
+    body = facts.hand_body_id
 
     def body_fn(_, q):
         d = _kinematics(model, q)
-        pos, mat = d.site_xpos[env.tcp_site_id], d.site_xmat[env.tcp_site_id]
+        pos, mat = tcp_frame(facts, d)
         jacp, jacr = mjx.jac(model, d, pos, body)
         err = target_pos - pos
         jac = jacp[dofs].T

@@ -60,26 +60,34 @@ def _table(values) -> jax.Array:
     return jnp.asarray(np.asarray(values, dtype=np.float32))
 
 
-_CAB_SHIFT = _table([e.cabinet_x_shift for e in world.ENVIRONMENTS])
-_LEVEL_SHIFT = _table([e.level_z_shift for e in world.ENVIRONMENTS])
-_RAIL_DIST = _table([e.rail_distance for e in world.ENVIRONMENTS])
+# float32 device copies of world's per-environment tables (and the bottle sizes), so the world
+# formulas trace; the formulas themselves are world's.
+_CAB_SHIFT = _table(world.CABINET_X_SHIFT)
+_LEVEL_SHIFT = _table(world.LEVEL_Z_SHIFT)
+_RAIL_DIST = _table(world.RAIL_DISTANCE)
 _RADIUS = _table([b.radius for b in world.BOTTLE_TYPES])
+_HALF_HEIGHT = _table([b.height / 2 for b in world.BOTTLE_TYPES])
 
 
 def cabinet_x(environment, cabinet) -> jax.Array:
-    return world.CABINET_X0 + cabinet * world.CABINET_WIDTH + _CAB_SHIFT[environment]
+    return world.cabinet_x(environment, cabinet, _CAB_SHIFT)
 
 
 def board_top(environment, level) -> jax.Array:
-    return world.FIRST_BOARD_TOP + level * world.LEVEL_PITCH + _LEVEL_SHIFT[environment]
+    return world.board_top(environment, level, _LEVEL_SHIFT)
 
 
 def rail_distance(environment) -> jax.Array:
-    return _RAIL_DIST[environment]
+    return world.rail_distance(environment, _RAIL_DIST)
 
 
 def bottle_radius(bottle_type) -> jax.Array:
     return _RADIUS[bottle_type]
+
+
+def bottle_half_height(bottle_type) -> jax.Array:
+    """Half the bottle's height (m), its centre to its bottom face."""
+    return _HALF_HEIGHT[bottle_type]
 
 
 def working_rail_z(environment, level) -> jax.Array:

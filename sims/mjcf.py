@@ -27,6 +27,7 @@ import math
 
 from jaxact.spec import GHOST
 from sims import world
+from sims.facts import JOINTS
 
 ARM_BASE_Y = 0.12  # arm base on the lift, towards the shelves
 # The stereo head sits beside the arm (to its right, seen from the robot) at the working level's
@@ -40,7 +41,7 @@ FINGER_Z = 0.0584  # finger bodies below the hand origin (Panda)
 PAD_HALF = (0.015, 0.006, 0.022)  # finger pad box half-sizes (x, thickness y, length z)
 PAD_Z = 0.030  # pad centre below the finger origin
 TCP_Z = FINGER_Z + PAD_Z  # grasp centre (between the pads) in the hand frame
-GRIPPER_OPEN = GHOST.joint_limits[9][1]  # finger travel: pad gap = 2 x joint value
+GRIPPER_OPEN = GHOST.joint_limits[JOINTS.gripper][1]  # finger travel: pad gap = 2 x joint value
 # Gripper position gain (N/m): closed ~25 mm past the bottle's surface the fingers squeeze with
 # up to the 60 N force limit (Panda: 70 N continuous), enough to hold the bottle's weight while
 # it is turned in the grasp.
@@ -48,13 +49,13 @@ GRIPPER_KP = 2400
 FOOT_RADIUS = 0.004
 
 # Panda joint limits (rad), actuator gains and force limits (franka_emika_panda, MuJoCo Menagerie)
-ARM_RANGE = GHOST.joint_limits[2:9]  # the robot's facts live in jaxact.spec
+# The robot's facts live in jaxact.spec; sims.facts.JOINTS says which joints are the arm's.
+ARM_RANGE = tuple(GHOST.joint_limits[i] for i in JOINTS.arm)
 ARM_KP = (4500, 4500, 3500, 3500, 2000, 2000, 2000)
 ARM_KV = (450, 450, 350, 350, 200, 200, 200)
 ARM_FORCE = (87, 87, 87, 87, 12, 12, 12)
 ARM_MASS = (3.06, 2.34, 2.36, 2.38, 2.43, 3.50, 1.47, 0.45)  # link1..link7, hand
-RAIL_X_RANGE = GHOST.joint_limits[0]
-RAIL_Z_RANGE = GHOST.joint_limits[1]
+RAIL_X_RANGE, RAIL_Z_RANGE = (GHOST.joint_limits[i] for i in JOINTS.rails)
 
 
 def _f(*v: float) -> str:

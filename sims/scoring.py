@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sims import layouts, mjcf, world
+from sims.facts import TaskFacts
 
 PAPER_TIMEOUT_S = 300.0
 PAPER_MEAN_EPISODE_S = 70.0 * 3600.0 / 2500.0  # 100.8 s
@@ -62,25 +63,25 @@ class StageFlags(NamedTuple):
     at_rest: jax.Array
 
 
-def bottle_frame(env, data):
+def bottle_frame(facts: TaskFacts, data):
     """Centre, axis (unit, towards the neck) of the fallen bottle."""
-    b = env.bottle_body_id
+    b = facts.bottle_body_id
     return data.xpos[b], data.xmat[b][:, 2]
 
 
-def stage_flags(env, model, data, layout) -> StageFlags:
+def stage_flags(facts: TaskFacts, data, layout) -> StageFlags:
     """The instantaneous conditions behind the rubric, from a (single-world) MJX state."""
-    half_h = env._bottle_half_height[layout.bottle_type]
+    half_h = layouts.bottle_half_height(layout.bottle_type)
     radius = layouts.bottle_radius(layout.bottle_type)
-    centre, axis = bottle_frame(env, data)
+    centre, axis = bottle_frame(facts, data)
     top = layouts.board_top(layout.environment, layout.level)
 
     # Pads: each pad's inner face must touch the bottle's side, on opposite sides of the axis.
     pad_t = mjcf.PAD_HALF[1]
-    gap = 2.0 * data.qpos[env.qpos_ids[9]]
+    gap = 2.0 * data.qpos[facts.gripper_qpos]
     touching = []
     sides = []
-    for g in (env.geom_ids["pad_left"], env.geom_ids["pad_right"]):
+    for g in facts.pad_geom_ids:
         rel = data.geom_xpos[g] - centre
         along = rel @ axis
         radial = rel - along * axis
@@ -106,7 +107,7 @@ def stage_flags(env, model, data, layout) -> StageFlags:
     on_shelf = upright & over_board & (jnp.abs(lowest - top) < ON_SHELF_TOL)
 
     released = gap > 2 * radius + RELEASE_MARGIN
-    dof = env.bottle_dof_id
+    dof = facts.bottle_dof_id
     v = data.qvel[dof:dof + 3]
     w = data.qvel[dof + 3:dof + 6]
     at_rest = (jnp.linalg.norm(v) < REST_LIN_SPEED) & (jnp.linalg.norm(w) < REST_ANG_SPEED)

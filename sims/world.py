@@ -97,20 +97,26 @@ OOD_BOTTLE_TYPES = tuple(i for i, b in enumerate(BOTTLE_TYPES) if not b.in_distr
 LARGEST_BOTTLE_TYPE = int(np.argmax([b.radius + b.height for b in BOTTLE_TYPES]))
 
 
-def cabinet_x(env: int, cabinet) -> np.ndarray:
-    """X of a cabinet's centre (works on numpy and jax arrays)."""
-    shift = np.asarray([e.cabinet_x_shift for e in ENVIRONMENTS])[env]
-    return CABINET_X0 + cabinet * CABINET_WIDTH + shift
+# Per-environment tables (float64, host side). The formulas below take a table argument:
+# `sims.layouts` passes float32 device copies of these, so the same formula runs traced.
+CABINET_X_SHIFT = np.asarray([e.cabinet_x_shift for e in ENVIRONMENTS])
+LEVEL_Z_SHIFT = np.asarray([e.level_z_shift for e in ENVIRONMENTS])
+RAIL_DISTANCE = np.asarray([e.rail_distance for e in ENVIRONMENTS])
 
 
-def board_top(env: int, level) -> np.ndarray:
-    """Z of a level's board top surface."""
-    shift = np.asarray([e.level_z_shift for e in ENVIRONMENTS])[env]
-    return FIRST_BOARD_TOP + level * LEVEL_PITCH + shift
+def cabinet_x(env, cabinet, x_shift=CABINET_X_SHIFT):
+    """X of a cabinet's centre (`x_shift`: the per-environment table to read the shift from)."""
+    return CABINET_X0 + cabinet * CABINET_WIDTH + x_shift[env]
 
 
-def rail_distance(env: int) -> np.ndarray:
-    return np.asarray([e.rail_distance for e in ENVIRONMENTS])[env]
+def board_top(env, level, z_shift=LEVEL_Z_SHIFT):
+    """Z of a level's board top surface (`z_shift`: the per-environment table)."""
+    return FIRST_BOARD_TOP + level * LEVEL_PITCH + z_shift[env]
+
+
+def rail_distance(env, distance=RAIL_DISTANCE):
+    """Y of the boards' robot-side edge (`distance`: the per-environment table)."""
+    return distance[env]
 
 
 def slot_offsets() -> np.ndarray:

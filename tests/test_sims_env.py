@@ -30,10 +30,10 @@ def fns(env):
         "reset": jax.jit(jax.vmap(env.reset)),
         "step": jax.jit(jax.vmap(env.step)),
         "ik": jax.jit(jax.vmap(lambda lay, q, p: kin.solve_ik(
-            env, env.world_model(lay), q, p, kin.grasp_frame((0, 0, -1), (0, 1, 0))))),
-        "tcp": jax.jit(jax.vmap(lambda lay, q: kin.tcp_pose(env, env.world_model(lay), q)[0])),
+            env.facts, env.world_model(lay), q, p, kin.grasp_frame((0, 0, -1), (0, 1, 0))))),
+        "tcp": jax.jit(jax.vmap(lambda lay, q: kin.tcp_pose(env.facts, env.world_model(lay), q)[0])),
         "kin": jax.jit(jax.vmap(lambda lay, d: mjx.kinematics(env.world_model(lay), d))),
-        "flags": jax.jit(jax.vmap(lambda lay, d: scoring.stage_flags(env, env.world_model(lay), d, lay))),
+        "flags": jax.jit(jax.vmap(lambda lay, d: scoring.stage_flags(env.facts, d, lay))),
     }
 
 

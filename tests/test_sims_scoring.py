@@ -79,7 +79,7 @@ def settled_standing_bottle():
     s = reset(jax.random.split(jax.random.PRNGKey(0), B), lay)
     top = jax.vmap(layouts.board_top)(lay.environment, lay.level)
     bq = env.bottle_qpos_id
-    q = s.data.qpos.at[:, bq + 2].set(top + env.bottle_half_height[lay.bottle_type] + 0.0005)
+    q = s.data.qpos.at[:, bq + 2].set(top + layouts.bottle_half_height(lay.bottle_type) + 0.0005)
     q = q.at[:, bq + 3:bq + 7].set(jnp.array([1.0, 0.0, 0.0, 0.0]))
     s = s._replace(data=s.data.replace(qpos=q))
     hold = jax.vmap(env.joint_state)(s)
