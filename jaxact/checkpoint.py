@@ -26,11 +26,38 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from jaxact import encodings
+
 
 # The checkpoint metadata's schema. 1 (unversioned): the first format. 2: the data meta carries
 # the safety envelope and the robot's joint limits, and precision names are about to mean what
-# they say (fp32 = FP32 matmuls, tf32, bf16). Readers refuse other versions with a clear message.
-CHECKPOINT_SCHEMA = 2
+# they say (fp32 = FP32 matmuls, tf32, bf16). 3: the `statefree` encoding hides the F/T too (the
+# policy sees its cameras only); in schema 2 it fed the F/T. Only that encoding's meaning
+# changed, so a schema-2 checkpoint of any other encoding reads as before (`check_schema`).
+CHECKPOINT_SCHEMA = 3
+READABLE_SCHEMAS = (2, 3)
+
+
+def check_schema(meta, where: str = "checkpoint") -> None:
+    """Refuse (ValueError, naming `where`) checkpoint metadata this jaxact cannot act on as it
+    was trained: an unversioned or newer schema, or an encoding whose meaning changed since."""
+    version = meta.get("schema_version", 1)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise ValueError(f"{where}: checkpoint metadata schema_version {version!r} is not an "
+                         "integer")
+    if version > CHECKPOINT_SCHEMA:
+        raise ValueError(f"{where}: checkpoint metadata schema {version}, this jaxact reads "
+                         f"schemas {list(READABLE_SCHEMAS)} (newer than this jaxact: upgrade "
+                         "jaxact)")
+    if version not in READABLE_SCHEMAS:
+        raise ValueError(f"{where}: checkpoint metadata schema {version}, this jaxact reads "
+                         f"schemas {list(READABLE_SCHEMAS)}" + (
+                             " (it was written before the schema was versioned: it has no "
+                             "safety envelope; retrain it)" if version == 1 else ""))
+    data = meta.get("data")
+    encoding = data.get("encoding") if isinstance(data, dict) else None
+    if isinstance(encoding, str):
+        encodings.check_meaning(encoding, version, where)
 
 
 def _host_array(x) -> np.ndarray:

@@ -1,18 +1,25 @@
 """State/action encodings of the rail joints (seed paper §III), as pure array functions.
 
-Every encoding is two small facts about the rail dims r (the other dims stay absolute):
-  - what the policy sees of the state, and
+Every encoding is a few small facts about the rail dims r (the other dims stay absolute):
+  - what the policy sees of the state,
+  - whether it sees the 6-D F/T reading (zeroed at the episode start: ft_t - ft_0), and
   - the reference subtracted from the action targets (decoding adds it back).
 
-| name        | state fed to the policy        | action targets learned            |
-|-------------|--------------------------------|-----------------------------------|
-| `abs`       | s_t                            | a_t                               |
-| `eps`       | s_t[r] - s_0[r]                | a_t[r] - s_0[r]                   |
-| `chunk`     | s_t[r] = 0                     | a_{t+k}[r] - s_t[r] for every k   |
-| `statefree` | 0 (the whole state)            | a_{t+k}[r] - s_t[r] for every k   |
+| name        | state fed to the policy        | F/T fed           | action targets learned          |
+|-------------|--------------------------------|-------------------|---------------------------------|
+| `abs`       | s_t                            | ft_t - ft_0       | a_t                             |
+| `eps`       | s_t[r] - s_0[r]                | ft_t - ft_0       | a_t[r] - s_0[r]                 |
+| `chunk`     | s_t[r] = 0                     | ft_t - ft_0       | a_{t+k}[r] - s_t[r] for every k |
+| `statefree` | 0 (the whole state)            | 0                 | a_{t+k}[r] - s_t[r] for every k |
 
-`statefree` is the state-free reading of 0/Chunk (the paper's reference on state-free
-policies): no proprioception at all, chunk-relative rail actions.
+`chunk` is the paper's 0/Chunk on the rail dims: no rail state, but the arm joints and the F/T
+the robot always has.
+`statefree` is the state-free policy of the paper's reference (Zhao 2025, "no state"): the
+policy sees its cameras only — no joint state and no F/T (both reach the network as zeros, so
+one architecture serves every encoding); its actions are chunk-relative on the rails.
+Checkpoints of schema <= 2 (and their exports) come from before statefree hid the F/T:
+`MEANING_SINCE` says from which checkpoint schema each encoding means what this table says, and
+`check_meaning` refuses older ones (the checkpoint loader and the numpy policy call it).
 
 Shapes: state, state0: (..., D); actions: (..., H, D) with the same leading dims as state.
 All functions are jit- and vmap-able; shape checks run on static shapes at trace time. Every
@@ -93,6 +100,7 @@ class Encoding:
     zero_state: str  # "none" | "rails" | "all": what of the state the policy never sees
     state_origin: str  # "none" | "episode": subtract s_0 from the rail state
     action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
+    ft_input: bool = True  # the policy sees the F/T (zeroed at the episode start); else zeros
 
     def encode_state(self, state, state0, xp=None):
         xp = xp or default_xp()
@@ -106,6 +114,13 @@ class Encoding:
         if self.state_origin == "episode":
             return xp.where(rails, state - state0, state)
         return state
+
+    def encode_ft(self, ft, ft0, xp=None):
+        """The F/T this encoding feeds, (..., 6): zeroed at the episode start (`zero_ft`), or
+        all zeros for an encoding that hides it (statefree). Shapes are checked either way."""
+        xp = xp or default_xp()
+        zeroed = zero_ft(ft, ft0, xp)
+        return zeroed if self.ft_input else xp.zeros_like(zeroed)
 
     def reference(self, state, state0, xp=None):
         """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
@@ -136,12 +151,31 @@ class Encoding:
         return self._shift_actions(actions_encoded, state, state0, +1, xp)
 
 
-_REGISTRY: dict[str, dict[str, str]] = {
+_REGISTRY: dict[str, dict] = {
     "abs": dict(zero_state="none", state_origin="none", action_reference="none"),
     "eps": dict(zero_state="none", state_origin="episode", action_reference="episode"),
     "chunk": dict(zero_state="rails", state_origin="none", action_reference="current"),
-    "statefree": dict(zero_state="all", state_origin="none", action_reference="current"),
+    "statefree": dict(zero_state="all", state_origin="none", action_reference="current",
+                      ft_input=False),
 }
+
+
+# The checkpoint schema (jaxact.checkpoint.CHECKPOINT_SCHEMA; exports record their checkpoint's)
+# from which an encoding means what _REGISTRY says, with what it meant before; absent: always.
+MEANING_SINCE: dict[str, tuple[int, str]] = {
+    "statefree": (3, "its policy was trained on the F/T reading, which statefree no longer "
+                     "feeds (from schema 3 it sees the cameras only)"),
+}
+
+
+def check_meaning(name: str, schema: int, where: str) -> None:
+    """Refuse (ValueError naming `where`) a policy of encoding `name` written under checkpoint
+    schema `schema` if the encoding's meaning changed since: acting on it would feed the network
+    other inputs than it was trained on."""
+    since = MEANING_SINCE.get(name)
+    if since is not None and schema < since[0]:
+        raise ValueError(f"{where}: a policy of encoding {name!r} from checkpoint schema {schema}: "
+                         f"{since[1]}; retrain (and re-export) it with this jaxact")
 
 
 def names() -> tuple[str, ...]:
@@ -155,7 +189,8 @@ def get(name: str, rail_dims=(0, 1)) -> Encoding:
 
 
 def zero_ft(ft, ft0, xp=None):
-    """F/T calibrated to zero at the episode's start (every encoding): ft - ft0."""
+    """F/T calibrated to zero at the episode's start: ft - ft0 (what every encoding but
+    statefree feeds; `Encoding.encode_ft` is the per-encoding input)."""
     xp = xp or default_xp()
     ft, ft0 = xp.asarray(ft), xp.asarray(ft0)
     ok = ft.shape[-1:] == (6,) and ft0.shape[-1:] == (6,)

@@ -189,6 +189,8 @@ def policy_metadata(policy, backend: str) -> dict[str, Any]:
         "exec": core.mode.to_dict(),
         "chunk": cfg.chunk,
         "fps": core.spec.fps,
+        # the checkpoint's schema: what its encoding meant (encodings.MEANING_SINCE)
+        "checkpoint_schema": int(policy.meta.get("schema_version", 1)),
         "source": {"checkpoint": str(policy.source), "step": policy.step_number,
                    "jaxact_version": jaxact.__version__},
     }

@@ -48,7 +48,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from jaxact import execution, normalize, transforms
+from jaxact import encodings, execution, normalize, transforms
 from jaxact.spec import RobotSpec
 
 # Architecture constants of the JAX modules that the weights' shapes do not reveal (tests check
@@ -449,6 +449,17 @@ def check_meta(meta: Any, where: str) -> dict:
     for key in ("act_config", "chain", "input_image_shape", "envelope", "exec", "backend"):
         if key not in meta:
             raise ValueError(f"{where}: export metadata lacks {key!r}")
+    # Exports written before they recorded their checkpoint's schema come from schema <= 2.
+    schema = meta.get("checkpoint_schema", 2)
+    if not isinstance(schema, int) or isinstance(schema, bool):
+        raise ValueError(f"{where}: export metadata 'checkpoint_schema' must be an integer, got "
+                         f"{schema!r}")
+    chain = meta["chain"]
+    if not isinstance(chain, dict):
+        raise ValueError(f"{where}: export metadata 'chain' must be an object (the chain's "
+                         f"to_meta()), got {type(chain).__name__}")
+    if isinstance(chain.get("encoding"), str):
+        encodings.check_meaning(chain["encoding"], schema, where)
     return meta
 
 

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxact import execution, transforms
-from jaxact.checkpoint import CHECKPOINT_SCHEMA
+from jaxact.checkpoint import check_schema
 from jaxact.models.act import ACT, ACTConfig
 from jaxact.spec import RobotSpec
 
@@ -227,13 +227,7 @@ def _resolve(path: Path, step: int | None) -> tuple[Path, int | None]:
 
 
 def _check_meta(meta: Mapping[str, Any], where: str) -> None:
-    version = meta.get("schema_version", 1)
-    if version != CHECKPOINT_SCHEMA:
-        raise ValueError(
-            f"{where}: checkpoint metadata schema {version}, this jaxact reads schema "
-            f"{CHECKPOINT_SCHEMA}" + (" (it was written before the schema was versioned: it "
-                                      "has no safety envelope; retrain it)" if version == 1
-                                      else " (newer than this jaxact: upgrade jaxact)"))
+    check_schema(meta, where)
     for key in ("config", "act_config", "image_shape", "data"):
         if key not in meta:
             raise ValueError(f"{where}: checkpoint metadata lacks {key!r}")

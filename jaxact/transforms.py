@@ -1,8 +1,9 @@
 """The one processing chain between robot data and the network, forward and inverse.
 
     forward (training batches and acting):  state, s0, F/T, F/T0, images
-        -> encode (rail dims)  -> zero F/T at the episode start -> normalize (stats of the
-           *encoded* training split) ; images -> resize to the model's size -> ImageNet scaling
+        -> encode (rail dims)  -> zero F/T at the episode start (statefree: hide state and F/T:
+           exact zeros) -> normalize (stats of the *encoded* training split) ; images -> resize
+           to the model's size -> ImageNet scaling
     inverse (acting):  the network's normalized chunk -> unnormalize -> decode (add back the
         encoding's reference) -> absolute joint targets
 
@@ -187,20 +188,29 @@ class Chain:
         return self.encoding.encode_actions(actions, state, state0, xp)
 
     def zero_ft(self, ft, ft0, xp=None):
-        return encodings.zero_ft(ft, ft0, xp)
+        """The F/T as this encoding feeds it, before normalization (what its statistics are
+        computed over): zeroed at the episode start, or all zeros for statefree."""
+        return self.encoding.encode_ft(ft, ft0, xp)
 
     def model_state(self, state, state0, xp=None):
-        """The normalized encoded state the network sees, (..., D)."""
-        return normalize.normalize(self.encode_state(state, state0, xp), self._stats("state"),
-                                   self.norm_mode, xp)
+        """The normalized encoded state the network sees, (..., D); exact zeros for an encoding
+        that hides the whole state (statefree), whatever the statistics."""
+        encoded = self.encode_state(state, state0, xp)
+        if self.encoding.zero_state == "all":
+            return (xp or default_xp()).zeros_like(encoded)
+        return normalize.normalize(encoded, self._stats("state"), self.norm_mode, xp)
 
     def model_ft(self, ft, ft0, xp=None):
-        """The normalized F/T (zeroed at the episode start) the network sees, (..., 6); an
-        empty (..., 0) array for robots without an F/T sensor."""
+        """The normalized F/T (zeroed at the episode start) the network sees, (..., 6): exact
+        zeros for an encoding that hides it (statefree), whatever the statistics; an empty
+        (..., 0) array for robots without an F/T sensor."""
         xp = xp or default_xp()
         if not self.spec.has_ft:
             return xp.zeros((*xp.asarray(ft).shape[:-1], 0), xp.float32)
-        return normalize.normalize(self.zero_ft(ft, ft0, xp), self._stats("ft"), self.norm_mode, xp)
+        encoded = self.zero_ft(ft, ft0, xp)
+        if not self.encoding.ft_input:
+            return xp.zeros_like(encoded)
+        return normalize.normalize(encoded, self._stats("ft"), self.norm_mode, xp)
 
     def model_targets(self, actions, state, state0, xp=None):
         """The normalized encoded action chunk the network learns, (..., H, D)."""

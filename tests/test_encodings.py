@@ -164,6 +164,82 @@ def test_zero_ft():
         encodings.zero_ft(jnp.zeros((3, 6)), jnp.zeros((2, 6)))
 
 
+# ------------------------------------------------ what each encoding feeds of the F/T (issue 18)
+@pytest.mark.parametrize("name", encodings.names())
+def test_every_encoding_but_statefree_feeds_the_zeroed_ft(name):
+    """abs / eps / chunk feed ft - ft0 (the paper's 0/Chunk keeps the F/T the robot always
+    has); statefree feeds zeros, for any F/T, with the shapes still checked."""
+    rng = np.random.default_rng(3)
+    ft, ft0 = rng.normal(size=(4, 6)).astype(np.float32), rng.normal(size=6).astype(np.float32)
+    enc = encodings.get(name)
+    for xp in (np, jnp):
+        got = np.asarray(enc.encode_ft(xp.asarray(ft), xp.asarray(ft0), xp))
+        want = np.zeros_like(ft) if name == "statefree" else ft - ft0
+        np.testing.assert_array_equal(got, want)
+        assert got.shape == (4, 6)
+    assert enc.ft_input == (name != "statefree")
+    with pytest.raises(ValueError, match=r"\(\.\.\., 6\)"):
+        enc.encode_ft(np.zeros((3, 5)), np.zeros(5), np)
+
+
+def _chain(name, rng):
+    """A Chain of `name` over random data, with statistics of its own encoded inputs (what the
+    batch pipeline computes), in numpy."""
+    from jaxact import normalize, transforms
+    from jaxact.spec import GHOST
+
+    state0 = rng.normal(size=(50, 10))
+    state = state0 + rng.normal(0, 0.1, (50, 10))
+    ft0, ft = rng.normal(size=(50, 6)), rng.normal(size=(50, 6)) * 3
+    enc = encodings.get(name, GHOST.rail_dims)
+    acts = enc.encode_actions(state[:, None] + rng.normal(size=(50, 4, 10)), state, state0, np)
+    stats = {"state": normalize.compute(enc.encode_state(state, state0, np)),
+             "ft": normalize.compute(enc.encode_ft(ft, ft0, np)),
+             "action": normalize.compute(acts)}
+    return transforms.Chain.make(GHOST, name, "mean_std", stats)
+
+
+@pytest.mark.parametrize("mode", ["mean_std", "min_max", "quantile"])
+def test_statefree_policy_inputs_are_all_zero_for_any_episode_and_chunk_keeps_the_ft(mode):
+    """What the network sees (Chain.model_state ++ model_ft, the JAX and the numpy policy's
+    inputs): statefree, all zeros whatever the episode (also with statistics of another
+    encoding, e.g. a checkpoint's); chunk, its rails zero and the normalized F/T."""
+    import dataclasses
+
+    from jaxact import normalize
+
+    rng = np.random.default_rng(11)
+    free = _chain("statefree", rng)
+    chunk = dataclasses.replace(_chain("chunk", rng), norm_mode=mode)
+    foreign = dataclasses.replace(free, stats=chunk.stats, norm_mode=mode)
+    for _ in range(5):  # episodes: random starts, random F/T offsets and readings
+        s0, ft0 = np.broadcast_to(rng.normal(size=10) * 2, (7, 10)), rng.normal(size=6) * 5
+        s, ft = s0 + rng.normal(size=(7, 10)), ft0 + rng.normal(size=(7, 6)) * 5
+        for chain in (free, foreign):
+            for xp in (np, jnp):
+                x = np.concatenate([np.asarray(chain.model_state(s, s0, xp)),
+                                    np.asarray(chain.model_ft(ft, ft0, xp))], -1)
+                assert x.shape == (7, 16) and np.all(x == 0), x
+        got = np.asarray(chunk.model_ft(ft, ft0, np))
+        want = normalize.normalize(ft - ft0, chunk.stats["ft"], mode, np)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+        assert np.ptp(got, axis=0).min() > 0  # the reading moves the input
+        np.testing.assert_array_equal(np.asarray(chunk.model_state(s, s0, np))[:, :2],
+                                      np.zeros((7, 2)))
+
+
+def test_checkpoints_of_a_changed_meaning_are_refused():
+    """statefree's meaning changed at checkpoint schema 3 (it fed the F/T before); the other
+    encodings mean what they meant at schema 2."""
+    for name in encodings.names():
+        encodings.check_meaning(name, 3, "x")
+        if name != "statefree":
+            encodings.check_meaning(name, 2, "x")
+    with pytest.raises(ValueError, match=r"run/7: a policy of encoding 'statefree' from "
+                                         r"checkpoint schema 2: .*trained on the F/T"):
+        encodings.check_meaning("statefree", 2, "run/7")
+
+
 @pytest.mark.parametrize("name", encodings.names())
 def test_non_rail_dims_pass_through_bit_for_bit_even_subnormals(name):
     # XLA flushes subnormals to zero in arithmetic; the encodings select, so they survive.

@@ -229,6 +229,92 @@ def test_rail_offset_equivariance(tiny_checkpoint, train_dataset, encoding):
     np.testing.assert_allclose(shifted[:, rest], base[:, rest], atol=1e-6)
 
 
+def _with_ft(observations, ft):
+    return [{**o, "ft": f} for o, f in zip(observations, ft)]
+
+
+@pytest.mark.parametrize("encoding", ["statefree", "chunk"])
+def test_statefree_sees_cameras_only_and_chunk_the_ft(tiny_checkpoint, train_dataset, encoding):
+    """statefree (Zhao 2025, "no state"): the network's state ++ F/T input is all zeros for any
+    episode, so its targets do not depend on the F/T; chunk (the paper's 0/Chunk) passes the F/T:
+    another F/T history changes its targets."""
+    pol = policy_lib.load(tiny_checkpoint(encoding))
+    params = {**pol.params, "envelope": {k: jnp.asarray(v) for k, v in OPEN.items()}}
+    ds = jd.open_dataset(train_dataset)
+    rng = np.random.default_rng(5)
+    inputs = jax.jit(pol.core.model_inputs)
+    for ep in (0, 3):
+        observations = _episode_obs(ds, ep=ep, steps=4)
+        carry = pol.core.init(observations[0])
+        for o in observations:
+            x = inputs(params, carry, o)
+            proprio = np.concatenate([np.asarray(x["state"]), np.asarray(x["ft"])])
+            assert proprio.shape == (16,)
+            if encoding == "statefree":
+                assert np.all(proprio == 0), proprio
+            else:  # rails zero, the rest (and the F/T) as recorded
+                assert np.all(proprio[:2] == 0) and np.any(proprio[10:] != 0)
+        base = _rollout_targets(pol, params, observations)
+        other = _with_ft(observations, rng.normal(0, 20, (len(observations), 6)).astype(np.float32))
+        moved = _rollout_targets(pol, params, other)
+        if encoding == "statefree":
+            np.testing.assert_array_equal(moved, base)
+        else:
+            assert np.abs(moved - base).max() > 1e-6
+
+
+def test_the_numpy_policy_and_its_export_metadata_follow_the_same_chain(tiny_checkpoint,
+                                                                       train_dataset):
+    """The numpy policy (what `jaxact.export` writes) builds statefree's inputs with the same
+    Chain: all zeros, targets independent of the F/T, and equal to the JAX policy's."""
+    from jaxact import export as ex, numpy_policy as npp
+
+    pol = policy_lib.load(tiny_checkpoint("statefree"))
+    meta = ex.policy_metadata(pol, "npz")
+    assert meta["checkpoint_schema"] == 3 and meta["chain"]["encoding"] == "statefree"
+    weights = ex.inference_weights(pol.params["model"], pol.core.act_cfg, pol.core.image_shape)
+    exported = npp.NumpyPolicy.from_weights(weights, meta)
+    observations = _episode_obs(jd.open_dataset(train_dataset), ep=1, steps=4)
+    first = exported.check_obs(observations[0])
+    carry = {"s0": first["state"], "ft0": first["ft"]}
+    for o in observations:
+        x = exported.model_inputs(carry, exported.check_obs(o))
+        assert np.all(x["state"] == 0) and np.all(x["ft"] == 0) and x["ft"].shape == (6,)
+    other = _with_ft(observations, np.random.default_rng(2).normal(0, 20, (4, 6)).astype(np.float32))
+    acted = []
+    for obs_list in (observations, other):
+        exported.reset()
+        acted.append(np.asarray([exported.act(o) for o in obs_list]))
+    np.testing.assert_array_equal(acted[0], acted[1])
+    pol.reset()
+    np.testing.assert_allclose(acted[0], np.asarray([pol.act(o) for o in observations]), atol=1e-5)
+    # an export of a schema-2 statefree checkpoint (written before exports recorded the schema)
+    old = {k: v for k, v in meta.items() if k != "checkpoint_schema"}
+    with pytest.raises(ValueError, match=r"p.npz: a policy of encoding 'statefree' from "
+                                         r"checkpoint schema 2"):
+        npp.NumpyPolicy.from_weights(weights, old, "p.npz")
+
+
+def test_a_schema_2_statefree_checkpoint_is_refused_and_other_schema_2_ones_load(
+        eps_policy, tiny_checkpoint, train_dataset):
+    """Schema 3 changed what statefree means (it fed the F/T before): its schema-2 checkpoints
+    are refused with the reason; the other encodings' schema-2 checkpoints act as before."""
+    from jaxact.checkpoint import CHECKPOINT_SCHEMA
+
+    assert CHECKPOINT_SCHEMA == 3
+    free = policy_lib.load(tiny_checkpoint("statefree"))
+    assert free.meta["schema_version"] == 3 and free.meta["data"]["encoding"] == "statefree"
+    with pytest.raises(ValueError, match=r"runs/old: a policy of encoding 'statefree' from "
+                                         r"checkpoint schema 2: its policy was trained on the F/T"):
+        policy_lib.from_checkpoint(free.params["model"], {**free.meta, "schema_version": 2},
+                                   source="runs/old")
+    old_eps = policy_lib.from_checkpoint(eps_policy.params["model"],
+                                         {**eps_policy.meta, "schema_version": 2})
+    obs = _episode_obs(jd.open_dataset(train_dataset), steps=3)
+    np.testing.assert_array_equal(_rollout_targets(old_eps, old_eps.params, obs),
+                                  _rollout_targets(eps_policy, eps_policy.params, obs))
+
+
 def test_act_equals_the_functional_core_and_vmaps(eps_policy, train_dataset):
     pol = eps_policy
     ds = jd.open_dataset(train_dataset)
@@ -280,7 +366,7 @@ def test_policy_refuses_bad_observations_and_checkpoints(eps_policy, train_datas
         with pytest.raises(ValueError, match=message):
             pol.act(obs)
     old = {k: v for k, v in pol.meta.items() if k != "schema_version"}
-    with pytest.raises(ValueError, match="schema 1, this jaxact reads schema 2"):
+    with pytest.raises(ValueError, match=r"schema 1, this jaxact reads schemas \[2, 3\]"):
         policy_lib.from_checkpoint(pol.params["model"], old)
     with pytest.raises(ValueError, match="newer than this jaxact"):
         policy_lib.from_checkpoint(pol.params["model"], {**pol.meta, "schema_version": 99})
