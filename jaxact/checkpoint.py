@@ -198,21 +198,36 @@ class Checkpointer:
 def load(run_or_checkpoints_dir: str | Path, step: int | None = None):
     """Load a trained policy for inference: (params, meta) of `step` (default: newest intact).
 
-    Accepts the run directory or its checkpoints/ subdirectory.
+    Accepts the run directory or its checkpoints/ subdirectory. Read-only: a step that does not
+    restore intact is reported (on stderr, when an older one is used) and left where it is; a
+    ValueError names the directory and what was wrong when no step can be used.
     """
     p = Path(run_or_checkpoints_dir).absolute()
     run = p.parent if p.name == "checkpoints" else p
     ck = Checkpointer(run)
     try:
         if step is None:
-            got = ck.restore_latest(log=lambda m: print(m, file=sys.stderr), quarantine=False)
-            if got is None:
-                raise ValueError(f"{ck.directory}: no intact checkpoint")
-            _, state, meta = got
+            failures = []
+            for candidate in reversed(ck.steps()):
+                try:
+                    state, meta = ck._restore_step(candidate, None)
+                    break
+                except Exception as e:  # noqa: BLE001 — any failure to read means "not usable"
+                    failures.append(f"step {candidate} is truncated or corrupt "
+                                    f"({type(e).__name__}: {_first_line(e)})")
+            else:
+                raise ValueError(f"{ck.directory}: no intact checkpoint ("
+                                 + ("; ".join(failures) or "it holds no steps") + ")")
+            for failure in failures:
+                print(f"{ck.directory}: {failure}; using step {candidate}", file=sys.stderr)
         else:
             if step not in ck.steps():
                 raise ValueError(f"{ck.directory}: no step {step} (have {ck.steps()})")
-            state, meta = ck._restore_step(step, None)
+            try:
+                state, meta = ck._restore_step(step, None)
+            except Exception as e:  # noqa: BLE001
+                raise ValueError(f"{ck.step_dir(step)}: truncated or corrupt checkpoint "
+                                 f"({type(e).__name__}: {_first_line(e)})") from None
     finally:
         ck.close()
     return state["params"], meta

@@ -98,7 +98,49 @@ def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
 
     p = OneLineParser(prog="python -m jaxact.evaluate", description=__doc__.split("\n\n")[0])
     add_dataclass_flags(p, EvalConfig, EvalConfig(), "default")
-    return EvalConfig(**vars(p.parse_args(argv)))
+    given = vars(p.parse_args(argv))  # only the flags given (the rest are EvalConfig's defaults)
+    if given.get("grid") == "paper" and "episodes" in given:
+        raise ValueError(f"--episodes {given['episodes']} applies to --grid random only (the "
+                         "paper grid has its own layouts per split)")
+    return EvalConfig(**given)
+
+
+def check_before_writing(cfg: EvalConfig) -> None:
+    """What evaluate() would find wrong only after it has written into --out (or after it has
+    built the simulator): a --out that is a file, a run given twice, a --latency-steps the
+    policies' chunks cannot hold. Reads the checkpoints' metadata only."""
+    from jaxact import checkpoint, policy as policy_lib
+
+    if cfg.out and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise ValueError(f"--out {cfg.out}: exists and is not a directory")
+    runs = [(cfg.checkpoint, None if cfg.step < 0 else cfg.step)] + [(r, None) for r in cfg.compare]
+    resolved = []
+    for path, step in runs:
+        if not Path(path).exists():
+            raise ValueError(f"{path}: no such run or checkpoint directory")
+        resolved.append(policy_lib._resolve(Path(path), step))
+    dirs = [str(run) for run, _ in resolved]
+    repeated = sorted({d for d in dirs if dirs.count(d) > 1})
+    if repeated:
+        raise ValueError(f"--compare: {repeated} given more than once (with --checkpoint): "
+                         "each run is evaluated once")
+    if cfg.latency_steps:
+        for (path, _), (run, step) in zip(runs, resolved):
+            if not (run / "checkpoints").is_dir():
+                continue  # policy.load reports it
+            ck = checkpoint.Checkpointer(run)
+            try:
+                steps = ck.steps()
+                meta = ck.read_meta(step if step is not None else steps[-1]) if steps else None
+            except Exception:  # noqa: BLE001 — unreadable: policy.load reports it
+                meta = None
+            finally:
+                ck.close()
+            chunk = (meta or {}).get("act_config", {}).get("chunk")
+            if chunk is not None and cfg.latency_steps >= int(chunk):
+                raise ValueError(f"--latency-steps {cfg.latency_steps} must be < the chunk length "
+                                 f"{chunk} of {path} (a query's result must arrive before its "
+                                 "chunk has been used up)")
 
 
 # ------------------------------------------------------------------------------- layouts
@@ -613,6 +655,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
 def main(argv=None) -> int:
     try:
         cfg = parse_args(argv)
+        check_before_writing(cfg)
         evaluate(cfg)
     except ValueError as e:
         print(f"jaxact.evaluate: {e}", file=sys.stderr)

@@ -297,6 +297,15 @@ def export(checkpoint: str | Path, out: str | Path, step: int | None = None,
     out = Path(out)
     if not out.parent.is_dir():
         raise ValueError(f"{out.parent}: the output's directory does not exist")
+    if out.is_dir():
+        raise ValueError(f"{out}: is a directory (expected the export's file name, e.g. "
+                         f"{out / ('policy.' + format)})")
+    if (format == "onnx") != (out.suffix == ".onnx"):
+        raise ValueError(f"{out}: an {format} export " + (
+            "must end in .onnx (NumpyPolicy.load tells ONNX files by that suffix)"
+            if format == "onnx" else "must not end in .onnx (that suffix means ONNX)"))
+    if not max_parity > 0:  # NaN included
+        raise ValueError(f"max_parity {max_parity}: expected a number > 0")
     pol = policy_lib.load(checkpoint, step=step, exec=exec)
     ref = _parity_reference(pol)
     cfg = export_config(pol.core.act_cfg)
@@ -348,7 +357,13 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if not args.max_parity > 0:  # NaN included
+        parser.error(f"argument --max-parity: {args.max_parity}: expected a number > 0")
+    if args.format and (args.format == "onnx") != str(args.out).endswith(".onnx"):
+        parser.error(f"--format {args.format} with --out {args.out}: ONNX exports end in .onnx "
+                     "and only they do (NumpyPolicy.load tells them by that suffix)")
     fmt = args.format or ("onnx" if str(args.out).endswith(".onnx") else "npz")
     try:
         result = export(args.checkpoint, args.out, args.step, args.exec, fmt, args.max_parity)

@@ -146,7 +146,32 @@ def parse_args(argv: Sequence[str] | None = None) -> FeedbackConfig:
 
     p = OneLineParser(prog="python -m jaxact.feedback", description=__doc__.split("\n\n")[0])
     add_dataclass_flags(p, FeedbackConfig, FeedbackConfig(), "default")
-    return FeedbackConfig(**vars(p.parse_args(argv)))
+    cfg = FeedbackConfig(**vars(p.parse_args(argv)))
+    _check_before_writing(cfg)
+    return cfg
+
+
+def _check_before_writing(cfg: FeedbackConfig) -> None:
+    """What run() would find wrong only after writing config.json (or building the simulator):
+    a --out or --dataset that is not a directory, an --exec the run's chunk cannot hold. Reads
+    the run's newest checkpoint metadata only (run() reports a missing run itself)."""
+    from jaxact.execution import ExecMode
+
+    if cfg.out and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
+        raise ValueError(f"--out {cfg.out}: exists and is not a directory")
+    if cfg.dataset and not Path(cfg.dataset).is_dir():
+        raise ValueError(f"--dataset {cfg.dataset}: no such dataset directory")
+    run_dir = Path(cfg.run)
+    if cfg.strategy == "dagger" or not (run_dir / "checkpoints").is_dir():
+        return
+    try:
+        chunk = read_meta(_latest_step_dir(run_dir))["act_config"]["chunk"]
+    except Exception:  # noqa: BLE001 — unreadable or no step: run() reports it
+        return
+    try:
+        ExecMode.parse(cfg.exec, int(chunk))
+    except ValueError as e:
+        raise ValueError(f"--exec {cfg.exec} for {run_dir}: {e}") from None
 
 
 # ------------------------------------------------------------------------------ selection

@@ -640,7 +640,17 @@ class NumpyPolicy:
 
     def query(self, carry: dict, obs: Mapping[str, Any]) -> dict:
         """Run the network on a checked observation, absorb its decoded chunk."""
-        pred = np.asarray(self.network(self.model_inputs(carry, obs)), np.float32)
+        inputs = self.model_inputs(carry, obs)
+        try:
+            pred = np.asarray(self.network(inputs), np.float32)
+        except Exception as e:  # noqa: BLE001 — numpy's or onnxruntime's own error types
+            raise ValueError(f"{self.source}: the network does not run on its weights and "
+                             f"act_config (an inconsistent export? re-export it): "
+                             f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+        want = (self.chunk, self.spec.action_dim)
+        if pred.shape != want:
+            raise ValueError(f"{self.source}: the network returned a {pred.shape} chunk, expected "
+                             f"{want} (an inconsistent export? re-export it)")
         chunk = self.chain.decode_actions(pred, obs["state"], carry["s0"], np)
         return execution.absorb(carry, chunk, self.mode, np)
 

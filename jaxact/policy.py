@@ -231,9 +231,43 @@ def _check_meta(meta: Mapping[str, Any], where: str) -> None:
     for key in ("config", "act_config", "image_shape", "data"):
         if key not in meta:
             raise ValueError(f"{where}: checkpoint metadata lacks {key!r}")
+    if not isinstance(meta["data"], Mapping):
+        raise ValueError(f"{where}: checkpoint metadata 'data' must be an object (the batch "
+                         f"pipeline's meta()), got {type(meta['data']).__name__}")
     for key in ("spec", "encoding", "stats", "envelope", "image_shape"):
         if key not in meta["data"]:
             raise ValueError(f"{where}: checkpoint metadata lacks data[{key!r}]")
+    # the model's input size and the cameras' (the dataset's)
+    for shape, name in ((meta["image_shape"], "image_shape"),
+                        (meta["data"]["image_shape"], "data['image_shape']")):
+        if (not isinstance(shape, (list, tuple)) or len(shape) != 2
+                or not all(isinstance(v, int) and v >= 1 for v in shape)):
+            raise ValueError(f"{where}: checkpoint metadata {name} must be [H, W] with "
+                             f"positive integers, got {shape!r}")
+
+
+def _flat_shapes(tree) -> dict[str, tuple[int, ...]]:
+    return {"/".join(str(getattr(k, "key", k)) for k in path): tuple(np.shape(leaf))
+            for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
+
+
+def _check_params(params_model, act_cfg: ACTConfig, image_shape, where: str) -> None:
+    """The restored weights must be those of the metadata's model (names and shapes, compared
+    with an abstract init of act_config: no compute); otherwise acting would fail deep inside
+    Flax, or a checkpoint of another model config would pass for this one."""
+    from jaxact.models.act import init_params
+
+    want = _flat_shapes(jax.eval_shape(lambda: init_params(act_cfg, 0, tuple(image_shape))))
+    got = _flat_shapes(params_model)
+    missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    shapes = [f"{k} {got[k]} (expected {want[k]})" for k in sorted(set(want) & set(got))
+              if got[k] != want[k]]
+    if missing or extra or shapes:
+        parts = [f"missing {missing[:3]}" if missing else "",
+                 f"unexpected {extra[:3]}" if extra else "",
+                 f"shapes {shapes[:3]}" if shapes else ""]
+        raise ValueError(f"{where}: the checkpoint's weights are not those of its act_config "
+                         f"(another model config?): " + "; ".join(x for x in parts if x))
 
 
 def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble",
@@ -245,9 +279,15 @@ def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble
         act_cfg = ACTConfig(**meta["act_config"])
     except TypeError as e:
         raise ValueError(f"{where}: act_config does not match this jaxact's ACTConfig ({e})") from None
+    _check_params(params_model, act_cfg, meta["image_shape"], where)
     chain = transforms.Chain.from_meta(meta, where=where)
     data = meta["data"]
-    envelope = execution.Envelope.from_dict(data["envelope"], where=f"{where}: envelope")
+    try:
+        envelope = execution.Envelope.from_dict(data["envelope"], where=f"{where}: envelope")
+    except ValueError as e:  # Envelope's own checks do not know the file
+        message = str(e)
+        raise ValueError(message if message.startswith(where) else f"{where}: {message}") \
+            from None
     if envelope.lower.shape != (chain.spec.action_dim,):
         raise ValueError(f"{where}: envelope is {envelope.lower.shape[0]}-D, expected "
                          f"{chain.spec.action_dim}")

@@ -147,6 +147,10 @@ class Chain:
         except KeyError as e:
             raise ValueError(f"{where}: missing key {e.args[0]!r} (expected the pipeline's "
                              "meta(): spec, encoding, norm_mode, stats)") from None
+        except ValueError as e:  # an unknown encoding, a bad spec or statistics: name the file
+            message = str(e)
+            raise ValueError(message if message.startswith(where) else f"{where}: {message}") \
+                from None
 
     def to_meta(self) -> dict[str, Any]:
         return {
@@ -249,10 +253,15 @@ def check_observation(obs: Any, spec: RobotSpec, cameras: Sequence[str],
         if key not in need:
             out[key] = np.zeros((0,), np.float32)
             continue
-        a = np.asarray(obs[key])
-        if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
-            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array ({what}), "
-                             f"got {a.dtype} {a.shape}")
+        try:
+            a = np.asarray(obs[key])
+        except (ValueError, TypeError) as e:  # ragged nested lists and the like
+            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) array of real numbers "
+                             f"({what}), got {type(obs[key]).__name__} ({e})") from None
+        real = np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+        if a.shape != (dim,) or not real:
+            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) array of real numbers "
+                             f"({what}), got {a.dtype} {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
         out[key] = a.astype(np.float32)
@@ -267,7 +276,11 @@ def check_observation(obs: Any, spec: RobotSpec, cameras: Sequence[str],
     want = (*image_shape, 3)
     images = {}
     for c in cameras:
-        a = np.asarray(imgs[c])
+        try:
+            a = np.asarray(imgs[c])
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"policy: obs['images'][{c!r}] must be a uint8 RGB array, got "
+                             f"{type(imgs[c]).__name__} ({e})") from None
         if a.dtype != np.uint8:
             raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
         if a.shape != want:
