@@ -48,7 +48,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from jaxact import execution, normalize, transforms
+from jaxact import encodings, execution, normalize, transforms
 from jaxact.spec import RobotSpec
 
 # Architecture constants of the JAX modules that the weights' shapes do not reveal (tests check
@@ -449,6 +449,17 @@ def check_meta(meta: Any, where: str) -> dict:
     for key in ("act_config", "chain", "input_image_shape", "envelope", "exec", "backend"):
         if key not in meta:
             raise ValueError(f"{where}: export metadata lacks {key!r}")
+    # Exports written before they recorded their checkpoint's schema come from schema <= 2.
+    schema = meta.get("checkpoint_schema", 2)
+    if not isinstance(schema, int) or isinstance(schema, bool):
+        raise ValueError(f"{where}: export metadata 'checkpoint_schema' must be an integer, got "
+                         f"{schema!r}")
+    chain = meta["chain"]
+    if not isinstance(chain, dict):
+        raise ValueError(f"{where}: export metadata 'chain' must be an object (the chain's "
+                         f"to_meta()), got {type(chain).__name__}")
+    if isinstance(chain.get("encoding"), str):
+        encodings.check_meaning(chain["encoding"], schema, where)
     return meta
 
 
@@ -629,7 +640,17 @@ class NumpyPolicy:
 
     def query(self, carry: dict, obs: Mapping[str, Any]) -> dict:
         """Run the network on a checked observation, absorb its decoded chunk."""
-        pred = np.asarray(self.network(self.model_inputs(carry, obs)), np.float32)
+        inputs = self.model_inputs(carry, obs)
+        try:
+            pred = np.asarray(self.network(inputs), np.float32)
+        except Exception as e:  # noqa: BLE001 — numpy's or onnxruntime's own error types
+            raise ValueError(f"{self.source}: the network does not run on its weights and "
+                             f"act_config (an inconsistent export? re-export it): "
+                             f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+        want = (self.chunk, self.spec.action_dim)
+        if pred.shape != want:
+            raise ValueError(f"{self.source}: the network returned a {pred.shape} chunk, expected "
+                             f"{want} (an inconsistent export? re-export it)")
         chunk = self.chain.decode_actions(pred, obs["state"], carry["s0"], np)
         return execution.absorb(carry, chunk, self.mode, np)
 

@@ -1,8 +1,9 @@
 """The one processing chain between robot data and the network, forward and inverse.
 
     forward (training batches and acting):  state, s0, F/T, F/T0, images
-        -> encode (rail dims)  -> zero F/T at the episode start -> normalize (stats of the
-           *encoded* training split) ; images -> resize to the model's size -> ImageNet scaling
+        -> encode (rail dims)  -> zero F/T at the episode start (statefree: hide state and F/T:
+           exact zeros) -> normalize (stats of the *encoded* training split) ; images -> resize
+           to the model's size -> ImageNet scaling
     inverse (acting):  the network's normalized chunk -> unnormalize -> decode (add back the
         encoding's reference) -> absolute joint targets
 
@@ -146,6 +147,10 @@ class Chain:
         except KeyError as e:
             raise ValueError(f"{where}: missing key {e.args[0]!r} (expected the pipeline's "
                              "meta(): spec, encoding, norm_mode, stats)") from None
+        except ValueError as e:  # an unknown encoding, a bad spec or statistics: name the file
+            message = str(e)
+            raise ValueError(message if message.startswith(where) else f"{where}: {message}") \
+                from None
 
     def to_meta(self) -> dict[str, Any]:
         return {
@@ -187,20 +192,29 @@ class Chain:
         return self.encoding.encode_actions(actions, state, state0, xp)
 
     def zero_ft(self, ft, ft0, xp=None):
-        return encodings.zero_ft(ft, ft0, xp)
+        """The F/T as this encoding feeds it, before normalization (what its statistics are
+        computed over): zeroed at the episode start, or all zeros for statefree."""
+        return self.encoding.encode_ft(ft, ft0, xp)
 
     def model_state(self, state, state0, xp=None):
-        """The normalized encoded state the network sees, (..., D)."""
-        return normalize.normalize(self.encode_state(state, state0, xp), self._stats("state"),
-                                   self.norm_mode, xp)
+        """The normalized encoded state the network sees, (..., D); exact zeros for an encoding
+        that hides the whole state (statefree), whatever the statistics."""
+        encoded = self.encode_state(state, state0, xp)
+        if self.encoding.zero_state == "all":
+            return (xp or default_xp()).zeros_like(encoded)
+        return normalize.normalize(encoded, self._stats("state"), self.norm_mode, xp)
 
     def model_ft(self, ft, ft0, xp=None):
-        """The normalized F/T (zeroed at the episode start) the network sees, (..., 6); an
-        empty (..., 0) array for robots without an F/T sensor."""
+        """The normalized F/T (zeroed at the episode start) the network sees, (..., 6): exact
+        zeros for an encoding that hides it (statefree), whatever the statistics; an empty
+        (..., 0) array for robots without an F/T sensor."""
         xp = xp or default_xp()
         if not self.spec.has_ft:
             return xp.zeros((*xp.asarray(ft).shape[:-1], 0), xp.float32)
-        return normalize.normalize(self.zero_ft(ft, ft0, xp), self._stats("ft"), self.norm_mode, xp)
+        encoded = self.zero_ft(ft, ft0, xp)
+        if not self.encoding.ft_input:
+            return xp.zeros_like(encoded)
+        return normalize.normalize(encoded, self._stats("ft"), self.norm_mode, xp)
 
     def model_targets(self, actions, state, state0, xp=None):
         """The normalized encoded action chunk the network learns, (..., H, D)."""
@@ -239,10 +253,15 @@ def check_observation(obs: Any, spec: RobotSpec, cameras: Sequence[str],
         if key not in need:
             out[key] = np.zeros((0,), np.float32)
             continue
-        a = np.asarray(obs[key])
-        if a.shape != (dim,) or not np.issubdtype(a.dtype, np.number):
-            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) number array ({what}), "
-                             f"got {a.dtype} {a.shape}")
+        try:
+            a = np.asarray(obs[key])
+        except (ValueError, TypeError) as e:  # ragged nested lists and the like
+            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) array of real numbers "
+                             f"({what}), got {type(obs[key]).__name__} ({e})") from None
+        real = np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+        if a.shape != (dim,) or not real:
+            raise ValueError(f"policy: obs[{key!r}] must be a ({dim},) array of real numbers "
+                             f"({what}), got {a.dtype} {a.shape}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"policy: obs[{key!r}] has non-finite values: {a.tolist()}")
         out[key] = a.astype(np.float32)
@@ -257,7 +276,11 @@ def check_observation(obs: Any, spec: RobotSpec, cameras: Sequence[str],
     want = (*image_shape, 3)
     images = {}
     for c in cameras:
-        a = np.asarray(imgs[c])
+        try:
+            a = np.asarray(imgs[c])
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"policy: obs['images'][{c!r}] must be a uint8 RGB array, got "
+                             f"{type(imgs[c]).__name__} ({e})") from None
         if a.dtype != np.uint8:
             raise ValueError(f"policy: obs['images'][{c!r}] must be uint8 RGB, got {a.dtype}")
         if a.shape != want:
