@@ -33,6 +33,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGE_SCHEMA = 1
+# jaxact.evaluate's row names of the references -> the keys a stage stores them under.
+REFERENCE_ROWS = {"scripted expert": "expert", "hold start pose (floor)": "hold",
+                  "nearest demo, open loop (eps frame)": "replay"}
 ENCODINGS = ("abs", "eps", "chunk", "statefree")
 
 
@@ -87,12 +90,14 @@ def _train_cmd(a, train_dir: Path) -> list[str]:
 
 
 def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
-              out: Path, expert: bool) -> dict:
+              out: Path, references: bool) -> dict:
     cmd = [sys.executable, "-m", "jaxact.evaluate", "--checkpoint", str(train_dir),
            "--step", str(step), "--split", split, "--episodes", str(episodes),
            "--batch", str(a.eval_batch), "--exec", exec_mode, "--seed", str(a.eval_seed),
            "--environment", "B", "--out", str(out), "--no-progress"]
-    cmd.append("--expert" if expert else "--no-expert")
+    # The references beside the first final evaluation: the expert (the ceiling), the floor
+    # (hold the start pose) and the nearest demonstration replayed open-loop (needs cameras?).
+    cmd += ["--expert", "--hold", "--replay"] if references else ["--no-expert"]
     cmd += a.eval_arg
     t0 = time.time()
     _log(f"evaluate step {step} {split} x{episodes} {exec_mode}")
@@ -107,7 +112,7 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
         return row
     doc = json.loads(doc_path.read_text())
     for name, summ in doc["summaries"].items():
-        key = "expert" if name == "scripted expert" else "policy"
+        key = REFERENCE_ROWS.get(name, "policy")
         row[key] = {s: {k: summ[s][k] for k in ("episodes", "score", "score_sd", "success",
                                                 "histogram", "failures", "time_to_stage_s",
                                                 "clamp_episodes", "link_contact_episodes")
@@ -176,7 +181,7 @@ def stage(a) -> int:
                     _log(f"skip the step-{s} probe: the deadline is near")
                     continue
                 evals.append(_evaluate(a, train_dir, s, "id", a.probe_episodes, a.probe_exec,
-                                       sdir / f"eval_{s}", expert=False))
+                                       sdir / f"eval_{s}", references=False))
                 continue
             if proc.poll() is not None:
                 break
@@ -200,7 +205,7 @@ def stage(a) -> int:
                 continue
             evals.append(_evaluate(a, train_dir, final, a.final_split, a.episodes, mode,
                                    sdir / f"final_{mode.replace(':', '')}",
-                                   expert=a.expert and i == 0))
+                                   references=a.references and i == 0))
     ckmeta = {}
     if final is not None:
         from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
@@ -287,8 +292,9 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
                               for e in doc["evals"] if e.get("rc") == 0 and "policy" in e
                               and "id" in e["policy"] and e["exec"] == row["exec"]])
         enc["exec"] = row["exec"]
-        if "expert" in row:
-            res.setdefault("_expert", row["expert"])
+        for ref in REFERENCE_ROWS.values():
+            if ref in row:
+                res.setdefault("_" + ref, row[ref])
     for name, enc in res.items():
         if name.startswith("_"):
             continue
@@ -365,11 +371,15 @@ def format_report(res: dict) -> str:
         lines.append(f"- {e} ({r['exec']}): {per_seed}{change}")
         probes = "; ".join(", ".join(f"{st}: {_fmt_pct(v)}" for st, v in pr) for pr in r["probes"])
         lines.append(f"  ID success by training step: {probes}")
-    if "_expert" in res:
-        ex = res["_expert"]
-        lines.append("- scripted expert (the ceiling), same layouts: " + ", ".join(
-            f"{sp} {_fmt_pct(ex[sp]['success']['value'])} score {ex[sp]['score']['value']:.2f}"
-            for sp in ("id", "ood") if sp in ex))
+    titles = {"expert": "scripted expert (the ceiling)", "hold": "hold the start pose (the floor)",
+              "replay": "nearest demonstration replayed open-loop in the eps frame"}
+    for ref, title in titles.items():
+        if "_" + ref in res:
+            ex = res["_" + ref]
+            lines.append(f"- {title}, same layouts: " + ", ".join(
+                f"{sp} success {_fmt_pct(ex[sp]['success']['value'])} score "
+                f"{ex[sp]['score']['value']:.2f} (n={ex[sp]['episodes']})"
+                for sp in ("id", "ood") if sp in ex))
     return "\n".join(lines)
 
 
@@ -467,8 +477,10 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--final-exec", nargs="+", default=["chunk:10"])
     p.add_argument("--eval-batch", type=int, default=1024)
     p.add_argument("--eval-seed", type=int, default=0, help="layouts of every evaluation")
-    p.add_argument("--expert", action=argparse.BooleanOptionalAction, default=True,
-                   help="the scripted expert's row beside the first final evaluation")
+    p.add_argument("--references", action=argparse.BooleanOptionalAction, default=True,
+                   help="beside the first final evaluation: the scripted expert (the ceiling), "
+                        "holding the start pose (the floor) and the nearest demonstration "
+                        "replayed open-loop")
     p.add_argument("--deadline-s", type=float, default=0.0,
                    help="wall-clock budget of the job: later probes and extra final modes "
                         "are skipped to keep it (0: none)")

@@ -508,7 +508,8 @@ def compare_plot(path: Path, rows: dict[str, dict], splits) -> None:
 
 def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int, log) -> list[str]:
     """mp4s of the best and worst episodes: their batch is rolled again with the same layouts
-    and keys, recording qpos, and the cameras are re-rendered from it at --video-size."""
+    and keys, recording qpos, and the cameras are re-rendered from it: the sim's overview
+    camera (>= 256 px) beside the policy's cameras stacked at --video-size."""
     import imageio.v2 as imageio
     import jax
 
@@ -518,8 +519,11 @@ def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int,
     picks = {"best": order[: cfg.videos], "worst": order[::-1][: cfg.videos]}
     directory.mkdir(parents=True, exist_ok=True)
     written = []
-    render = jax.jit(jax.vmap(lambda q, lay: env.render_qpos(q, lay, cfg.video_size, pol.cameras),
+    v = cfg.video_size
+    side = max(256, len(pol.cameras) * v)  # the overview: at least 256 px, as tall as the column
+    render = jax.jit(jax.vmap(lambda q, lay: env.render_qpos(q, lay, v, pol.cameras),
                               in_axes=(0, None)))
+    overview = jax.jit(jax.vmap(lambda q, lay: env.render_overview(q, lay, side), in_axes=(0, None)))
     for tag, idx in picks.items():
         for rank, i in enumerate(idx):
             i = int(i)
@@ -532,8 +536,11 @@ def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int,
             frames = []
             lay0 = jax.tree_util.tree_map(lambda x: x[0], one)
             for s in range(0, len(qpos), 32):
-                imgs = np.asarray(render(qpos[s:s + 32], lay0))  # (b, n_cam, H, W, 3)
-                frames.extend(np.concatenate(list(np.moveaxis(imgs, 1, 0)), axis=2))
+                imgs = np.asarray(render(qpos[s:s + 32], lay0))  # (b, n_cam, v, v, 3)
+                over = np.asarray(overview(qpos[s:s + 32], lay0))  # (b, side, side, 3)
+                column = np.concatenate(list(np.moveaxis(imgs, 1, 0)), axis=1)  # (b, n*v, v, 3)
+                column = np.pad(column, ((0, 0), (0, side - column.shape[1]), (0, 0), (0, 0)))
+                frames.extend(np.concatenate([over, column], axis=2))  # overview | cameras
             path = directory / f"{tag}{rank}_episode{i}_score{int(res['score'][i])}.mp4"
             tmp = path.with_name(path.stem + f".tmp{os.getpid()}.mp4")
             imageio.mimwrite(tmp, frames, fps=25, macro_block_size=1)

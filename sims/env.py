@@ -47,6 +47,25 @@ from sims import kinematics, layouts, mjcf, scoring, world
 from sims.facts import JOINTS, TaskFacts
 from sims.layouts import Layout
 
+# The videos' overview view (`render_overview`), in the lift's frame (the lift
+# only translates): beside the mast, not behind it, aimed where the fallen bottle lies.
+OVERVIEW_POS = (-0.45, -0.35, 0.65)
+OVERVIEW_TARGET = (0.0, 0.65, 0.13)
+OVERVIEW_FOVY_DEG = 60.0
+
+
+def _look_at(pos, target) -> np.ndarray:
+    """(3, 3) camera axes as columns for a camera at `pos` looking at `target`, horizon level
+    (a camera looks along its -z, +y is image up)."""
+    f = np.subtract(target, pos, dtype=np.float64)
+    f /= np.linalg.norm(f)
+    x = np.cross(f, (0.0, 0.0, 1.0))
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(x, f), -f], axis=1).astype(np.float32)
+
+
+_OVERVIEW_MAT = _look_at(OVERVIEW_POS, OVERVIEW_TARGET)
+
 CONTROL_DT = 1.0 / GHOST.fps
 # Arm home: the grasp point HOME_TCP (in the lift frame) in front of the lift, just outside the
 # shelf and at the working level's height (between its board and the board above), hand pointing
@@ -92,6 +111,7 @@ class BottleRecoveryEnv:
         self.bottle_qpos_id = int(m.jnt_qposadr[bottle_joint])
         self.bottle_dof_id = int(m.jnt_dofadr[bottle_joint])
         self.hand_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "hand")
+        self._lift_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "lift")
         self.tcp_site_id = name(mujoco.mjtObj.mjOBJ_SITE, "tcp")
         self.geom_ids = {g: name(mujoco.mjtObj.mjOBJ_GEOM, g) for g in (
             "support_board", "upper_board", "pad_left", "pad_right", "bottle_capsule")}
@@ -258,6 +278,19 @@ class BottleRecoveryEnv:
         data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
         data = mjx.camlight(model, data)
         return render.render_cameras(self.render_scene, model, data, ids, h, w)
+
+    def render_overview(self, qpos: jax.Array, layout: Layout, size: int = 256) -> jax.Array:
+        """(size, size, 3) uint8: a third-person view of one world for evaluation videos, from
+        beside and above the lift, looking at the level in front (it follows the carriage on
+        both rails). Not a MuJoCo camera of the model, so datasets and policies never see it
+        and the model (hence every dataset frame) is unchanged by it."""
+        from sims import render
+
+        model = self.world_model(layout)
+        data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
+        pos = data.xpos[self._lift_body_id] + jnp.asarray(OVERVIEW_POS, jnp.float32)
+        return render.render_from(self.render_scene, model, data, pos, _OVERVIEW_MAT,
+                                  OVERVIEW_FOVY_DEG, int(size), int(size))
 
     def observe_as_trained(self, state: State, image_size=None, cameras=None) -> dict[str, Any]:
         """`observe` with the images rendered from `state.data.qpos` as the dataset's were

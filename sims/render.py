@@ -574,6 +574,14 @@ def render_cameras(scene: Scene, mjx_model, mjx_data, cameras: tuple[int, ...], 
                          jnp.asarray(mjx_model.cam_fovy)[cam_ids])
 
 
+def render_from(scene: Scene, mjx_model, mjx_data, cam_pos, cam_mat, fovy_deg, height: int,
+                width: int):
+    """One view of one world from a pose that is no MuJoCo camera (cam_pos (3,), cam_mat (3, 3)
+    with the camera axes as columns) -> (H, W, 3) uint8; geoms as in `render_cameras`."""
+    return render(scene, mjx_data.geom_xpos, mjx_data.geom_xmat, mjx_model.geom_size,
+                  _effective_rgba(scene, mjx_model), cam_pos, cam_mat, fovy_deg, height, width)
+
+
 def tile_load(scene: Scene, geom_xpos, geom_xmat, geom_size, geom_rgba, cam_pos, cam_mat,
               fovy_deg, height: int, width: int) -> dict[str, jnp.ndarray]:
     """Per type, the number of geoms overlapping each tile (nty, ntx) for one camera.
