@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
+from pathlib import Path
 from typing import Any, Sequence
 
+from jaxact import encodings, normalize
 from jaxact.models.act import ACTConfig
 
 
@@ -28,12 +31,54 @@ def _f(default, help: str, **kw):
     return dataclasses.field(default=default, metadata={"help": help, **kw})
 
 
+# The ACTConfig fields a TrainConfig sets: all but those the data fixes (dims, cameras) and
+# those --precision sets (PRECISION_TO_ACT).
+_FROM_DATA = ("state_dim", "ft_dim", "action_dim", "n_cameras")
+_ACT_FIELDS = {f.name: f for f in dataclasses.fields(ACTConfig)}
+MODEL_FIELDS = tuple(n for n in _ACT_FIELDS
+                     if n not in _FROM_DATA and n not in PRECISION_TO_ACT["fp32"])
+
+
+def _model(name: str, quickstart):
+    """TrainConfig's field for ACTConfig's hyperparameter `name`: ACTConfig's description (and
+    choices), the quickstart's value (ACTConfig's own default is the seed paper's model)."""
+    return dataclasses.field(default=quickstart, metadata={**_ACT_FIELDS[name].metadata,
+                                                           "model": True})
+
+
+# Every preset is complete: the dataclass defaults are the quickstart.
+PRESETS: dict[str, dict[str, Any]] = {
+    # CPU-sized: a small CNN and a 2+2-layer transformer on the embedded simulator's data.
+    "quickstart": {},
+    # Sim-sized GPU run: trainable ResNet18, mid-size transformer.
+    "sim": dict(
+        dataset="data/sim", out="runs/sim", steps=50000, batch_size=128, backbone="resnet18",
+        hidden=256, ff=1024, heads=8, enc_layers=4, dec_layers=6, cvae_layers=4, chunk=50,
+        lr=1e-4, lr_end=1e-5, warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
+        precision="tf32",  # what this preset's "fp32" ran as on the GPU before issue 15
+    ),
+    # The seed paper (§IV): its model is ACTConfig's defaults (frozen DINOv2-small, decoder 9
+    # layers, chunk 100, hidden 512, FF 3200, 8 heads, encoder 4 layers); cosine 1e-4 -> 1e-5
+    # (warm-up 1000, decay 150000), 200k steps, 128 per GPU x 8 GPUs, FP32.
+    "paper": dict(
+        dataset="data/paper", out="runs/paper", steps=200000, batch_size=1024,
+        **{name: _ACT_FIELDS[name].default for name in MODEL_FIELDS},
+        image_size=224, warmup=1000, decay_steps=150000, lr=1e-4, lr_end=1e-5, ckpt_every=5000,
+        log_every=100, precision="fp32",
+    ),
+}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     preset: str = _f("quickstart", "preset filling every field: quickstart | sim | paper",
-                     choices=("quickstart", "sim", "paper"))
+                     choices=tuple(PRESETS))
     encoding: str = _f("eps", "state/action encoding of the rail joints",
-                       choices=("abs", "eps", "chunk", "statefree"))
+                       choices=encodings.names())
     dataset: str = _f("data/quickstart", "dataset directory (the native format)")
     out: str = _f("runs/quickstart", "run directory: checkpoints/, tb/, metrics.jsonl")
     steps: int = _f(2000, "total optimizer steps")
@@ -50,20 +95,20 @@ class TrainConfig:
                         "or bf16 (bf16 compute, fp32 params/optimizer)",
                         choices=PRECISIONS)
     seed: int = _f(0, "seed of the init, the data order and the per-step rngs")
-    # model
-    backbone: str = _f("small_cnn", "vision backbone", choices=("small_cnn", "resnet18", "vit_s14"))
-    freeze_backbone: bool = _f(False, "keep the backbone's weights fixed (stop_gradient + no update)")
+    # model: ACTConfig's hyperparameters (MODEL_FIELDS) at the quickstart's values
+    backbone: str = _model("backbone", "small_cnn")
+    freeze_backbone: bool = _model("freeze_backbone", False)
     vit_weights: str = _f("", "DINOv2-small model.safetensors (HF layout) for --backbone vit_s14")
     image_size: int = _f(0, "resize camera images to SxS on device (0 = the dataset's size)")
-    hidden: int = _f(64, "transformer width")
-    ff: int = _f(256, "feed-forward width")
-    heads: int = _f(4, "attention heads")
-    enc_layers: int = _f(2, "policy encoder layers")
-    dec_layers: int = _f(2, "decoder layers (all of them shape the output)")
-    cvae_layers: int = _f(2, "CVAE encoder layers")
-    latent: int = _f(32, "CVAE latent size")
-    chunk: int = _f(20, "actions per chunk")
-    dropout: float = _f(0.1, "dropout in the transformer layers")
+    hidden: int = _model("hidden", 64)
+    ff: int = _model("ff", 256)
+    heads: int = _model("heads", 4)
+    enc_layers: int = _model("enc_layers", 2)
+    dec_layers: int = _model("dec_layers", 2)
+    cvae_layers: int = _model("cvae_layers", 2)
+    latent: int = _model("latent", 32)
+    chunk: int = _model("chunk", 20)
+    dropout: float = _model("dropout", 0.1)
     # optimisation
     lr: float = _f(3e-4, "peak learning rate (after warm-up)")
     lr_end: float = _f(3e-5, "learning rate at the end of the cosine decay")
@@ -73,8 +118,7 @@ class TrainConfig:
     grad_clip: float = _f(1.0, "clip the global gradient norm to this (0 = off)")
     kl_weight: float = _f(10.0, "weight of the CVAE KL term")
     # data
-    norm_mode: str = _f("mean_std", "normalization of state/F-T/actions",
-                        choices=("mean_std", "min_max", "quantile"))
+    norm_mode: str = _f("mean_std", "normalization of state/F-T/actions", choices=normalize.MODES)
     val_fraction: float = _f(0.1, "episodes held out for validation")
     augment_shift: int = _f(0, "random image shift augmentation, pixels (0 = off)")
     cache_backbone_features: bool = _f(
@@ -88,6 +132,26 @@ class TrainConfig:
     progress: bool = _f(True, "show a progress bar with ETA")
 
     def __post_init__(self):
+        # Values no run can use, each named by its flag (--heads 0 would otherwise be a
+        # ZeroDivisionError below); checked first, in this order.
+        for name in ("hidden", "ff", "heads", "enc_layers", "dec_layers", "cvae_layers"):
+            _need(getattr(self, name) >= 1,
+                  f"{_flag(name)} {getattr(self, name)}: expected an integer >= 1")
+        for name in ("image_size", "augment_shift", "seed", "val_every"):
+            _need(getattr(self, name) >= 0,
+                  f"{_flag(name)} {getattr(self, name)}: expected an integer >= 0")
+        _need(math.isfinite(self.lr) and self.lr > 0, f"--lr {self.lr}: expected a number > 0")
+        for name in ("lr_end", "weight_decay", "grad_clip", "kl_weight"):
+            v = getattr(self, name)
+            _need(math.isfinite(v) and v >= 0, f"{_flag(name)} {v}: expected a number >= 0")
+        for name in ("dropout", "val_fraction"):
+            _need(0 <= getattr(self, name) < 1,
+                  f"{_flag(name)} {getattr(self, name)}: expected a fraction in [0, 1)")
+        _need(not (self.val_every and self.val_fraction == 0),
+              f"--val-every {self.val_every} needs held-out episodes: --val-fraction is 0")
+        _need(not self.vit_weights or self.backbone == "vit_s14",
+              f"--vit-weights {self.vit_weights} is for --backbone vit_s14, not {self.backbone} "
+              "(its weights would be ignored)")
         checks = [
             (self.steps >= 1, "steps must be >= 1"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
@@ -107,14 +171,26 @@ class TrainConfig:
             if not ok:
                 raise ValueError(f"TrainConfig: {msg}")
 
+    def check_run_inputs(self) -> None:
+        """What a run needs beyond valid values, checked before it starts (by `jaxact.train.run`
+        and the CLI): the files it names, and the one gap a preset leaves open (the paper preset
+        freezes a ViT whose weights file only the user can name)."""
+        if self.vit_weights:
+            _need(Path(self.vit_weights).is_file(), f"--vit-weights {self.vit_weights}: no such "
+                  "file (expected DINOv2-small's model.safetensors)")
+        _need(not (self.backbone == "vit_s14" and self.freeze_backbone and not self.vit_weights),
+              "--freeze-backbone with --backbone vit_s14 needs --vit-weights (facebook/dinov2-small "
+              "model.safetensors): random frozen features would be useless")
+        out = Path(self.out)
+        _need(not out.exists() or out.is_dir(), f"--out {out}: exists and is not a directory "
+              "(expected a run directory)")
+
     def act_config(self, n_cameras: int, state_dim: int = 10, ft_dim: int = 6,
                    action_dim: int = 10) -> ACTConfig:
         return ACTConfig(
-            hidden=self.hidden, ff=self.ff, heads=self.heads, enc_layers=self.enc_layers,
-            dec_layers=self.dec_layers, cvae_layers=self.cvae_layers, latent=self.latent,
-            chunk=self.chunk, state_dim=state_dim, ft_dim=ft_dim, action_dim=action_dim,
-            n_cameras=n_cameras, backbone=self.backbone, freeze_backbone=self.freeze_backbone,
-            dropout=self.dropout, **PRECISION_TO_ACT[self.precision],
+            **{name: getattr(self, name) for name in MODEL_FIELDS},
+            state_dim=state_dim, ft_dim=ft_dim, action_dim=action_dim, n_cameras=n_cameras,
+            **PRECISION_TO_ACT[self.precision],
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -132,27 +208,26 @@ class TrainConfig:
         return cls(**d)
 
 
-# Every preset is complete: the dataclass defaults are the quickstart.
-PRESETS: dict[str, dict[str, Any]] = {
-    # CPU-sized: a small CNN and a 2+2-layer transformer on the embedded simulator's data.
-    "quickstart": {},
-    # Sim-sized GPU run: trainable ResNet18, mid-size transformer.
-    "sim": dict(
-        dataset="data/sim", out="runs/sim", steps=50000, batch_size=128, backbone="resnet18",
-        hidden=256, ff=1024, heads=8, enc_layers=4, dec_layers=6, cvae_layers=4, chunk=50,
-        lr=1e-4, lr_end=1e-5, warmup=1000, decay_steps=50000, ckpt_every=2000, log_every=100,
-        precision="tf32",  # what this preset's "fp32" ran as on the GPU before issue 15
-    ),
-    # The seed paper (§IV): frozen DINOv2-small, decoder 9 layers, chunk 100, hidden 512, FF 3200,
-    # 8 heads, encoder 4 layers, cosine 1e-4 -> 1e-5 (warm-up 1000, decay 150000), 200k steps,
-    # 128 per GPU x 8 GPUs, FP32.
-    "paper": dict(
-        dataset="data/paper", out="runs/paper", steps=200000, batch_size=1024,
-        backbone="vit_s14", freeze_backbone=True, image_size=224, hidden=512, ff=3200, heads=8,
-        enc_layers=4, dec_layers=9, cvae_layers=4, chunk=100, warmup=1000, decay_steps=150000,
-        lr=1e-4, lr_end=1e-5, ckpt_every=5000, log_every=100, precision="fp32",
-    ),
-}
+def _need(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def _check_model_fields() -> None:
+    """TrainConfig sets every ACTConfig hyperparameter (MODEL_FIELDS), each as ACTConfig types
+    it: adding one to the model without a flag, or with another type, fails at import."""
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    marked = {n for n, f in fields.items() if f.metadata.get("model")}
+    if marked != set(MODEL_FIELDS):
+        raise TypeError(f"TrainConfig's model fields {sorted(marked)} differ from ACTConfig's "
+                        f"hyperparameters {sorted(MODEL_FIELDS)}")
+    for name in MODEL_FIELDS:
+        if str(fields[name].type) != str(_ACT_FIELDS[name].type):
+            raise TypeError(f"TrainConfig.{name} is {fields[name].type}, ACTConfig.{name} is "
+                            f"{_ACT_FIELDS[name].type}")
+
+
+_check_model_fields()
 
 
 def preset(name: str, **overrides) -> TrainConfig:

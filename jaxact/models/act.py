@@ -26,27 +26,38 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from jaxact.models.backbones import make_backbone, preprocess_images
+from jaxact.models.backbones import BACKBONES, make_backbone, preprocess_images
 from jaxact.models.layers import DecoderLayer, EncoderLayer, sinusoidal_1d, sinusoidal_2d
+
+
+def _hp(default, help: str, **kw):
+    """An ACTConfig hyperparameter: its default (the seed paper's model) and its description,
+    which `jaxact.config.TrainConfig` shows as the flag's help (with `choices`, if any)."""
+    return dataclasses.field(default=default, metadata={"help": help, **kw})
 
 
 @dataclasses.dataclass(frozen=True)
 class ACTConfig:
-    hidden: int = 512
-    ff: int = 3200
-    heads: int = 8
-    enc_layers: int = 4
-    dec_layers: int = 9
-    cvae_layers: int = 4
-    latent: int = 32
-    chunk: int = 100
+    """The model. The defaults are the seed paper's (§IV; the `paper` training preset takes its
+    model from them); `jaxact.config.TrainConfig` exposes every field as a flag except those
+    fixed by the data (dims, cameras) and by --precision (dtype, matmul_precision)."""
+
+    hidden: int = _hp(512, "transformer width")
+    ff: int = _hp(3200, "feed-forward width")
+    heads: int = _hp(8, "attention heads")
+    enc_layers: int = _hp(4, "policy encoder layers")
+    dec_layers: int = _hp(9, "decoder layers (all of them shape the output)")
+    cvae_layers: int = _hp(4, "CVAE encoder layers")
+    latent: int = _hp(32, "CVAE latent size")
+    chunk: int = _hp(100, "actions per chunk")
     state_dim: int = 10
     ft_dim: int = 6
     action_dim: int = 10
     n_cameras: int = 3
-    backbone: str = "vit_s14"
-    freeze_backbone: bool = True
-    dropout: float = 0.1
+    backbone: str = _hp("vit_s14", "vision backbone", choices=BACKBONES)
+    freeze_backbone: bool = _hp(True, "keep the backbone's weights fixed (stop_gradient + no "
+                                "update)")
+    dropout: float = _hp(0.1, "dropout in the transformer layers")
     dtype: str = "float32"  # compute dtype; params are always float32
     # jax.default_matmul_precision of every dot/conv of the forward (and so of its backward)
     # for float32 operands: "highest" = true FP32; "default" = the backend's default, which on

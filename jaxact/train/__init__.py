@@ -375,17 +375,13 @@ def _model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
 
 def init_state(cfg: TrainConfig, act_cfg: ACTConfig, image_shape, log=print):
     params = init_params(act_cfg, cfg.seed, image_shape)
-    if act_cfg.backbone == "vit_s14":
-        if cfg.vit_weights:
-            from jaxact.models.backbones import load_dinov2_safetensors
+    # (a frozen vit_s14 without weights was refused by cfg.check_run_inputs())
+    if act_cfg.backbone == "vit_s14" and cfg.vit_weights:
+        from jaxact.models.backbones import load_dinov2_safetensors
 
-            params = {**params, "backbone": load_dinov2_safetensors(cfg.vit_weights,
-                                                                    params["backbone"])}
-            log(f"loaded DINOv2-small weights from {cfg.vit_weights}")
-        elif cfg.freeze_backbone:
-            raise ValueError("a frozen vit_s14 backbone needs --vit-weights "
-                             "(facebook/dinov2-small model.safetensors): random frozen features "
-                             "would be useless")
+        params = {**params, "backbone": load_dinov2_safetensors(cfg.vit_weights,
+                                                                params["backbone"])}
+        log(f"loaded DINOv2-small weights from {cfg.vit_weights}")
     _, optimizer = make_train_step(*step_key(cfg, act_cfg))
     opt_state = optimizer(params).init(params)
     return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt_state}
@@ -440,6 +436,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     primary = jax.process_index() == 0
     log = log if primary else (lambda *a, **k: None)
     # Checks that need no run directory come first, so a refused run leaves nothing behind.
+    cfg.check_run_inputs()
     if not Path(cfg.dataset).exists():
         raise ValueError(f"--dataset {cfg.dataset}: no such directory")
     if cfg.resume and not (out / "checkpoints").is_dir():

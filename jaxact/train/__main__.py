@@ -16,10 +16,9 @@ exist is an error (a mistyped path must not start a simulation).
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact.config import TrainConfig, build_parser, preset
@@ -48,50 +47,14 @@ def ensure_quickstart_dataset(cfg: TrainConfig, log=print) -> None:
     collect.ensure_dataset(recipe="quickstart", out=str(path))
 
 
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
-
-
-def check_values(v: dict[str, Any]) -> None:
-    """The values and combinations a run cannot use that TrainConfig's own checks let through
-    (or trip over: --heads 0 was a ZeroDivisionError), as one ValueError naming the flag and what
-    was expected. `v` is the resolved config (the preset's fields with the given flags)."""
-    def need(ok: bool, message: str) -> None:
-        if not ok:
-            raise ValueError(message)
-
-    for name in ("hidden", "ff", "heads", "enc_layers", "dec_layers", "cvae_layers"):
-        need(v[name] >= 1, f"{_flag(name)} {v[name]}: expected an integer >= 1")
-    for name in ("image_size", "augment_shift", "seed", "val_every"):
-        need(v[name] >= 0, f"{_flag(name)} {v[name]}: expected an integer >= 0")
-    need(math.isfinite(v["lr"]) and v["lr"] > 0, f"--lr {v['lr']}: expected a number > 0")
-    for name in ("lr_end", "weight_decay", "grad_clip", "kl_weight"):
-        need(math.isfinite(v[name]) and v[name] >= 0,
-             f"{_flag(name)} {v[name]}: expected a number >= 0")
-    for name in ("dropout", "val_fraction"):
-        need(0 <= v[name] < 1, f"{_flag(name)} {v[name]}: expected a fraction in [0, 1)")
-    need(not (v["val_every"] and v["val_fraction"] == 0),
-         f"--val-every {v['val_every']} needs held-out episodes: --val-fraction is 0")
-    if v["vit_weights"]:
-        need(v["backbone"] == "vit_s14", f"--vit-weights {v['vit_weights']} is for --backbone "
-             f"vit_s14, not {v['backbone']} (its weights would be ignored)")
-        need(Path(v["vit_weights"]).is_file(), f"--vit-weights {v['vit_weights']}: no such file "
-             "(expected DINOv2-small's model.safetensors)")
-    need(not (v["backbone"] == "vit_s14" and v["freeze_backbone"] and not v["vit_weights"]),
-         "--freeze-backbone with --backbone vit_s14 needs --vit-weights (facebook/dinov2-small "
-         "model.safetensors): random frozen features would be useless")
-    out = Path(v["out"])
-    need(not out.exists() or out.is_dir(), f"--out {out}: exists and is not a directory "
-         "(expected a run directory)")
-
-
 def parse(argv: Sequence[str] | None = None) -> TrainConfig:
-    """The CLI's config: flags over the preset, every value checked (`check_values`) before
-    TrainConfig is built."""
+    """The CLI's config: flags over the preset (TrainConfig checks the values, naming the flag),
+    then what the run needs of the files it names (`TrainConfig.check_run_inputs`)."""
     given = vars(build_parser().parse_args(argv))
     name = given.pop("preset", "quickstart")
-    check_values({**preset(name).to_dict(), **given})
-    return preset(name, **given)
+    cfg = preset(name, **given)
+    cfg.check_run_inputs()
+    return cfg
 
 
 def main(argv=None) -> int:
