@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import re
-import shutil
 from pathlib import Path
 from typing import Sequence
 
@@ -21,6 +20,7 @@ import numpy as np
 
 from jaxact.datasets import format as F
 from jaxact.datasets import validate as V
+from jaxact.datasets.importing import claim_destination, write_import
 from jaxact.spec import RobotSpec
 
 FT_PATHS = ("/observations/ft", "/observations/force_torque", "/observations/wrench")
@@ -106,9 +106,7 @@ def import_hdf5(
     if not (isinstance(fps, (int, float)) and 0 < float(fps) < 1e6):
         raise ValueError(f"--fps: {fps!r}, expected a positive rate in Hz")
     files = _episode_files(src)
-    F.clean_stale(dst)
-    if dst.exists() and not overwrite:
-        raise ValueError(f"import: {dst} already exists (pass --overwrite)")
+    claim_destination(dst, overwrite)
     with _open(files[0]) as f:
         qpos = _read(f, "/observations/qpos", files[0])
         if qpos.ndim != 2 or qpos.shape[1] < 1:
@@ -129,10 +127,8 @@ def import_hdf5(
         raise ValueError(f"--joint-names: {len(joint_names)} names for a {dim}-D qpos")
     spec = RobotSpec(tuple(joint_names), rails, tuple(cameras), float(fps), has_ft=ft_path is not None)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = F.tmp_sibling(dst, "import")
-    try:
-        batch, written = [], False
-        image_shape = None  # the first episode's; every later one must match it
+
+    def episodes():
         for i, file in enumerate(files):
             with _open(file) as f:
                 ep = {"state": _read(f, "/observations/qpos", file),
@@ -155,18 +151,6 @@ def import_hdf5(
                 ep["meta"] = {"source_file": file.name, "sim": bool(f.attrs.get("sim", False))}
             names = {"state": "/observations/qpos", "action": "/action", "ft": ft_path,
                      **{f"images/{c}": f"/observations/images/{c}" for c in cameras}}
-            image_shape = V.check_episode(ep, spec, i, image_shape, where=f"{file}: episode {i}",
-                                          names=names)["image_shape"]
-            batch.append(ep)
-            if len(batch) == episodes_per_part:
-                written = F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")
-                batch = []
-        if batch:
-            F.write_or_append(tmp, batch, spec, written, f"hdf5:{src}")
-        F.replace_dir(tmp, dst)
-    except BaseException as err:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(err, OSError):
-            raise F.write_failed("import-hdf5", dst, err, "nothing was written") from err
-        raise
-    return F.open_dataset(dst)
+            yield ep, i, f"{file}: episode {i}", names
+
+    return write_import(dst, episodes(), spec, f"hdf5:{src}", "import-hdf5", episodes_per_part)

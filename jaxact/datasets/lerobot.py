@@ -25,6 +25,7 @@ import numpy as np
 
 from jaxact.datasets import format as F
 from jaxact.datasets import validate as V
+from jaxact.datasets.importing import claim_destination, write_import
 from jaxact.spec import FT_DIM, RobotSpec
 
 CODEBASE_VERSION = "v3.0"
@@ -360,15 +361,11 @@ def import_lerobot(
     def data_where(a: int, b: int) -> str:
         return ", ".join(str(data_files[i]) for i in np.unique(file_of_row[a:b]))
 
+    names = {"state": state_key, "action": action_key, "ft": ft_key,
+             **{f"images/{c}": k for k, c in zip(video_keys, cam_names)}}
     reader = _VideoReader(image_size)
-    F.clean_stale(dst)
-    if dst.exists() and not overwrite:
-        raise ValueError(f"import: {dst} already exists (pass --overwrite)")
-    tmp = F.tmp_sibling(dst, "import")
-    try:
-        batch: list[dict] = []
-        written = False
-        image_shape = None  # the first episode's; every later one must match it
+
+    def episodes():
         for row in episodes_tbl:
             e = int(row["episode_index"])
             length = int(row["length"])
@@ -436,25 +433,15 @@ def import_lerobot(
                     raise ValueError(f"{row['_file']}: episode {e}, column "
                                      f"{JAXACT_META_COLUMN!r}: not valid JSON ({err})") from None
             ep["meta"] = meta
-            names = {"state": state_key, "action": action_key, "ft": ft_key,
-                     **{f"images/{c}": k for k, c in zip(video_keys, cam_names)}}
-            image_shape = V.check_episode(ep, spec, e, image_shape, where=f"{where_data}: episode "
-                                          f"{e}", names=names)["image_shape"]
-            batch.append(ep)
-            if len(batch) == episodes_per_part:
-                written = _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
-                batch = []
-        if batch:
-            _flush(tmp, batch, spec, written, f"lerobot:{src}", info)
-        F.replace_dir(tmp, dst)
-    except BaseException as err:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(err, OSError):
-            raise F.write_failed("import-lerobot", dst, err, "nothing was written") from err
-        raise
+            yield ep, e, f"{where_data}: episode {e}", names
+
+    claim_destination(dst, overwrite)
+    lerobot_info = {k: info.get(k) for k in ("codebase_version", "robot_type", "fps")}
+    try:
+        return write_import(dst, episodes(), spec, f"lerobot:{src}", "import-lerobot",
+                            episodes_per_part, extra_meta={"lerobot_info": lerobot_info})
     finally:
         reader.close()
-    return F.open_dataset(dst)
 
 
 def _check_timestamps(ts: np.ndarray, fps: float, where: str, tolerance_s: float = 1e-4) -> None:
@@ -495,11 +482,6 @@ def _runs(x: np.ndarray):
     starts = np.concatenate([[0], cuts])
     ends = np.concatenate([cuts, [len(x)]])
     return [(x[s], s, e) for s, e in zip(starts, ends)]
-
-
-def _flush(tmp: Path, batch, spec, written: bool, source: str, extra) -> bool:
-    info = {k: extra.get(k) for k in ("codebase_version", "robot_type", "fps")}
-    return F.write_or_append(tmp, batch, spec, written, source, extra_meta={"lerobot_info": info})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -576,9 +558,7 @@ def export_lerobot(
         raise ValueError(f"--frames-per-file: {frames_per_file}, expected a positive count")
     if not 0 <= crf <= 51:
         raise ValueError(f"--crf: {crf}, expected an H.264 quality in 0..51")
-    F.clean_stale(dst)
-    if dst.exists() and not overwrite:
-        raise ValueError(f"export: {dst} already exists (pass --overwrite)")
+    claim_destination(dst, overwrite, "export")
     spec = ds.spec
     cam_keys = [IMAGE_PREFIX + c for c in spec.cameras] if ds.stores_images else []
     dst.parent.mkdir(parents=True, exist_ok=True)
