@@ -24,7 +24,7 @@ from jaxact.datasets.format import (
 # `python -m jaxact.datasets` tools do not, so those names load on first use (1.8 s of jax
 # import saved for every tool that only reads or writes data).
 _LAZY = {"AugmentConfig": "image_augment", "augment_images": "image_augment",
-         "BatchPipeline": "pipeline", "split_episodes": "pipeline", "stats_from_meta": "pipeline"}
+         "BatchPipeline": "pipeline", "split_episodes": "sampling", "stats_from_meta": "pipeline"}
 
 
 def __getattr__(name):
