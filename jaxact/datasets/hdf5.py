@@ -40,7 +40,14 @@ def _episode_files(src: Path) -> list[Path]:
 
 
 def _resize(images: np.ndarray, hw) -> np.ndarray:
-    """(T, H, W, 3) uint8 -> (T, h, w, 3) uint8, area-averaged (antialiased) bilinear."""
+    """(T, H, W, 3) uint8 -> (T, h, w, 3) uint8, area-averaged (antialiased) bilinear.
+
+    The same filter as the chain's `jaxact.transforms.resize_images`, but not its arithmetic:
+    that one sums float32 weights built in float64, jax.image.resize builds and sums them its
+    own way, and the last-bit differences round some pixels to the neighbouring level (1 of
+    432 values for 12x16 -> 6x8, 82 of 451584 for 480x640 -> 224x224, never by more than 1).
+    Imported pixels must not change, so the importer keeps jax.image.resize.
+    """
     if hw is None or tuple(images.shape[1:3]) == tuple(hw):
         return images
     import jaxact  # noqa: F401

@@ -187,6 +187,10 @@ class _VideoReader:
                 if self.image_size is None:
                     out.append(frame.to_ndarray(format="rgb24"))
                 else:
+                    # Resized by FFmpeg's scaler in the same call that converts the decoded
+                    # YUV 4:2:0 frame to RGB: not the chain's resize (transforms.resize_images)
+                    # and not its numbers (the test fixture's 16x24 -> 8x12: 2957 of 3456
+                    # values differ, by up to 5 levels), kept so imported pixels do not change.
                     h, w = self.image_size
                     out.append(frame.to_ndarray(format="rgb24", width=w, height=h))
         except Exception as e:  # noqa: BLE001 — a damaged stream fails inside the decoder
