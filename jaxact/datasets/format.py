@@ -671,10 +671,6 @@ class Dataset:
 
     # -- facts ----------------------------------------------------------------------------
     @property
-    def path(self) -> Path:
-        return self.root
-
-    @property
     def version(self) -> int:
         return int(self.meta["version"])
 

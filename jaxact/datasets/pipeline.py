@@ -75,8 +75,8 @@ class BatchPipeline:
     images on device from the dataset's 'sim' / 'sim_episode' arrays (one dict of both, each
     (B, ...)) instead of reading stored images; `stats` reuses statistics (e.g. the training
     split's, for a validation pipeline, or a checkpoint's `meta()["stats"]` JSON);
-    `stats_samples` caps how many (episode, t) samples the action statistics use (a seeded
-    uniform subset beyond it; state and F/T statistics always use every frame of the split).
+    Statistics computed here use at most `statistics.STATS_SAMPLES` (episode, t) samples for
+    the actions (a seeded uniform subset beyond it; state and F/T use every frame).
     `load_images=False` leaves "images" out of the batch (e.g. when backbone features come
     from a cache keyed by the batch's episode_index/frame_index), saving the gather and copy;
     `threads` gather the cameras of a batch in parallel. `sharding` (e.g.
@@ -98,7 +98,6 @@ class BatchPipeline:
         seed: int = 0,
         render_fn: Callable[[dict], jnp.ndarray] | None = None,
         stats: Mapping[str, normalize.Stats] | str | None = None,
-        stats_samples: int = 20000,
         threads: int = 4,
         load_images: bool = True,
         sharding: "jax.sharding.Sharding | None" = None,
@@ -156,7 +155,7 @@ class BatchPipeline:
         self.stats_sample_count = 0  # (episode, t) samples the action statistics used
         if stats is None:
             self.stats, self.stats_sample_count = statistics.compute_stats(
-                self.chain, self.gather, self.frames, stats_samples)
+                self.chain, self.gather, self.frames, statistics.STATS_SAMPLES)
         else:
             self.stats = statistics.as_stats(stats, where=f"{where}: stats")
         try:

@@ -15,6 +15,8 @@ from jaxact.datasets.gather import HostGather
 from jaxact.datasets.sampling import FrameSampler
 
 STATS_KEYS = ("state", "ft", "action")
+# At most this many (episode, t) samples' action chunks enter the action statistics.
+STATS_SAMPLES = 20000
 
 
 def compute_stats(chain: transforms.Chain, gather: HostGather, frames: FrameSampler,

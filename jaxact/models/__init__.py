@@ -5,7 +5,6 @@ from jaxact.models.act import (  # noqa: F401
     ACTConfig,
     act_loss,
     backbone_features,
-    count_params,
     init_params,
     kl_divergence,
     masked_l1,

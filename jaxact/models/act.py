@@ -20,7 +20,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-from typing import Any
 
 import flax.linen as nn
 import jax
@@ -261,7 +260,3 @@ def _init_fn(cfg: ACTConfig, image_shape: tuple[int, int]):
 def backbone_features(cfg: ACTConfig, params, images):
     """Backbone features of (B, n_cam, H, W, 3) uint8 images: (B, n_cam, h, w, C)."""
     return ACT(cfg).apply({"params": params}, images, method=ACT.image_features)
-
-
-def count_params(tree: Any) -> int:
-    return int(sum(x.size for x in jax.tree_util.tree_leaves(tree)))

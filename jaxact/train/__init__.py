@@ -337,7 +337,9 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
                          "re-renders its frames on device")
     pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                             batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
-                            seed=cfg.seed, stats=stats, render_fn=render)
+                            seed=cfg.seed, stats=stats, render_fn=render,
+                            # cached features replace the images: none to read
+                            load_images=not cfg.cache_backbone_features)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
     if origin is not None:
