@@ -102,11 +102,15 @@ class Encoding:
     action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
     ft_input: bool = True  # the policy sees the F/T (zeroed at the episode start); else zeros
 
-    def encode_state(self, state, state0, xp=None):
+    def _pair(self, state, state0, xp):
+        """(xp, state, state0, rail mask) of a checked (state, state0) pair."""
         xp = xp or default_xp()
         state, state0 = xp.asarray(state), xp.asarray(state0)
         _check_state_pair(state, state0)
-        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
+        return xp, state, state0, _rail_mask(self.rail_dims, state.shape[-1], xp)
+
+    def encode_state(self, state, state0, xp=None):
+        xp, state, state0, rails = self._pair(state, state0, xp)
         if self.zero_state == "all":
             return xp.zeros_like(state)
         if self.zero_state == "rails":
@@ -124,10 +128,7 @@ class Encoding:
 
     def reference(self, state, state0, xp=None):
         """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
-        xp = xp or default_xp()
-        state, state0 = xp.asarray(state), xp.asarray(state0)
-        _check_state_pair(state, state0)
-        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
+        xp, state, state0, rails = self._pair(state, state0, xp)
         if self.action_reference == "episode":
             return xp.where(rails, state0, xp.zeros_like(state0))
         if self.action_reference == "current":

@@ -486,6 +486,22 @@ def recover(root: Path) -> list[str]:
     return removed
 
 
+def _commit_with_part(root: Path, ds: "Dataset", checked: list[dict], parts: list,
+                      episodes: list, what: str) -> None:
+    """A new version of `ds`: the parts `parts` (and their episode records `episodes`) kept,
+    `checked` written as one more part after them. A write error (disk full) removes what was
+    written and leaves `ds`'s version live (the error says so)."""
+    try:
+        part = _add_part(root, checked, ds.spec, len(episodes))
+        new = dict(ds.meta)
+        new["parts"] = parts + [part]
+        new["episodes"] = episodes + _episode_records(checked, len(parts), part)
+        _commit_version(root, new)
+    except OSError as e:
+        recover(root)
+        raise write_failed(what, root, e, f"the dataset stays at version {ds.version}") from e
+
+
 def append_episodes(path, episodes: Sequence[Mapping[str, Any]],
                     lock_timeout: float = LOCK_TIMEOUT_S) -> "Dataset":
     """Append episodes as a new part and a new version; readers of the old version are unaffected.
@@ -510,17 +526,7 @@ def append_episodes(path, episodes: Sequence[Mapping[str, Any]],
             "first_index": ds.num_episodes,
         }
         checked = _check_episodes(episodes, ds.spec, layout)
-        try:
-            part_index = len(meta["parts"])
-            part = _add_part(root, checked, ds.spec, ds.num_episodes)
-            new = dict(meta)
-            new["parts"] = meta["parts"] + [part]
-            new["episodes"] = meta["episodes"] + _episode_records(checked, part_index, part)
-            _commit_version(root, new)
-        except OSError as e:
-            recover(root)
-            raise write_failed("append_episodes", root, e,
-                               f"the dataset stays at version {ds.version}") from e
+        _commit_with_part(root, ds, checked, meta["parts"], meta["episodes"], "append_episodes")
     return open_dataset(root)
 
 
@@ -540,16 +546,7 @@ def compact_dataset(path) -> "Dataset":
                   "stores_images": ds.stores_images, "sim": None, "sim_episode": None,
                   "first_index": 0}
         checked = _check_episodes(list(ds.episodes()), ds.spec, layout)
-        try:
-            part = _add_part(root, checked, ds.spec, 0)
-            new = dict(ds.meta)
-            new["parts"] = [part]
-            new["episodes"] = _episode_records(checked, 0, part)
-            _commit_version(root, new)
-        except OSError as e:
-            recover(root)
-            raise write_failed("compact_dataset", root, e,
-                               f"the dataset stays at version {ds.version}") from e
+        _commit_with_part(root, ds, checked, [], [], "compact_dataset")
     return open_dataset(root)
 
 
@@ -764,6 +761,20 @@ _REQUIRED_META = (
 )
 
 
+def read_json_object(file: Path, missing: str, expected: str = "an object") -> dict:
+    """The JSON object in `file`; a missing file (`missing` says what that means), invalid JSON
+    or another JSON type is a ValueError naming the file."""
+    if not file.exists():
+        raise ValueError(f"{file}: missing ({missing})")
+    try:
+        obj = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{file}: not valid JSON ({e})") from e
+    if not isinstance(obj, dict):
+        raise ValueError(f"{file}: holds a JSON {type(obj).__name__}, expected {expected}")
+    return obj
+
+
 def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
     root = Path(root)
     if not root.is_dir():
@@ -779,15 +790,8 @@ def read_meta(root: Path, version: int | str | None = None) -> tuple[str, dict]:
     else:
         name = version if isinstance(version, str) else f"v{int(version):06d}"
     file = root / name / META_FILE
-    if not file.exists():
-        raise ValueError(f"{file}: missing (version {name!r} not found in {root})")
-    try:
-        meta = json.loads(file.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{file}: not valid JSON ({e})") from e
-    if not isinstance(meta, dict):
-        raise ValueError(f"{file}: holds a JSON {type(meta).__name__}, expected an object with "
-                         f"keys {list(_REQUIRED_META)}")
+    meta = read_json_object(file, f"version {name!r} not found in {root}",
+                            f"an object with keys {list(_REQUIRED_META)}")
     missing = [k for k in _REQUIRED_META if k not in meta]
     if missing:
         raise ValueError(f"{file}: missing keys {missing} (expected {list(_REQUIRED_META)})")

@@ -57,14 +57,7 @@ def _read_info(src: Path) -> dict:
     if not src.is_dir():
         raise ValueError(f"{src}: not a directory (expected a LeRobot v3.0 dataset)")
     f = src / "meta" / "info.json"
-    if not f.exists():
-        raise ValueError(f"{f}: missing (not a LeRobot dataset: expected meta/info.json)")
-    try:
-        info = json.loads(f.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ValueError(f"{f}: not valid JSON ({e})") from e
-    if not isinstance(info, dict):
-        raise ValueError(f"{f}: holds a JSON {type(info).__name__}, expected an object")
+    info = F.read_json_object(f, "not a LeRobot dataset: expected meta/info.json")
     for k in ("codebase_version", "fps", "features"):
         if k not in info:
             raise ValueError(f"{f}: missing key {k!r} (expected a LeRobot v3.0 info.json)")
