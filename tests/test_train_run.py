@@ -258,6 +258,8 @@ def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, 
     run(dataclasses.replace(base_cfg, out=str(tmp_path / "cached"), steps=3, ckpt_every=100,
                             cache_backbone_features=True), log=messages.append)
     assert any("feature cache: computing" in m for m in messages), messages
+    # ... and its batches carried no camera frames (the pipeline it trained from says so)
+    assert any("batches carry no images" in m for m in messages), messages
     assert list((tmp_path / "cached" / "feature_cache").glob("*.npy"))
     a, b = _losses(uninterrupted[0]), _losses(tmp_path / "cached")
     for step in range(1, 4):

@@ -335,9 +335,12 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
     if render is not None and cfg.cache_backbone_features:
         raise ValueError(f"{path}: --cache-backbone-features needs stored images; this dataset "
                          "re-renders its frames on device")
+    # With cached backbone features the batches carry no images: gathering, transferring and
+    # augmenting frames that the step then drops would be most of a cached step's data cost.
     pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                             batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
-                            seed=cfg.seed, stats=stats, render_fn=render)
+                            seed=cfg.seed, stats=stats, render_fn=render,
+                            load_images=not cfg.cache_backbone_features)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
     if origin is not None:
@@ -522,6 +525,9 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
 
         cache = FeatureCache.build(out / "feature_cache", ds, pipe.episodes, act_cfg,
                                    state["params"], cfg.image_size, log=log)
+        if not pipe.load_images:
+            log("feature cache: the training batches carry no images (features gathered by "
+                "episode and frame)")
     step_fn, _ = make_train_step(*step_key(cfg, act_cfg))
     base_rng = jax.device_put(jax.random.PRNGKey(cfg.seed), feed.replicated)
     val_fn = _make_val_fn(act_cfg, cfg.image_size) if val_pipe is not None else None
@@ -546,8 +552,6 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         for step, batch in pipe.iterate(start, cfg.steps):
             batch = {k: batch[k] for k in MODEL_KEYS if k in batch} | (
                 {"features": cache.gather(batch)} if cache is not None else {})
-            if cache is not None:
-                batch.pop("images", None)
             lr = np.float32(schedule(step))
             state, metrics = step_fn(state, feed(batch), base_rng, lr)
             m = jax.device_get(metrics)
