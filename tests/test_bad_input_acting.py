@@ -772,3 +772,21 @@ def test_bad_observations_are_refused_by_both_policies_and_end_no_episode(
             numpy_policy.act(obs)
         for k, v in carry.items():
             np.testing.assert_array_equal(numpy_policy._carry[k], v)
+
+
+def test_resume_of_a_run_whose_encoding_changed_meaning_is_refused(old_statefree_run, tmp_path):
+    """--resume of a schema-2 statefree run (trained with the F/T, which statefree no longer
+    feeds) is refused before anything is written, naming the run and the reason."""
+    from jaxact.config import TrainConfig
+    from jaxact.train import run as train_run
+
+    dst = tmp_path / "old"
+    shutil.copytree(old_statefree_run, dst)
+    saved = json.loads(meta_file(dst).read_text())["config"]
+    before = digest(dst)
+    cfg = TrainConfig.from_dict({**saved, "out": str(dst), "resume": True,
+                                 "steps": saved["steps"] + 2, "progress": False})
+    with pytest.raises(ValueError, match=r"--resume: .*checkpoints: a policy of encoding "
+                                         r"'statefree' from checkpoint schema 2"):
+        train_run(cfg, log=lambda *_: None)
+    assert digest(dst) == before

@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
-from jaxact import transforms
+from jaxact import encodings, transforms
 from jaxact.config import TrainConfig
 from jaxact.models.act import ACT, ACTConfig, act_loss, init_params
 
@@ -456,6 +456,10 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             restored_meta = ckpt.latest_readable_meta()
             if restored_meta is not None:
                 _check_resume_config(restored_meta["config"], cfg)
+                # A run whose encoding changed meaning since its checkpoints were written
+                # would go on training a network on other inputs than it learned from.
+                encodings.check_meaning(cfg.encoding, int(restored_meta.get("schema_version", 1)),
+                                        f"--resume: {ckpt.directory}")
         init = None
         if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
             init = load_init(cfg.init_from)
