@@ -638,6 +638,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     keys = {s: rollout.reset_keys(jax.random.fold_in(base, i), _count(l))
             for i, (s, l) in enumerate(sets.items())}
     labels = [_label(p, i) for i, p in enumerate(policies)]
+    if len(set(labels)) < len(labels):  # e.g. two runs' train/ directories at the same step
+        labels = [f"{lab} [{i}]" for i, lab in enumerate(labels)]
     results: dict[str, dict[str, dict]] = {}
     for pi, (pol, label) in enumerate(zip(policies, labels)):
         fn = _policy_fn(pol, env, cfg, steps)

@@ -105,6 +105,26 @@ def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     mtimes = [(out / "parts" / p).stat().st_mtime_ns for p in parts]
     assert evaluate.main(args) == 0
     assert [(out / "parts" / p).stat().st_mtime_ns for p in parts] == mtimes
+    # --compare with a copy of the run (the same directory name, the same weights; same layouts
+    # and keys): two rows, the paired difference exactly 0 and no discordant pair (CPU rollouts
+    # are deterministic)
+    import shutil
+    from pathlib import Path
+
+    twin = tmp_path / "twin" / Path(pol.source).name
+    shutil.copytree(pol.source, twin, ignore=shutil.ignore_patterns("eval"))
+    cmp_out = tmp_path / "cmp"
+    assert evaluate.main([*args[:-1], str(cmp_out), "--compare", str(twin)]) == 0
+    doc = json.loads((cmp_out / "eval.json").read_text())
+    rows = [k for k in doc["summaries"]]
+    assert len(rows) == 2 and rows[0] != rows[1]
+    (other, by_split), = doc["comparison"].items()
+    for split in ("id", "ood"):
+        d = by_split[split]["score_difference"]
+        assert d["value"] == d["lo"] == d["hi"] == 0.0
+        assert by_split[split]["success_mcnemar"]["a_only"] == 0
+        assert by_split[split]["success_mcnemar"]["b_only"] == 0
+    assert (cmp_out / "compare.png").stat().st_size > 1000
     # CLI mistakes: one line on stderr, exit 2
     capsys.readouterr()
     assert evaluate.main(["--checkpoint", str(tmp_path / "nope")]) == 2
