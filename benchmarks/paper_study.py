@@ -318,43 +318,42 @@ def _fmt_pct(x: float) -> str:
     return "n/a" if x != x else f"{100 * x:.1f}%"
 
 
+def _score_cell(r: dict, n_seeds: int) -> str:
+    m, lo, hi = r["score_seeds"]
+    ci = "" if lo != lo else f" [{lo:.2f}, {hi:.2f}]"
+    seeds = "1 seed" if n_seeds == 1 else f"{n_seeds} seeds"
+    return f"{r['score_mean']:.2f} +- {r['score_sd']:.2f}{ci} (n={r['episodes']}, {seeds})"
+
+
+def _success_cell(r: dict, n_seeds: int) -> str:
+    m, lo, hi = r["success_seeds"]
+    ci = "" if lo != lo else f" [{_fmt_pct(lo)}, {_fmt_pct(hi)}]"
+    return f"{_fmt_pct(r['success'])}{ci} (n={r['episodes']})"
+
+
+def _table(res: dict, encs: list[str], cell, paper: dict, paper_fmt) -> list[str]:
+    """One markdown table: a row per split, (sim, paper) columns per encoding."""
+    lines = ["| split | " + " | ".join(f"{e} (sim) | {e} (paper)" for e in encs) + " |",
+             "|---|" + "---|---|" * len(encs)]
+    for split in SPLIT_ORDER:
+        cells = []
+        for e in encs:
+            r = res[e].get(split)
+            cells.append("n/a" if r is None else cell(r, len(res[e]["seeds"])))
+            ref = paper.get(e, {}).get(split)
+            cells.append("-" if ref is None else paper_fmt(ref))
+        lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def format_report(res: dict) -> str:
     encs = [e for e in ENCODINGS if e in res]
     lines = ["Table I: score (mean +- SD over every episode of every seed); [95% interval of the "
              "mean over training seeds]; paper (real robot) beside", ""]
-    lines.append("| split | " + " | ".join(f"{e} (sim) | {e} (paper)" for e in encs) + " |")
-    lines.append("|---|" + "---|---|" * len(encs))
-    for split in SPLIT_ORDER:
-        cells = []
-        for e in encs:
-            r = res[e].get(split)
-            if r is None:
-                cells += ["n/a", "n/a"]
-                continue
-            m, lo, hi = r["score_seeds"]
-            ci = "" if lo != lo else f" [{lo:.2f}, {hi:.2f}]"
-            cells.append(f"{r['score_mean']:.2f} +- {r['score_sd']:.2f}{ci} (n={r['episodes']}, "
-                         f"{len(res[e]['seeds'])} seeds)")
-            pm = PAPER_SCORE.get(e, {}).get(split)
-            cells.append("-" if pm is None else f"{pm[0]:.2f} +- {pm[1]:.2f}")
-        lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    lines += _table(res, encs, _score_cell, PAPER_SCORE, lambda pm: f"{pm[0]:.2f} +- {pm[1]:.2f}")
     lines += ["", "Table II: full success (pooled); [95% interval over training seeds]; per-seed "
               "95% intervals over layouts below", ""]
-    lines.append("| split | " + " | ".join(f"{e} (sim) | {e} (paper)" for e in encs) + " |")
-    lines.append("|---|" + "---|---|" * len(encs))
-    for split in SPLIT_ORDER:
-        cells = []
-        for e in encs:
-            r = res[e].get(split)
-            if r is None:
-                cells += ["n/a", "n/a"]
-                continue
-            m, lo, hi = r["success_seeds"]
-            ci = "" if lo != lo else f" [{_fmt_pct(lo)}, {_fmt_pct(hi)}]"
-            cells.append(f"{_fmt_pct(r['success'])}{ci} (n={r['episodes']})")
-            ps = PAPER_SUCCESS.get(e, {}).get(split)
-            cells.append("-" if ps is None else _fmt_pct(ps))
-        lines.append(f"| {split} | " + " | ".join(cells) + " |")
+    lines += _table(res, encs, _success_cell, PAPER_SUCCESS, _fmt_pct)
     lines.append("")
     for e in encs:
         r = res[e]
