@@ -8,7 +8,8 @@ of every camera at the model's size -> the normalized chunk), i.e. what dominate
 `NumpyPolicy.act` on a query step; the chain and execution around it (a few (H, D) array ops)
 are not included. Weights are the preset's architecture at its init (random; latency does not
 depend on the values). Backends:
-  numpy  jaxact.numpy_policy.forward over export.inference_weights (BLAS: numpy's own)
+  numpy  jaxact.numpy_policy.forward over export.inference_weights, prepare()-d once
+         before timing as NumpyPolicy does at load (BLAS: numpy's own)
   jax    the Flax model under jax.jit on the CPU backend (XLA's CPU matmuls), precision highest
   onnx   export.to_onnx's graph in onnxruntime's CPU provider (needs the `export` extra)
 Each (backend, threads) runs in its own process pinned to the first `threads` CPUs
@@ -89,11 +90,15 @@ def child(backend: str, threads: int, work: Path, reps: int) -> dict:
     cfg, size = cfg_all["act_config"], tuple(cfg_all["image_size"])
     with np.load(work / "inputs.npz") as z:
         inputs = {k: z[k] for k in z.files}
+    extra = {}
     if backend == "numpy":
-        from jaxact.numpy_policy import forward
+        from jaxact.numpy_policy import forward, prepare
 
         with np.load(work / "weights.npz") as z:
             weights = {k: z[k] for k in z.files}
+        t0 = time.perf_counter()
+        weights = prepare(weights, cfg)  # once, at load time, as NumpyPolicy does
+        extra["prepare_s"] = round(time.perf_counter() - t0, 3)
 
         def run():
             return forward(weights, cfg, inputs["state"], inputs["ft"], inputs["images"])
@@ -138,7 +143,7 @@ def child(backend: str, threads: int, work: Path, reps: int) -> dict:
         times.append((time.perf_counter() - t0) * 1e3)
     np.save(work / f"out_{backend}_{threads}.npy", np.asarray(out))
     return {"median_ms": statistics.median(times), "min_ms": min(times),
-            "max_ms": max(times), "reps": reps, "first_call_s": round(first, 2)}
+            "max_ms": max(times), "reps": reps, "first_call_s": round(first, 2), **extra}
 
 
 def _run_child(backend, threads, work, reps, cpus):

@@ -39,9 +39,11 @@ Numerics that must match Flax/XLA (the parity tests pin each):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
+import threading
 import zipfile
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -62,6 +64,7 @@ NORM_EPS = 1e-6
 
 IMAGE_POSITIONS_KEY = "const/image_positions"
 VIT_POSITIONS_KEY = "const/vit_positions"
+DECODER_START_KEY = "prep/decoder_start"  # (1, chunk, D), see prepare
 
 Weights = Mapping[str, np.ndarray]
 
@@ -110,26 +113,166 @@ def erf(x) -> np.ndarray:
     return 1.0 - erfc(x)
 
 
-# GELU runs over blocks this long: erfc is ~60 elementwise passes, which stay in the cache for
-# a block (2x faster than whole-array passes over ViT-S's 3 x 257 x 1536 activations here).
-_GELU_BLOCK = 1 << 15
+# Exact GELU for float32 activations. gelu(x) = x Phi(x) = max(x, 0) - |x| Q(|x|) with Q the
+# upper normal tail, Q(a) = 0.5 erfc(a / sqrt 2) = exp(-a^2 / 2) R(a), and R smooth and bounded
+# (0.5 at 0, ~1 / (a sqrt(2 pi)) beyond). R is one rational of degree 4/5 in a, fitted here
+# (Lawson-weighted linearised least squares against mpmath on [0, 12]): relative error 4.0e-9
+# on [0, 12] and below 1e-8 up to a = 40, no poles or zeros for a >= 0. Evaluated in float64
+# and rounded once to float32 (|gelu - exact| < 1e-7 relative, float32's own rounding being
+# 6e-8), it is 29 elementwise passes instead of Cephes' two erfc branches (~75 passes, the
+# paper preset's ViT spent ~30% of its time there). Beyond |x| = 40 Q is 0 in float64.
+_GELU_P = (0.5000000019859512, 0.43241345945218396, 0.17890524053144435, 0.03918043328136551,
+           0.003902271308551398)
+_GELU_Q = (1.0, 1.66271177077269, 1.184459111992159, 0.45804390408931783, 0.0982194700465608,
+           0.009781366090339128)
+_GELU_CLAMP = 40.0
+# Blocks this long keep the float64 temporaries (4 x 128 KiB) in the core's L2 cache.
+_GELU_BLOCK = 1 << 14
 
 
-def gelu(x: np.ndarray) -> np.ndarray:
-    """Exact GELU as jax.nn.gelu(approximate=False): 0.5 x erfc(-x / sqrt 2), evaluated in
-    float64 and rounded to x's dtype."""
+def _horner_into(coefs, a, out):
+    """out = sum_k coefs[k] a^k (float64, in place)."""
+    np.multiply(a, coefs[-1], out=out)
+    out += coefs[-2]
+    for c in coefs[-3::-1]:
+        out *= a
+        out += c
+    return out
+
+
+def gelu(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Exact GELU as jax.nn.gelu(approximate=False) computes it, 0.5 x erfc(-x / sqrt 2), to
+    float32 rounding (see _GELU_P). `out` (x's shape and dtype; may be x) receives it."""
     x = np.asarray(x)
-    flat = x.reshape(-1)
-    out = np.empty_like(flat)
+    out = np.empty_like(x) if out is None else out
+    flat, dst = x.reshape(-1), out.reshape(-1)
+    n = min(flat.size, _GELU_BLOCK)
+    a, e, p, q = (np.empty(n) for _ in range(4))
     for start in range(0, flat.size, _GELU_BLOCK):
-        v = flat[start:start + _GELU_BLOCK].astype(np.float64)
-        out[start:start + _GELU_BLOCK] = 0.5 * v * erfc(v * -math.sqrt(0.5))
-    return out.reshape(x.shape)
+        xs, ys = flat[start:start + n], dst[start:start + n]
+        k = xs.size
+        ak, ek, pk, qk = a[:k], e[:k], p[:k], q[:k]
+        np.absolute(xs, out=ak)
+        np.minimum(ak, _GELU_CLAMP, out=ak)
+        np.multiply(ak, -0.5, out=ek)
+        ek *= ak  # -a^2 / 2: exact in float64 for a float32 a
+        np.exp(ek, out=ek)
+        _horner_into(_GELU_P, ak, pk)
+        pk *= ak
+        pk *= ek
+        pk /= _horner_into(_GELU_Q, ak, qk)  # |x| Q(|x|)
+        np.maximum(xs, 0.0, out=ys)
+        np.subtract(ys, pk, out=ys, casting="same_kind")  # in float64, rounded once
+    return out
 
 
-def softmax(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    e = np.exp(x - x.max(axis=axis, keepdims=True))
-    return e / e.sum(axis=axis, keepdims=True)
+# ------------------------------------------------------------------------- load-time layouts
+
+class PreparedWeights(dict):
+    """Exported weights plus the layouts `forward` computes with, built once by `prepare`:
+
+      <attn>/qkv/kernel, /bias      a self-attention's query|key|value projections as one
+                                    matrix, the query part scaled by 1/sqrt(head_dim), the
+                                    value part with a ones column per head (_with_ones_column)
+      <dec>/cross_attention/query_scaled/kernel, /bias   the cross-attention query, scaled
+      prep/cross_kv/kernel, /bias   every decoder layer's cross-attention key|value (with the
+                                    ones columns) projections side by side: the memory is the
+                                    same for all of them, so one GEMM serves every layer
+      prep/decoder_start            the first decoder layer's self-attention block, a constant
+      <vit layer>/attention/out_ls/..., <vit layer>/fc2_ls/...   ViT projections with the
+                                    layer scale folded in (diag(lambda) after the Dense)
+
+    Folding a scale into a weight matrix changes results by float32 rounding only (exactly
+    nothing where the scale is a power of two, as 1/sqrt(64) is). `counts` caches how many
+    layers of each kind the weights hold; `work` hands out the backbone's work arrays.
+    """
+
+    counts: dict
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.counts = {}
+        self._work = threading.local()
+
+    def work(self, key: str, shape: tuple, fill: float | None = None) -> np.ndarray:
+        """The float32 work array `key` of this thread, made (and filled with `fill`) on first
+        use and reused by every later query: the convolutions' padded inputs, im2col matrices
+        and outputs are 100-300 KB each at the quickstart's sizes, where a fresh allocation is a
+        fresh mmap whose page faults cost ~0.1 ms per query."""
+        store = self._work.__dict__
+        a = store.get(key)
+        if a is None or a.shape != shape:
+            a = store[key] = (np.empty(shape, np.float32) if fill is None
+                              else np.full(shape, fill, np.float32))
+        return a
+
+
+def _work(w: Weights, key: str, shape: tuple, fill: float | None = None) -> np.ndarray:
+    """PreparedWeights.work, or a fresh array for plain weights (e.g. one layer under test)."""
+    if isinstance(w, PreparedWeights):
+        return w.work(key, tuple(shape), fill)
+    return np.empty(shape, np.float32) if fill is None else np.full(shape, fill, np.float32)
+
+
+def _scaled(w: Weights, prefix: str, scale) -> tuple[np.ndarray, np.ndarray]:
+    return _get(w, f"{prefix}/kernel") * scale, _get(w, f"{prefix}/bias") * scale
+
+
+def _with_ones_column(w: Weights, prefix: str, heads: int) -> tuple[np.ndarray, np.ndarray]:
+    """A value projection (D, heads * hd) widened to (D, heads * (hd + 1)): each head's extra
+    column has kernel 0 and bias 1, so it projects to exactly 1 and the product of the softmax
+    numerators with the values carries their row sum in that column (`_attend`)."""
+    kernel, bias = _get(w, f"{prefix}/kernel"), _get(w, f"{prefix}/bias")
+    d_in, hd = kernel.shape[0], kernel.shape[1] // heads
+    k = np.zeros((d_in, heads, hd + 1), np.float32)
+    k[:, :, :hd] = kernel.reshape(d_in, heads, hd)
+    b = np.ones((heads, hd + 1), np.float32)
+    b[:, :hd] = bias.reshape(heads, hd)
+    return k.reshape(d_in, -1), b.reshape(-1)
+
+
+def prepare(weights: Weights, cfg: Mapping) -> PreparedWeights:
+    """The weights as `forward` reads them fastest (see PreparedWeights): call once at load
+    time and pass the result to every `forward` (given raw weights, `forward` prepares them on
+    each call)."""
+    if isinstance(weights, PreparedWeights):
+        return weights
+    w = PreparedWeights((k, np.ascontiguousarray(v)) for k, v in weights.items())
+    heads = int(cfg["heads"])
+    suffix = "/query/kernel"
+    prefixes = [k[: -len(suffix)] for k in weights if k.endswith(suffix)]
+    for p in prefixes:
+        n_heads = VIT_HEADS if p.startswith("backbone/") else heads
+        dim = _get(w, f"{p}/query/kernel").shape[-1]
+        scale = np.float32(1.0 / math.sqrt(dim // n_heads))
+        if p.endswith("cross_attention"):
+            w[f"{p}/query_scaled/kernel"], w[f"{p}/query_scaled/bias"] = _scaled(
+                w, f"{p}/query", scale)
+            continue
+        q_kernel, q_bias = _scaled(w, f"{p}/query", scale)
+        v_kernel, v_bias = _with_ones_column(w, f"{p}/value", n_heads)
+        w[f"{p}/qkv/kernel"] = np.concatenate([q_kernel, _get(w, f"{p}/key/kernel"), v_kernel],
+                                              axis=1)
+        w[f"{p}/qkv/bias"] = np.concatenate([q_bias, _get(w, f"{p}/key/bias"), v_bias])
+    kernels, biases = [], []
+    for i in range(int(cfg["dec_layers"])):
+        p = f"dec_layer_{i}/cross_attention"
+        v_kernel, v_bias = _with_ones_column(w, f"{p}/value", heads)
+        kernels += [_get(w, f"{p}/key/kernel"), v_kernel]
+        biases += [_get(w, f"{p}/key/bias"), v_bias]
+    w["prep/cross_kv/kernel"] = np.concatenate(kernels, axis=1)
+    w["prep/cross_kv/bias"] = np.concatenate(biases)
+    for i in range(_count(w, "backbone/layer_{}")):
+        p = f"backbone/layer_{i}"
+        for dense_name, scale_name in (("attention/out", "layer_scale1"), ("fc2", "layer_scale2")):
+            lam = _get(w, f"{p}/{scale_name}/lambda1")
+            w[f"{p}/{dense_name}_ls/kernel"], w[f"{p}/{dense_name}_ls/bias"] = _scaled(
+                w, f"{p}/{dense_name}", lam)
+    # The decoder's input is its query embedding, whatever the observation: the first layer's
+    # self-attention block is a constant, computed here by the same function.
+    queries = _get(w, "queries/embedding")[None, : int(cfg["chunk"])].copy()
+    w[DECODER_START_KEY] = decoder_self_block(w, "dec_layer_0", queries, heads)
+    return w
 
 
 # ---------------------------------------------------------------------------------------- layers
@@ -150,14 +293,55 @@ def dense(w: Weights, prefix: str, x: np.ndarray, bias: bool = True) -> np.ndarr
     return y
 
 
+def relu(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    return np.maximum(x, 0.0, out=out)
+
+
 def _normalize(x, mean, var, scale, bias, eps):
-    mul = (1.0 / np.sqrt(var + np.float32(eps))).astype(np.float32) * scale
-    return ((x - mean) * mul + bias).astype(np.float32)
+    """Flax's _normalize: (x - mean) * (rsqrt(var + eps) * scale) + bias, in float32."""
+    var += np.float32(eps)
+    np.sqrt(var, out=var)
+    np.divide(np.float32(1.0), var, out=var)
+    y = x - mean
+    y *= var * scale
+    y += bias
+    return y
+
+
+@functools.lru_cache(maxsize=None)
+def _ones(n: int) -> np.ndarray:
+    v = np.ones(n, np.float32)
+    v.flags.writeable = False
+    return v
+
+
+@functools.lru_cache(maxsize=None)
+def _membership(channels: int, groups: int) -> np.ndarray:
+    """(channels, groups) 0/1: which group each channel belongs to (contiguous blocks)."""
+    m = np.repeat(np.eye(groups, dtype=np.float32), channels // groups, axis=0)
+    m.flags.writeable = False
+    return m
+
+
+@functools.lru_cache(maxsize=None)
+def _mean_vector(n: int) -> np.ndarray:
+    v = np.full(n, 1.0 / n, np.float32)
+    v.flags.writeable = False
+    return v
 
 
 def layer_norm(w: Weights, prefix: str, x: np.ndarray, eps: float = NORM_EPS) -> np.ndarray:
-    mean = x.mean(-1, keepdims=True)
-    var = np.maximum((x * x).mean(-1, keepdims=True) - mean * mean, 0.0)
+    d = x.shape[-1]
+    x2 = x.reshape(-1, d)
+    stats_shape = (*x.shape[:-1], 1)
+    # row means as GEMVs with a (1/d, ..., 1/d) vector: numpy's own reduction over many short
+    # rows costs several times more (its per-row setup); float32 accumulation either way, and
+    # 1/d is exact for the power-of-two widths (64, 256, 512)
+    inv = _mean_vector(d)
+    mean = (x2 @ inv).reshape(stats_shape)
+    var = ((x2 * x2) @ inv).reshape(stats_shape)
+    var -= mean * mean
+    np.maximum(var, 0.0, out=var)
     return _normalize(x, mean, var, _get(w, f"{prefix}/scale"), _get(w, f"{prefix}/bias"), eps)
 
 
@@ -165,14 +349,25 @@ def group_norm(w: Weights, prefix: str, x: np.ndarray, groups: int,
                eps: float = NORM_EPS) -> np.ndarray:
     """x (N, H, W, C): statistics per sample and group of C // groups channels."""
     n, h, wd, c = x.shape
-    g = x.reshape(n, h, wd, groups, c // groups)
-    axes = (1, 2, 4)
-    mean = g.mean(axes, keepdims=True)
-    var = np.maximum((g * g).mean(axes, keepdims=True) - mean * mean, 0.0)
-    # on the grouped view: the per-(sample, channel) factors stay small (no full-size copies)
-    scale = _get(w, f"{prefix}/scale").reshape(groups, c // groups)
-    bias = _get(w, f"{prefix}/bias").reshape(groups, c // groups)
-    return _normalize(g, mean, var, scale, bias, eps).reshape(x.shape)
+    cg = c // groups
+    flat = x.reshape(n, h * wd, c)
+    # per-channel sums over the spatial positions (a GEMV per sample), then per group (a 0/1
+    # matrix): one pass over x per moment
+    ones, member = _ones(h * wd), _membership(c, groups)
+    count = np.float32(h * wd * cg)
+    mean = (ones @ flat) @ member
+    mean /= count
+    square = _work(w, f"{prefix}/square", flat.shape)
+    var = (ones @ np.multiply(flat, flat, out=square)) @ member
+    var /= count
+    var -= mean * mean
+    np.maximum(var, 0.0, out=var)
+    # per (sample, channel): every channel of a group shares its group's statistics
+    mean_c = np.repeat(mean, cg, axis=1)[:, None, :]
+    var_c = np.repeat(var, cg, axis=1)[:, None, :]
+    y = _normalize(flat, mean_c, var_c, _get(w, f"{prefix}/scale"), _get(w, f"{prefix}/bias"),
+                   eps)
+    return y.reshape(x.shape)
 
 
 def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
@@ -183,12 +378,20 @@ def same_padding(size: int, kernel: int, stride: int) -> tuple[int, int]:
 
 
 def _windows(x: np.ndarray, kh: int, kw: int, stride: int) -> np.ndarray:
-    """(N, H, W, C) already padded -> (N, oh, ow, kh, kw, C) strided view (no copy)."""
-    v = np.lib.stride_tricks.sliding_window_view(x, (kh, kw), axis=(1, 2))
-    return v[:, ::stride, ::stride].transpose(0, 1, 2, 4, 5, 3)
+    """(N, H, W, C) already padded -> (N, oh, ow, kh, kw, C) strided view (no copy; the
+    ndarray constructor costs a tenth of sliding_window_view's Python)."""
+    x = np.ascontiguousarray(x)
+    n, h, wd, c = x.shape
+    sn, sh, sw, sc = x.strides
+    shape = (n, (h - kh) // stride + 1, (wd - kw) // stride + 1, kh, kw, c)
+    return np.ndarray(shape, x.dtype, buffer=x, strides=(sn, sh * stride, sw * stride, sh, sw, sc))
 
 
-def _pad_spatial(x: np.ndarray, padding, kh: int, kw: int, stride: int, value: float = 0.0):
+def _pad_spatial(w: Weights, key: str, x: np.ndarray, padding, kh: int, kw: int, stride: int,
+                 value: float = 0.0) -> np.ndarray:
+    """x (N, H, W, C) padded as lax pads it, in the work array `key`: its border is filled
+    once, when it is made, and each call copies only the interior (np.pad costs ~20 us of
+    Python per call)."""
     if padding == "VALID":
         return x
     if padding == "SAME":
@@ -197,73 +400,135 @@ def _pad_spatial(x: np.ndarray, padding, kh: int, kw: int, stride: int, value: f
         ph = pw = (int(padding), int(padding))
     if ph == pw == (0, 0):
         return x
-    return np.pad(x, ((0, 0), ph, pw, (0, 0)), constant_values=value)
+    n, h, wd, c = x.shape
+    out = _work(w, key, (n, h + sum(ph), wd + sum(pw), c), fill=value)
+    out[:, ph[0]:ph[0] + h, pw[0]:pw[0] + wd] = x
+    return out
 
 
 def conv2d(w: Weights, prefix: str, x: np.ndarray, stride: int = 1, padding="SAME",
            bias: bool = True) -> np.ndarray:
-    """nn.Conv on NHWC with an HWIO kernel: im2col, then one GEMM."""
+    """nn.Conv on NHWC with an HWIO kernel: im2col, then one GEMM. With PreparedWeights the
+    result is the layer's work array (`_work`), valid until this layer runs again."""
     kernel = _get(w, f"{prefix}/kernel")
     kh, kw, cin, cout = kernel.shape
-    x = _pad_spatial(x, padding, kh, kw, stride)
+    x = _pad_spatial(w, f"{prefix}/padded", x, padding, kh, kw, stride)
     if kh == kw == 1:
-        cols = x[:, ::stride, ::stride]
+        windows = x[:, ::stride, ::stride, None, None, :]
+    elif kh == kw == stride and padding == "VALID" and x.shape[1] % kh == 0 == x.shape[2] % kw:
+        # non-overlapping patches (the ViT's patch embedding): a reshape, no window view
+        n, h, wd, _ = x.shape
+        windows = x.reshape(n, h // kh, kh, wd // kw, kw, cin).transpose(0, 1, 3, 2, 4, 5)
     else:
-        cols = _windows(x, kh, kw, stride)
-    n, oh, ow = cols.shape[:3]
-    y = cols.reshape(n * oh * ow, kh * kw * cin) @ kernel.reshape(kh * kw * cin, cout)
-    y = y.reshape(n, oh, ow, cout)
+        windows = _windows(x, kh, kw, stride)
+    n, oh, ow = windows.shape[:3]
+    cols = _work(w, f"{prefix}/cols", (n * oh * ow, kh * kw * cin))
+    np.copyto(cols.reshape(windows.shape), windows)
+    y = _work(w, f"{prefix}/out", (n * oh * ow, cout))
+    np.matmul(cols, kernel.reshape(kh * kw * cin, cout), out=y)
     if bias:
         y += _get(w, f"{prefix}/bias")
-    return y
+    return y.reshape(n, oh, ow, cout)
 
 
-def max_pool_same(x: np.ndarray, window: int, stride: int) -> np.ndarray:
-    x = _pad_spatial(x, "SAME", window, window, stride, value=-np.inf)
+def max_pool_same(x: np.ndarray, window: int, stride: int, w: Weights | None = None,
+                  key: str = "max_pool") -> np.ndarray:
+    x = _pad_spatial(w, f"{key}/padded", x, "SAME", window, window, stride, value=-np.inf)
     return _windows(x, window, window, stride).max(axis=(3, 4))
 
 
-def relu(x: np.ndarray) -> np.ndarray:
-    return np.maximum(x, 0.0)
+# Logits per block of the attention loop (1 MiB of float32): max, exp, sum and the product with
+# the values then run on a block that stays in the core's L2 cache instead of streaming the
+# whole (heads, T, S) array through memory five times (paper preset: 8 x 770 x 770 per layer).
+_LOGITS_BLOCK = 1 << 20
 
 
-def attention(w: Weights, prefix: str, x: np.ndarray, heads: int,
-              kv: np.ndarray | None = None) -> np.ndarray:
-    """layers.Attention without a mask (inference never masks): (B, T, D) -> (B, T, D)."""
-    kv = x if kv is None else kv
-    b, t, d = x.shape
-    s = kv.shape[1]
-    hd = d // heads
-    q = dense(w, f"{prefix}/query", x).reshape(b, t, heads, hd).transpose(0, 2, 1, 3)
-    k = dense(w, f"{prefix}/key", kv).reshape(b, s, heads, hd).transpose(0, 2, 3, 1)
-    v = dense(w, f"{prefix}/value", kv).reshape(b, s, heads, hd).transpose(0, 2, 1, 3)
-    logits = (q @ k) * np.float32(1.0 / math.sqrt(hd))  # (B, N, T, S), scaled after q.k
-    out = softmax(logits) @ v  # (B, N, T, hd)
-    return dense(w, f"{prefix}/out", out.transpose(0, 2, 1, 3).reshape(b, t, d))
+def _attend(q: np.ndarray, k: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """softmax(q k^T) v for queries (B, T, N, hd) already scaled by 1/sqrt(hd), keys (B, S, N,
+    hd) and values with a ones column (B, S, N, hd + 1) (`_with_ones_column`; strided views
+    are fine) -> (B, T, N, hd), float32.
+
+    The softmax subtracts each row's maximum and is normalised after the product with the
+    values: (e v) / sum e instead of (e / sum e) v, the same up to float32 rounding, on hd
+    instead of S columns, and sum e comes out of the same GEMM as e v (the ones column) instead
+    of a reduction over short rows, which numpy makes slow."""
+    b, t, n, hd = q.shape
+    s = k.shape[1]
+    out = np.empty((b, t, n, hd), np.float32)
+    rows = max(1, _LOGITS_BLOCK // (n * s))
+    for i in range(b):
+        qh, kh = q[i].transpose(1, 0, 2), k[i].transpose(1, 2, 0)  # (N, T, hd), (N, hd, S)
+        vh, oh = v[i].transpose(1, 0, 2), out[i].transpose(1, 0, 2)
+        for r in range(0, t, rows):
+            e = qh[:, r:r + rows] @ kh  # (N, rows, S) logits
+            e -= np.maximum.reduce(e, axis=-1, keepdims=True)
+            np.exp(e, out=e)
+            ev = e @ vh  # (N, rows, hd + 1): numerators, row sums
+            np.divide(ev[..., :hd], ev[..., hd:], out=oh[:, r:r + rows])
+    return out
 
 
-def encoder_layer(w: Weights, prefix: str, x: np.ndarray, heads: int) -> np.ndarray:
-    x = x + attention(w, f"{prefix}/attention", layer_norm(w, f"{prefix}/norm1", x), heads)
-    h = layer_norm(w, f"{prefix}/norm2", x)
-    return x + dense(w, f"{prefix}/mlp/fc2", relu(dense(w, f"{prefix}/mlp/fc1", h)))
+def _split_heads(y: np.ndarray, heads: int) -> np.ndarray:
+    """(..., heads * h) -> (..., heads, h), a view where numpy can make one."""
+    return y.reshape(*y.shape[:-1], heads, y.shape[-1] // heads)
 
 
-def decoder_layer(w: Weights, prefix: str, x: np.ndarray, memory: np.ndarray,
-                  heads: int) -> np.ndarray:
-    x = x + attention(w, f"{prefix}/self_attention", layer_norm(w, f"{prefix}/norm1", x), heads)
-    x = x + attention(w, f"{prefix}/cross_attention", layer_norm(w, f"{prefix}/norm2", x), heads,
-                      kv=memory)
-    h = layer_norm(w, f"{prefix}/norm3", x)
-    return x + dense(w, f"{prefix}/mlp/fc2", relu(dense(w, f"{prefix}/mlp/fc1", h)))
+def self_attention(w: PreparedWeights, prefix: str, x: np.ndarray, heads: int,
+                   out_proj: str = "out") -> np.ndarray:
+    """layers.Attention without a mask (inference never masks), kv = x: (B, T, D) -> (B, T, D).
+    `out_proj` names the output Dense under `prefix` (the ViT's has its layer scale folded)."""
+    d = x.shape[-1]
+    qkv = dense(w, f"{prefix}/qkv", x)  # (B, T, D | D | heads * (hd + 1))
+    out = _attend(_split_heads(qkv[..., :d], heads), _split_heads(qkv[..., d:2 * d], heads),
+                  _split_heads(qkv[..., 2 * d:], heads))
+    return dense(w, f"{prefix}/{out_proj}", out.reshape(x.shape))
+
+
+def cross_attention(w: PreparedWeights, prefix: str, x: np.ndarray, heads: int,
+                    k: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Attention of x (B, T, D) over the memory's keys (B, S, heads, hd) and values with a ones
+    column (B, S, heads, hd + 1)."""
+    q = _split_heads(dense(w, f"{prefix}/query_scaled", x), heads)
+    return dense(w, f"{prefix}/out", _attend(q, k, v).reshape(x.shape))
+
+
+def encoder_layer(w: PreparedWeights, prefix: str, x: np.ndarray, heads: int) -> np.ndarray:
+    """Pre-norm encoder layer, updating x (B, T, D) in place (the caller owns it)."""
+    x += self_attention(w, f"{prefix}/attention", layer_norm(w, f"{prefix}/norm1", x), heads)
+    h = dense(w, f"{prefix}/mlp/fc1", layer_norm(w, f"{prefix}/norm2", x))
+    x += dense(w, f"{prefix}/mlp/fc2", relu(h, out=h))
+    return x
+
+
+def decoder_self_block(w: PreparedWeights, prefix: str, x: np.ndarray, heads: int) -> np.ndarray:
+    """A pre-norm decoder layer's self-attention block, x (B, chunk, D) updated in place."""
+    x += self_attention(w, f"{prefix}/self_attention", layer_norm(w, f"{prefix}/norm1", x), heads)
+    return x
+
+
+def decoder_memory_block(w: PreparedWeights, prefix: str, x: np.ndarray, k: np.ndarray,
+                         v: np.ndarray, heads: int) -> np.ndarray:
+    """The rest of the decoder layer: cross-attention over the memory's keys/values of this
+    layer (B, S, heads, hd) and the MLP, x updated in place."""
+    x += cross_attention(w, f"{prefix}/cross_attention", layer_norm(w, f"{prefix}/norm2", x),
+                         heads, k, v)
+    h = dense(w, f"{prefix}/mlp/fc1", layer_norm(w, f"{prefix}/norm3", x))
+    x += dense(w, f"{prefix}/mlp/fc2", relu(h, out=h))
+    return x
 
 
 # ------------------------------------------------------------------------------------- backbones
 
 def _count(w: Weights, pattern: str) -> int:
     """How many consecutive `pattern.format(i)` prefixes the weights hold."""
+    counts = getattr(w, "counts", None)
+    if counts is not None and pattern in counts:
+        return counts[pattern]
     n = 0
     while any(k.startswith(pattern.format(n) + "/") for k in w):
         n += 1
+    if counts is not None:
+        counts[pattern] = n
     return n
 
 
@@ -274,25 +539,27 @@ def small_cnn(w: Weights, x: np.ndarray, prefix: str = "backbone") -> np.ndarray
     for i in range(n_convs):
         x = conv2d(w, f"{prefix}/conv{i}", x, stride=2)
         groups = min(SMALL_CNN_MAX_GROUPS, x.shape[-1])
-        x = relu(group_norm(w, f"{prefix}/norm{i}", x, groups))
+        x = group_norm(w, f"{prefix}/norm{i}", x, groups)
+        relu(x, out=x)
     return x
 
 
 def _basic_block(w: Weights, prefix: str, x: np.ndarray, stride: int) -> np.ndarray:
     h = conv2d(w, f"{prefix}/conv1", x, stride, bias=False)
-    h = relu(group_norm(w, f"{prefix}/norm1", h, RESNET_GROUPS))
-    h = conv2d(w, f"{prefix}/conv2", h, 1, bias=False)
+    h = group_norm(w, f"{prefix}/norm1", h, RESNET_GROUPS)
+    h = conv2d(w, f"{prefix}/conv2", relu(h, out=h), 1, bias=False)
     h = group_norm(w, f"{prefix}/norm2", h, RESNET_GROUPS)
     if f"{prefix}/down/kernel" in w:
         x = conv2d(w, f"{prefix}/down", x, stride, bias=False)
         x = group_norm(w, f"{prefix}/down_norm", x, RESNET_GROUPS)
-    return relu(x + h)
+    h += x
+    return relu(h, out=h)
 
 
 def resnet18(w: Weights, x: np.ndarray, prefix: str = "backbone") -> np.ndarray:
     x = conv2d(w, f"{prefix}/stem", x, stride=2, padding=3, bias=False)
-    x = relu(group_norm(w, f"{prefix}/stem_norm", x, RESNET_GROUPS))
-    x = max_pool_same(x, 3, 2)
+    x = group_norm(w, f"{prefix}/stem_norm", x, RESNET_GROUPS)
+    x = max_pool_same(relu(x, out=x), 3, 2, w, f"{prefix}/max_pool")
     for stage in range(len(RESNET_STAGES)):
         for block in range(2):
             stride = 2 if stage > 0 and block == 0 else 1
@@ -300,7 +567,7 @@ def resnet18(w: Weights, x: np.ndarray, prefix: str = "backbone") -> np.ndarray:
     return x
 
 
-def dinov2(w: Weights, x: np.ndarray, prefix: str = "backbone",
+def dinov2(w: PreparedWeights, x: np.ndarray, prefix: str = "backbone",
            positions: np.ndarray | None = None) -> np.ndarray:
     """ViT-S/14 patch tokens after the final norm: (N, H, W, 3) -> (N, H/14, W/14, dim).
 
@@ -323,20 +590,21 @@ def dinov2(w: Weights, x: np.ndarray, prefix: str = "backbone",
         raise ValueError(
             f"ViT position table has shape {positions.shape}, expected {(1, 1 + gh * gw, d)} for "
             f"a {gh}x{gw} patch grid (export the policy at this image size)")
-    t = t + positions
-    depth = _count(w, f"{prefix}/layer_{{}}")
-    for i in range(depth):
+    t += positions
+    for i in range(_count(w, f"{prefix}/layer_{{}}")):
         p = f"{prefix}/layer_{i}"
-        hdn = attention(w, f"{p}/attention", layer_norm(w, f"{p}/norm1", t), VIT_HEADS)
-        t = t + hdn * _get(w, f"{p}/layer_scale1/lambda1")
-        hdn = gelu(dense(w, f"{p}/fc1", layer_norm(w, f"{p}/norm2", t)))
-        t = t + dense(w, f"{p}/fc2", hdn) * _get(w, f"{p}/layer_scale2/lambda1")
+        # the layer scales are folded into attention/out_ls and fc2_ls (prepare)
+        t += self_attention(w, f"{p}/attention", layer_norm(w, f"{p}/norm1", t), VIT_HEADS,
+                            out_proj="out_ls")
+        hdn = dense(w, f"{p}/fc1", layer_norm(w, f"{p}/norm2", t))
+        t += dense(w, f"{p}/fc2_ls", gelu(hdn, out=hdn))
     t = layer_norm(w, f"{prefix}/layernorm", t)
     return t[:, 1:].reshape(n, gh, gw, d)
 
 
 def backbone_features(w: Weights, backbone: str, images_uint8: np.ndarray) -> np.ndarray:
-    """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, h, w, C) float32."""
+    """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, h, w, C) float32: every camera of every sample
+    in one batched pass."""
     b, n = images_uint8.shape[:2]
     x = transforms.imagenet_normalize(images_uint8.reshape(b * n, *images_uint8.shape[2:]), np)
     if backbone == "small_cnn":
@@ -358,9 +626,10 @@ def forward(weights: Weights, cfg: Mapping, state: np.ndarray, ft: np.ndarray,
     (B, n_cam, H, W, 3) uint8 -> normalized action chunk (B, chunk, action_dim) float32.
 
     `cfg` is the ACTConfig as a dict (hidden, heads, enc_layers, dec_layers, chunk, state_dim,
-    ft_dim, action_dim, n_cameras, backbone).
+    ft_dim, action_dim, n_cameras, backbone). `weights` are the exported weights, best
+    `prepare(weights, cfg)`-ed once (raw ones are prepared on every call).
     """
-    w = weights
+    w = prepare(weights, cfg)
     hidden, heads = int(cfg["hidden"]), int(cfg["heads"])
     state = np.asarray(state, np.float32)
     ft = np.asarray(ft, np.float32)
@@ -384,21 +653,27 @@ def forward(weights: Weights, cfg: Mapping, state: np.ndarray, ft: np.ndarray,
         raise ValueError(f"{IMAGE_POSITIONS_KEY} has shape {pos.shape}, expected "
                          f"{(fh, fw, hidden)} for {fh}x{fw} feature maps")
     cam = _get(w, "camera_embed/embedding")[:n, None, None, :]
-    tokens = (tokens + (pos[None] + cam)).reshape(b, n * fh * fw, hidden)
+    tokens += pos[None] + cam
 
     # z = 0: the latent token is latent_proj's bias (0 @ kernel adds exactly nothing).
     latent = np.broadcast_to(_get(w, "latent_proj/bias"), (b, hidden))
     head = np.stack([latent, dense(w, "proprio_proj", proprio)], axis=1)
-    head = head + _get(w, "token_type/embedding")[None, :2]
-    memory = np.concatenate([head, tokens], axis=1)
+    head += _get(w, "token_type/embedding")[None, :2]
+    memory = np.concatenate([head, tokens.reshape(b, n * fh * fw, hidden)], axis=1)
     for i in range(int(cfg["enc_layers"])):
         memory = encoder_layer(w, f"enc_layer_{i}", memory, heads)
     memory = layer_norm(w, "enc_norm", memory)
 
-    queries = _get(w, "queries/embedding")[: int(cfg["chunk"])]
-    x = np.broadcast_to(queries, (b, *queries.shape))
-    for i in range(int(cfg["dec_layers"])):
-        x = decoder_layer(w, f"dec_layer_{i}", x, memory, heads)
+    # every decoder layer's cross-attention keys and values in one GEMM over the memory
+    layers = int(cfg["dec_layers"])
+    kv = dense(w, "prep/cross_kv", memory).reshape(b, memory.shape[1], layers, -1)
+    keys = _split_heads(kv[..., :hidden], heads)  # (B, S, layers, heads, hd)
+    values = _split_heads(kv[..., hidden:], heads)  # (B, S, layers, heads, hd + 1)
+    x = np.repeat(_get(w, DECODER_START_KEY), b, axis=0)  # owned: updated in place
+    for i in range(layers):
+        if i > 0:  # the first layer's self-attention block is DECODER_START_KEY (prepare)
+            x = decoder_self_block(w, f"dec_layer_{i}", x, heads)
+        x = decoder_memory_block(w, f"dec_layer_{i}", x, keys[:, :, i], values[:, :, i], heads)
     return dense(w, "action_head", layer_norm(w, "dec_norm", x)).astype(np.float32)
 
 
@@ -511,6 +786,12 @@ def chain_from_meta(meta: Mapping[str, Any], where: str = "policy export") -> tr
     return dataclasses.replace(c, stats=_float32_stats(c.stats))
 
 
+def _inconsistent(source: str, e: Exception) -> ValueError:
+    return ValueError(f"{source}: the network does not run on its weights and act_config (an "
+                      f"inconsistent export? re-export it): {type(e).__name__}: "
+                      f"{(str(e).splitlines() or [''])[0][:200]}")
+
+
 class NumpyPolicy:
     """A jaxact policy export, acting with numpy (npz) or onnxruntime (onnx).
 
@@ -561,7 +842,10 @@ class NumpyPolicy:
                      source: str = "policy export") -> "NumpyPolicy":
         """The numpy forward pass over `weights` (export.inference_weights)."""
         cfg = dict(meta["act_config"])
-        weights = dict(weights)
+        try:
+            weights = prepare(weights, cfg)  # the load-time layouts, once
+        except Exception as e:  # noqa: BLE001 — a missing weight, a config that does not fit
+            raise _inconsistent(source, e) from None
 
         def network(inputs):
             return forward(weights, cfg, inputs["state"][None], inputs["ft"][None],
@@ -644,9 +928,7 @@ class NumpyPolicy:
         try:
             pred = np.asarray(self.network(inputs), np.float32)
         except Exception as e:  # noqa: BLE001 — numpy's or onnxruntime's own error types
-            raise ValueError(f"{self.source}: the network does not run on its weights and "
-                             f"act_config (an inconsistent export? re-export it): "
-                             f"{type(e).__name__}: {str(e).splitlines()[0][:200]}") from None
+            raise _inconsistent(self.source, e) from None
         want = (self.chunk, self.spec.action_dim)
         if pred.shape != want:
             raise ValueError(f"{self.source}: the network returned a {pred.shape} chunk, expected "
