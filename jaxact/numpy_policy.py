@@ -29,11 +29,19 @@ Numerics that must match Flax/XLA (the parity tests pin each):
     float32, epsilon 1e-6 (Flax's default for both; DINOv2 passes 1e-6 explicitly), y = (x -
     mean) * (rsqrt(var + eps) * scale) + bias.
   - Exact GELU, 0.5 x erfc(-x / sqrt 2) as jax.nn.gelu(approximate=False) writes it; numpy has
-    no erf, so `erfc` below is Cephes' rational approximation evaluated in float64 (|error| <
-    1e-15 against math.erfc; the tests check it).
-  - Softmax in float32 with the row maximum subtracted; logits scaled by 1/sqrt(head_dim) after
-    the q.k product, as jax.nn.dot_product_attention does.
+    no erf, so `gelu` evaluates the normal tail as exp(-a^2 / 2) times a fitted rational in
+    float64 (within 6.3e-8 relative of the exact value; `erfc` below, Cephes' rationals, is
+    the 1e-15 reference; the tests check both).
+  - Softmax in float32 with the row maximum subtracted, as jax.nn.dot_product_attention does;
+    its 1/sqrt(head_dim) logit scale is folded into the query projection and the
+    normalisation applied after the product with the values (float32 rounding apart, the
+    same numbers; `prepare`, `_attend`).
   - Images: the chain's ImageNet scaling (`transforms.imagenet_normalize`, xp=numpy).
+
+Speed (issue 14): `prepare` lays the weights out once, at load time (fused projections, folded
+scales, the decoder's input-independent first block), the cameras share one backbone pass, the
+convolutions run as im2col + one GEMM in reused work arrays, and reductions over short rows
+(numpy's slow case) are GEMVs or ride along in a GEMM; figures in benchmarks/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -117,10 +125,11 @@ def erf(x) -> np.ndarray:
 # upper normal tail, Q(a) = 0.5 erfc(a / sqrt 2) = exp(-a^2 / 2) R(a), and R smooth and bounded
 # (0.5 at 0, ~1 / (a sqrt(2 pi)) beyond). R is one rational of degree 4/5 in a, fitted here
 # (Lawson-weighted linearised least squares against mpmath on [0, 12]): relative error 4.0e-9
-# on [0, 12] and below 1e-8 up to a = 40, no poles or zeros for a >= 0. Evaluated in float64
-# and rounded once to float32 (|gelu - exact| < 1e-7 relative, float32's own rounding being
-# 6e-8), it is 29 elementwise passes instead of Cephes' two erfc branches (~75 passes, the
-# paper preset's ViT spent ~30% of its time there). Beyond |x| = 40 Q is 0 in float64.
+# on [0, 12], no poles or zeros for a >= 0 (beyond 12, where |x| Q(|x|) < 2.2e-32, it stays
+# within 4e-6 relative up to the clamp at 40, past which Q is 0 in float64). Evaluated in
+# float64 and rounded once to float32, gelu is within 6.3e-8 relative of the exact value
+# (measured; float32's own rounding is 6e-8), in 29 elementwise passes instead of Cephes' two
+# erfc branches (~75 passes: the paper preset's ViT spent 30% of its time there).
 _GELU_P = (0.5000000019859512, 0.43241345945218396, 0.17890524053144435, 0.03918043328136551,
            0.003902271308551398)
 _GELU_Q = (1.0, 1.66271177077269, 1.184459111992159, 0.45804390408931783, 0.0982194700465608,
@@ -145,6 +154,8 @@ def gelu(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     float32 rounding (see _GELU_P). `out` (x's shape and dtype; may be x) receives it."""
     x = np.asarray(x)
     out = np.empty_like(x) if out is None else out
+    if out.shape != x.shape or not out.flags.c_contiguous:
+        raise ValueError(f"gelu: out must be a C-contiguous array of x's shape {x.shape}")
     flat, dst = x.reshape(-1), out.reshape(-1)
     n = min(flat.size, _GELU_BLOCK)
     a, e, p, q = (np.empty(n) for _ in range(4))
@@ -196,9 +207,10 @@ class PreparedWeights(dict):
 
     def work(self, key: str, shape: tuple, fill: float | None = None) -> np.ndarray:
         """The float32 work array `key` of this thread, made (and filled with `fill`) on first
-        use and reused by every later query: the convolutions' padded inputs, im2col matrices
-        and outputs are 100-300 KB each at the quickstart's sizes, where a fresh allocation is a
-        fresh mmap whose page faults cost ~0.1 ms per query."""
+        use and reused by every later query. The convolutions' padded inputs, im2col matrices
+        and outputs are 40-220 KB each at the quickstart's sizes, where fresh arrays had
+        glibc's malloc hand the memory back after each query and page-fault it in again in the
+        next (90 faults, ~0.1 ms of a 1.3 ms query, measured)."""
         store = self._work.__dict__
         a = store.get(key)
         if a is None or a.shape != shape:
@@ -437,9 +449,10 @@ def max_pool_same(x: np.ndarray, window: int, stride: int, w: Weights | None = N
     return _windows(x, window, window, stride).max(axis=(3, 4))
 
 
-# Logits per block of the attention loop (1 MiB of float32): max, exp, sum and the product with
-# the values then run on a block that stays in the core's L2 cache instead of streaming the
-# whole (heads, T, S) array through memory five times (paper preset: 8 x 770 x 770 per layer).
+# Logits per block of the attention loop (4 MiB of float32), which bounds the temporaries at
+# any batch or token count. Measured on the paper preset (8 x 770 x 770 logits per encoder
+# layer): blocks of 2^18 to 2^22 elements or none all ran within 5% of one another, smaller
+# blocks slower (more, thinner GEMMs).
 _LOGITS_BLOCK = 1 << 20
 
 
@@ -604,7 +617,7 @@ def dinov2(w: PreparedWeights, x: np.ndarray, prefix: str = "backbone",
 
 def backbone_features(w: Weights, backbone: str, images_uint8: np.ndarray) -> np.ndarray:
     """(B, n_cam, H, W, 3) uint8 -> (B, n_cam, h, w, C) float32: every camera of every sample
-    in one batched pass."""
+    in one batched pass. `w` as `prepare` returns it (the ViT reads its fused layouts)."""
     b, n = images_uint8.shape[:2]
     x = transforms.imagenet_normalize(images_uint8.reshape(b * n, *images_uint8.shape[2:]), np)
     if backbone == "small_cnn":

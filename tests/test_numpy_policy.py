@@ -91,6 +91,21 @@ def test_forward_reads_no_training_only_weights(act_models):
         npp.forward(weights, vars(cfg), *random_inputs(cfg, size, 1, 0))
 
 
+@pytest.mark.parametrize("name", list(CONFIGS))
+def test_prepared_weights_answer_every_query_as_a_fresh_forward(act_models, name):
+    """prepare() once, as NumpyPolicy does at load, then queries of other inputs and batch
+    sizes: each is bit-identical to a forward that prepares afresh (the work arrays reused
+    between queries carry nothing over, also when a batch size changes their shapes)."""
+    cfg, size, params, _ = act_models(name)
+    weights = inference_weights(params, cfg, size)
+    prepared = npp.prepare(weights, vars(cfg))
+    assert npp.prepare(prepared, vars(cfg)) is prepared
+    for batch, seed in ((2, 3), (1, 4), (2, 5)):
+        inputs = random_inputs(cfg, size, batch, seed)
+        np.testing.assert_array_equal(npp.forward(prepared, vars(cfg), *inputs),
+                                      npp.forward(weights, vars(cfg), *inputs))
+
+
 # ------------------------------------------------------------------------------------- pieces
 
 def test_erfc_and_gelu_match_math_and_jax():
