@@ -8,11 +8,11 @@ geometrically from the kinematic state, for evaluation:
 
 ```python
 from sims import contacts
-c = contacts.shelf_contacts(env, state.data, state.layout)   # data after kinematics / a step
+c = contacts.shelf_contacts(env.contact_parts, state.data, state.layout)  # data after a step
 c.count            # arm bodies inside some shelf geometry deeper than `tol`
 c.upper_board      # some arm geom is inside the board above the bottle's level
 c.max_depth        # deepest penetration (m); <= 0: clear
-contacts.arm_parts(env).body_names   # the bodies behind c.bodies
+env.contact_parts.body_names   # the bodies behind c.bodies (contacts.arm_parts of the model)
 ```
 
 Arm = every drawn geom (groups 0-2) of the bodies from `link0` down to the fingers, each in its
@@ -33,7 +33,6 @@ negligible here.
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -88,10 +87,10 @@ class ShelfContacts(NamedTuple):
         return self.bodies.any(-1)
 
 
-@functools.lru_cache(maxsize=None)
-def arm_parts(env) -> ArmParts:
-    """The arm's drawn geoms and the shelf's boxes of `env`'s model (cached per env)."""
-    m = env.mj_model
+def arm_parts(m: mujoco.MjModel, variant_geom_size=None) -> ArmParts:
+    """The arm's drawn geoms and the shelf's boxes of the model `m` (the env builds them once:
+    `env.contact_parts`). `variant_geom_size` (variants, ngeom, 3): the geom sizes of every
+    model variant, which must agree on the arm's geoms."""
     name = lambda obj, i: mujoco.mj_id2name(m, obj, int(i)) or ""  # noqa: E731
     root = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "link0")
     if root < 0:
@@ -116,7 +115,7 @@ def arm_parts(env) -> ArmParts:
         else:
             raise ValueError(f"sims.contacts: arm geom {g} ({name(mujoco.mjtObj.mjOBJ_GEOM, g)!r}) "
                              f"of type {t} is not a capsule, sphere, box or cylinder")
-    variants = getattr(env, "_tables", {}).get("geom_size")
+    variants = variant_geom_size
     if variants is not None and not np.allclose(np.asarray(variants)[:, geoms], m.geom_size[geoms]):
         raise ValueError("sims.contacts: arm geom sizes differ between model variants")
     shelf, cab, board = [], [], []
@@ -252,11 +251,10 @@ def _pairs(fn, n_part_args):
 CANDIDATES = 4
 
 
-def depths(env, data) -> jax.Array:
+def depths(p: ArmParts, data) -> jax.Array:
     """(n_arm_geoms, n_shelf_geoms) overlap of each arm geom with each shelf box (m; <= 0: apart
     by at least that much): exact for the CANDIDATES boxes nearest to each geom, a bounding-sphere
     bound for the rest."""
-    p = arm_parts(env)
     xpos, xmat = data.geom_xpos, data.geom_xmat.reshape(-1, 3, 3)
     sc, sr, sh = xpos[p.shelf_geoms], xmat[p.shelf_geoms], jnp.asarray(p.shelf_half)
     centre = xpos[p.geom_ids]
@@ -283,10 +281,9 @@ def depths(env, data) -> jax.Array:
     return out
 
 
-def shelf_contacts(env, data, layout, tol: float = PENETRATION_TOL) -> ShelfContacts:
+def shelf_contacts(p: ArmParts, data, layout, tol: float = PENETRATION_TOL) -> ShelfContacts:
     """Which arm bodies are inside the shelf's boards or walls, from one world's geom poses."""
-    p = arm_parts(env)
-    d = depths(env, data)  # (G, S)
+    d = depths(p, data)  # (G, S)
     hit = d > tol
     same_cabinet = jnp.asarray(p.shelf_cabinet) == layout.cabinet
     board = jnp.asarray(p.shelf_board)

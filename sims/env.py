@@ -165,6 +165,7 @@ class BottleRecoveryEnv:
         self._home[f.gripper_qpos] = mjcf.GRIPPER_OPEN
         self._home[self.mirror_qpos_id] = mjcf.GRIPPER_OPEN
         self._scene = None
+        self._contact_parts = None
 
     # ---- layouts -----------------------------------------------------------------------------
     def sample_layout(self, rng: jax.Array, split: str = "id", environment="A") -> Layout:
@@ -302,12 +303,21 @@ class BottleRecoveryEnv:
         return {"state": self.joint_state(state), "ft": state.data.sensordata[self.ft_ids],
                 "images": {c: imgs[i] for i, c in enumerate(cameras)}}
 
+    @property
+    def contact_parts(self):
+        """The arm's drawn geoms and the shelf's boxes (`sims.contacts.arm_parts`), built once."""
+        if self._contact_parts is None:
+            from sims import contacts
+
+            self._contact_parts = contacts.arm_parts(self.mj_model, self._tables.get("geom_size"))
+        return self._contact_parts
+
     def shelf_contacts(self, state: State, tol: float | None = None):
         """Arm links inside the shelf's boards or walls (`sims.contacts.shelf_contacts`)."""
         from sims import contacts
 
         tol = contacts.PENETRATION_TOL if tol is None else tol
-        return contacts.shelf_contacts(self, state.data, state.layout, tol)
+        return contacts.shelf_contacts(self.contact_parts, state.data, state.layout, tol)
 
     def episode_score(self, state: State) -> jax.Array:
         return scoring.episode_score(state)

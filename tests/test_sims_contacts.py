@@ -31,7 +31,8 @@ def at_qpos(env):
     def one(qpos, layout):
         model = env.world_model(layout)
         data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=qpos))
-        return contacts.shelf_contacts(env, data, layout), contacts.depths(env, data)
+        parts = env.contact_parts
+        return contacts.shelf_contacts(parts, data, layout), contacts.depths(parts, data)
 
     return jax.jit(jax.vmap(one))
 
@@ -50,7 +51,7 @@ def expert_run(env):
 def _mujoco_depths(env, layout, qpos):
     """(len(qpos), n_arm_geoms, n_shelf) -mj_geomDistance of every arm geom and shelf geom of
     the layout's cabinet (others: nan), from MuJoCo C's compiled variant of that world."""
-    p = contacts.arm_parts(env)
+    p = env.contact_parts
     m = mujoco.MjModel.from_xml_string(mjcf.build_xml(int(layout.environment), int(layout.bottle_type)))
     d = mujoco.MjData(m)
     arm = np.zeros(len(p.geom_body), np.int64)
@@ -87,7 +88,7 @@ def _check_against_mujoco(ours, ref, arm_rows_exact):
 
 
 def _rows_exact(env):
-    p = contacts.arm_parts(env)
+    p = env.contact_parts
     exact = np.zeros(len(p.geom_body), bool)
     exact[p.capsule_rows] = True
     return exact
@@ -160,7 +161,7 @@ def test_hand_made_poses_penetrate_where_the_geometry_says(env, at_qpos, hand_ma
     q = np.stack([poses[n] for n in names])
     c, d = at_qpos(jnp.asarray(_pad(q)), _tile(lay, N_POSES))
     c = jax.tree_util.tree_map(lambda x: np.asarray(x)[:len(names)], c)
-    bodies = contacts.arm_parts(env).body_names
+    bodies = env.contact_parts.body_names
     hits = {n: {bodies[j] for j in np.flatnonzero(c.bodies[i])} for i, n in enumerate(names)}
     # (support board, upper board, other) flags
     where = {n: (bool(c.support_board[i]), bool(c.upper_board[i]), bool(c.other[i])) for i, n in enumerate(names)}
