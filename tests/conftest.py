@@ -1,6 +1,9 @@
 """Shared test set-up: CPU XLA flags before jax is imported, and the persistent compile cache."""
 
+import hashlib
 import os
+import re
+from pathlib import Path
 
 import jaxact  # noqa: F401  (sets XLA_FLAGS before jax is imported)
 import jax
@@ -11,6 +14,31 @@ if _cache:
     jax.config.update("jax_compilation_cache_dir", _cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def digest(root) -> dict[str, str]:
+    """Every file under root (hidden ones included) -> sha256; a file: {name: sha256}. Equal
+    digests before and after mean "unchanged"."""
+    root = Path(root)
+    if root.is_file():
+        return {root.name: hashlib.sha256(root.read_bytes()).hexdigest()}
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def refused_by(capsys, main, argv, match: str) -> str:
+    """main(argv) exits 2 with one stderr line matching `match` and no traceback."""
+    capsys.readouterr()
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's usage errors exit from inside the parser
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc == 2, (argv, rc, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert re.search(match, lines[0]), lines[0]
+    return lines[0]
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,6 @@ an MJX rollout for minutes (the guard is no stand-in for the simulator: no case 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import shutil
@@ -33,19 +32,10 @@ from jaxact import export as ex, numpy_policy as npp, policy as policy_lib
 from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 
-from conftest import TINY_TRAIN  # noqa: E402  (the tiny run's flags)
+from conftest import TINY_TRAIN, digest, refused_by  # noqa: E402  (the tiny run's flags)
 
 
 # ------------------------------------------------------------------------------------ helpers
-
-def digest(root: Path) -> dict[str, str]:
-    """Every file under root (hidden ones included) -> sha256; a file: {name: sha256}."""
-    root = Path(root)
-    if root.is_file():
-        return {root.name: hashlib.sha256(root.read_bytes()).hexdigest()}
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
-
 
 def meta_file(run: Path) -> Path:
     """The JSON item Orbax wrote for the run's (only) step: checkpoints/<step>/meta/metadata."""
@@ -58,21 +48,6 @@ def edit_meta(run: Path, change) -> None:
     meta = json.loads(path.read_text())
     change(meta)
     path.write_text(json.dumps(meta))
-
-
-def refused_by(capsys, main, argv, match: str) -> str:
-    """main(argv) exits 2 with one stderr line matching `match` and no traceback."""
-    capsys.readouterr()
-    try:
-        rc = main(argv)
-    except SystemExit as e:  # argparse's usage errors exit from inside the parser
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2, (argv, rc, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert re.search(match, lines[0]), lines[0]
-    return lines[0]
 
 
 @pytest.fixture

@@ -13,9 +13,7 @@ still decodes (LeRobot v3 records no checksums for videos) imports as slightly w
 
 from __future__ import annotations
 
-import hashlib
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -33,26 +31,12 @@ from jaxact.datasets.__main__ import main as cli
 from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 
-
-def digest(root: Path) -> dict[str, str]:
-    """Every file under root (hidden ones included) -> sha256: 'unchanged' means equal."""
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
+from conftest import digest, refused_by  # noqa: E402
 
 
 def refused_by_cli(capsys, argv, match):
-    """The command exits 2 with one stderr line matching `match` and no traceback."""
-    capsys.readouterr()
-    try:
-        rc = cli(argv)
-    except SystemExit as e:  # argparse's usage errors exit from inside the parser
-        rc = e.code
-    err = capsys.readouterr().err
-    assert rc == 2, (rc, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in err, err
-    assert re.search(match, lines[0]), lines[0]
-    return lines[0]
+    """`python -m jaxact.datasets` exits 2 with one stderr line matching `match`, no traceback."""
+    return refused_by(capsys, cli, argv, match)
 
 
 # =============================================================================== LeRobot v3

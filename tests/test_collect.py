@@ -1,8 +1,6 @@
 """sims.collect on real MJX (CPU): a tiny dataset the jaxact.datasets validator accepts,
 byte-identical for the same seed, with the recorded arrays matching the simulator's own."""
 
-import hashlib
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,12 +12,11 @@ import jaxact.datasets as jd
 from jaxact.spec import GHOST
 from sims import collect, recipes, world
 
+from conftest import digest  # noqa: E402
+
 KW = dict(episodes=2, environments=("A", "B"), seed=5, batch=4, image_size=16, progress=False)
 
 
-def _digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="session")
@@ -67,7 +64,7 @@ def test_dataset_validates_and_has_the_expected_content(two_runs):
 
 def test_same_seed_gives_identical_bytes(two_runs):
     a, b = two_runs
-    da, db = _digest(a), _digest(b)
+    da, db = digest(a), digest(b)
     assert da.keys() == db.keys()
     assert da == db
 

@@ -8,7 +8,6 @@ previous version and valid, and that the next writer completes the job without m
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import signal
@@ -26,12 +25,11 @@ from jaxact.datasets import format as F
 from jaxact.datasets.synthetic import make_episodes
 from jaxact.spec import GHOST
 
+from conftest import digest  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def child(code: str, *args, **kw) -> subprocess.Popen:

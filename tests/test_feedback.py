@@ -12,7 +12,6 @@ after the append, before training, (3) in-process to the end. Each test checks o
 what these runs left.
 """
 
-import hashlib
 import json
 import os
 import signal
@@ -28,7 +27,7 @@ import jaxact.datasets as jd
 from jaxact import feedback
 from jaxact.config import preset
 
-from conftest import TINY_TRAIN
+from conftest import TINY_TRAIN, digest
 
 ROOT = Path(__file__).resolve().parents[1]
 COLLECT = dict(episodes=2, environments=("A", "B"), seed=5, batch=4, image_size=32,
@@ -37,9 +36,6 @@ FLAGS = dict(rounds=1, episodes=2, probe_episodes=4, eval_episodes=4, batch=4, e
              exec="chunk:4", eval_steps=12, progress=False)
 
 
-def _digest(root: Path) -> dict:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _argv(cfg_kw: dict) -> list[str]:
@@ -66,7 +62,7 @@ def scenario(tmp_path_factory):
     result = train.run(preset("quickstart", dataset=str(data), out=str(run_dir), **TINY_TRAIN),
                        log=lambda *a, **k: None)
     assert result.status == "done"
-    facts = {"data": data, "run": run_dir, "out": run_dir / "feedback", "v1": _digest(data)}
+    facts = {"data": data, "run": run_dir, "out": run_dir / "feedback", "v1": digest(data)}
 
     # (1) the CLI, killed while it rolls the expert at the selected layouts
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -83,7 +79,7 @@ def scenario(tmp_path_factory):
         p.send_signal(signal.SIGKILL)
         p.wait()
     assert any("collecting" in s for s in lines), "".join(lines[-40:])
-    facts["killed"] = {"digest": _digest(data), "siblings": sorted(q.name for q in base.iterdir()),
+    facts["killed"] = {"digest": digest(data), "siblings": sorted(q.name for q in base.iterdir()),
                        "round_json": (facts["out"] / "round_01" / "round.json").exists(),
                        "probe_parts": sorted(q.name for q in (facts["out"] / "round_01" / "probe")
                                               .glob("*.npz"))}
