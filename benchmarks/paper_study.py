@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,6 +144,18 @@ def _train_summary(train_dir: Path) -> dict:
     return out
 
 
+def _check_stage_args(a) -> None:
+    """The stage's own numbers and the dataset, before anything is started or written (the
+    trainer and evaluator check the rest of their flags themselves)."""
+    for flag, value in (("--steps", a.steps), ("--ckpt-every", a.ckpt_every),
+                        ("--probe-episodes", a.probe_episodes), ("--episodes", a.episodes),
+                        ("--eval-batch", a.eval_batch)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if not (ROOT / a.dataset / "CURRENT").exists():
+        raise ValueError(f"--dataset {a.dataset}: not a jaxact dataset (no CURRENT file)")
+
+
 def stage(a) -> int:
     name = f"{a.encoding}_s{a.seed}"
     sdir = Path(a.out) / name
@@ -150,6 +163,8 @@ def stage(a) -> int:
     if result.exists() and not a.force:
         _log(f"{result} exists: stage done (--force to redo)")
         return 0
+    _check_stage_args(a)
+    made = next((d for d in reversed([sdir, *sdir.parents]) if not d.exists()), None)
     sdir.mkdir(parents=True, exist_ok=True)
     train_dir = sdir / "train"
     t0 = time.time()
@@ -196,6 +211,11 @@ def stage(a) -> int:
     tlog.close()
     train_wall = time.time() - t0
     _log(f"train exited rc {rc} after {train_wall:.0f} s; checkpoints {sorted(_done_steps(train_dir))}")
+    if rc == 2 and not _done_steps(train_dir):  # the trainer refused its configuration
+        lines = (sdir / "train.log").read_text().strip().splitlines()
+        if made is not None:  # a refused run leaves nothing: remove what this stage made
+            shutil.rmtree(made, ignore_errors=True)
+        raise ValueError(lines[-1] if lines else "jaxact.train refused the configuration")
     have = _done_steps(train_dir)
     final = a.steps if a.steps in have else (max(have) if cut.is_set() and have else None)
     if final is not None:
@@ -308,7 +328,6 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
                 "episodes": n, "score_mean": mean, "score_sd": sd,
                 "score_seeds": _seed_interval([c["score"]["value"] for c in cells]),
                 "success_seeds": _seed_interval(succ),
-                "success_layouts": [c["success"] for c in cells],
                 "success": sum(c["episodes"] * c["success"]["value"] for c in cells) / n,
             }
     return res
@@ -319,14 +338,14 @@ def _fmt_pct(x: float) -> str:
 
 
 def _score_cell(r: dict, n_seeds: int) -> str:
-    m, lo, hi = r["score_seeds"]
+    _, lo, hi = r["score_seeds"]
     ci = "" if lo != lo else f" [{lo:.2f}, {hi:.2f}]"
     seeds = "1 seed" if n_seeds == 1 else f"{n_seeds} seeds"
     return f"{r['score_mean']:.2f} +- {r['score_sd']:.2f}{ci} (n={r['episodes']}, {seeds})"
 
 
 def _success_cell(r: dict, n_seeds: int) -> str:
-    m, lo, hi = r["success_seeds"]
+    _, lo, hi = r["success_seeds"]
     ci = "" if lo != lo else f" [{_fmt_pct(lo)}, {_fmt_pct(hi)}]"
     return f"{_fmt_pct(r['success'])}{ci} (n={r['episodes']})"
 
@@ -415,7 +434,7 @@ def report(a) -> int:
         raise ValueError(f"{out}: no finished stage (*_s*/stage.json with a final evaluation)")
     text = format_report(res)
     bar_plot(out / "scores.png", res)
-    doc = "# Paper study report\n\n" + text + f"\n\n![scores](scores.png)\n"
+    doc = "# Paper study report\n\n" + text + "\n\n![scores](scores.png)\n"
     tmp = out / "report.md.tmp"
     tmp.write_text(doc)
     os.replace(tmp, out / "report.md")

@@ -23,7 +23,6 @@ episodes (replayed from their recorded qpos). Batches of results land in parts/ 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import platform
@@ -243,8 +242,6 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
 
 
 def _policy_fn(pol, env, cfg: EvalConfig, steps: int):
-    import jax
-
     from jaxact import rollout
 
     def fn(layouts, keys):
@@ -315,11 +312,11 @@ def load_demonstrations(pol, log) -> dict:
     """The training demonstrations of `pol`'s checkpoint (its dataset, its training episodes):
     layouts, action plans padded with their last target, first states."""
     import jaxact.datasets as jd
+    from sims import collect
 
     path = pol.meta["config"]["dataset"]
     ds = jd.open_dataset(path)
-    want = {"layout_" + f for f in ("environment", "cabinet", "level", "bottle_type",
-                                    "bottle_pos", "bottle_yaw", "rail_start")}
+    want = {"layout_" + f for f in collect.LAYOUT_FIELDS}
     if not want <= set(ds.sim_episode_keys):
         raise ValueError(f"--replay: {path} records no simulator layouts (sim_episode keys "
                          f"{sorted(ds.sim_episode_keys)}, expected {sorted(want)})")
