@@ -292,14 +292,19 @@ def numpy_square(qpos, colour):
     return out
 
 
-def test_render_fn_draws_images_from_sim_state_on_device(tmp_path):
+def _sim_dataset(path):
+    """Episodes that store a square's position and colour instead of images."""
     rng = np.random.default_rng(4)
     eps = make_episodes(3, length=(5, 9), seed=4)
     for e in eps:
         T = len(e["state"])
         e["sim"] = {"qpos": np.stack([rng.integers(0, 9, T), rng.integers(0, 5, T)], 1).astype(np.float32)}
         e["sim_episode"] = {"colour": rng.integers(50, 255, 3).astype(np.uint8)}
-    ds = jd.write_dataset(tmp_path / "d", eps, GHOST, render_shape=(SIM_HW, SIM_HW))
+    return jd.write_dataset(path, eps, GHOST, render_shape=(SIM_HW, SIM_HW))
+
+
+def test_render_fn_draws_images_from_sim_state_on_device(tmp_path):
+    ds = _sim_dataset(tmp_path / "d")
     assert not ds.stores_images and ds.image_shape == (SIM_HW, SIM_HW)
     pipe = _pipe(ds, None, "eps", render_fn=square_render)
     b = jax.device_get(pipe.batch(0))
@@ -310,6 +315,25 @@ def test_render_fn_draws_images_from_sim_state_on_device(tmp_path):
         np.testing.assert_array_equal(b["images"][i], want)
     with pytest.raises(ValueError, match=r"render_fn returned \(16, 3, 12, 12, 3\) float32"):
         _pipe(ds, None, "eps", render_fn=lambda s: square_render(s).astype(jnp.float32))
+
+
+def test_a_share_of_the_rows_is_those_rows_of_the_whole_batch(tmp_path):
+    """A process that builds rows lo..hi-1 (multi-process training) gets exactly those rows of
+    the whole batch: same samples, same rendering, same augmentation draws; and nothing else
+    is gathered."""
+    ds = _sim_dataset(tmp_path / "d")
+    aug = {"shift": 2, "brightness": 0.3, "contrast": 0.2}
+    whole = _pipe(ds, None, "eps", render_fn=square_render, augment=aug)
+    share = _pipe(ds, None, "eps", render_fn=square_render, augment=aug, stats=whole.stats,
+                  rows=(5, 11))
+    assert share.host_batch(3)["state"].shape[0] == 6
+    for step in (0, 3):
+        got, want = jax.device_get(share.batch(step)), jax.device_get(whole.batch(step))
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k][5:11], err_msg=f"{k}, step {step}")
+    for bad in ((4, 4), (-1, 3), (0, BATCH + 1)):
+        with pytest.raises(ValueError, match="is not a range of rows"):
+            _pipe(ds, None, "eps", render_fn=square_render, stats=whole.stats, rows=bad)
 
 
 # ------------------------------------------------------------- every encoding (issue 18)

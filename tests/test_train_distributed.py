@@ -54,6 +54,8 @@ def test_two_processes_match_one(train_dataset, tmp_path):
     assert single.returncode == 0, single.stdout[-3000:] + single.stderr[-3000:]
     for i, (p, text) in enumerate(zip(procs, outputs)):
         assert p.returncode == 0, f"process {i} failed:\n{text[-3000:]}"
+        # each process gathered, rendered and placed only its own half of every batch
+        assert f"process {i} of 2 builds rows {4 * i}..{4 * i + 3} of each global batch of 8" in text
     one, two = _losses(tmp_path / "one"), _losses(tmp_path / "two")
     assert sorted(one) == sorted(two) == [1, 2, 3, 4]  # steps completed, as checkpoints count
     for step in one:

@@ -106,12 +106,18 @@ def augment_image(img, key, cfg: AugmentConfig):
     return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
 
 
-def augment_images(images, key, cfg: AugmentConfig | None):
-    """(..., H, W, 3) uint8 -> same shape, every leading index augmented independently."""
+def augment_images(images, key, cfg: AugmentConfig | None, rows: tuple[int, int] | None = None):
+    """(..., H, W, 3) uint8 -> same shape, every leading index augmented independently.
+
+    `rows` = (first, total): `images` are rows first.. of a batch of `total` rows along the
+    first axis (one process's share of a global batch); each image then draws exactly the
+    parameters it would draw in the whole batch."""
     if cfg is None or not cfg.active:
         return images
     lead = images.shape[:-3]
     flat = images.reshape(-1, *images.shape[-3:])
-    keys = jax.random.split(key, flat.shape[0])
+    first, total = rows if rows is not None else (0, lead[0] if lead else 1)
+    per_row = flat.shape[0] // max(lead[0], 1) if lead else 1
+    keys = jax.random.split(key, total * per_row)[first * per_row: first * per_row + flat.shape[0]]
     out = jax.vmap(lambda im, k: augment_image(im, k, cfg))(flat, keys)
     return out.reshape(*lead, *images.shape[-3:])

@@ -42,9 +42,11 @@ from jaxact.datasets.statistics import STATS_KEYS, stats_from_meta  # noqa: F401
 
 
 def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
-                 render_fn: Callable | None, h: dict, key, stats: dict) -> dict:
+                 render_fn: Callable | None, rows: tuple[int, int], h: dict, key,
+                 stats: dict) -> dict:
     """The device part of a batch (jitted): the chain's encode -> zero F/T -> normalize with
-    the statistics as traced arrays (as in the policy), the rendering and the augmentation."""
+    the statistics as traced arrays (as in the policy), the rendering and the augmentation.
+    `rows` = (first, global batch size) of the rows in `h` (augmentation draws per global row)."""
     chain = chain.with_stats_arrays(stats)
     s, s0 = h["state"], h["state0"]
     out = {
@@ -64,7 +66,7 @@ def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
     else:
         images = None
     if images is not None:
-        out["images"] = augment_images(images, jax.random.fold_in(key, 1), augment)
+        out["images"] = augment_images(images, jax.random.fold_in(key, 1), augment, rows)
     return out
 
 
@@ -83,6 +85,9 @@ class BatchPipeline:
     `NamedSharding(mesh, P("data"))` over this host's devices) places every batch array split
     along its leading (batch) axis: host arrays go straight to their devices, and the outputs
     come out sharded the same way (batch_size must divide evenly).
+    `rows` = (lo, hi): this process builds only rows lo..hi-1 of every global batch of
+    `batch_size` (multi-process training: each host gathers, transfers, renders and augments
+    its own share, on its own devices); the rows are exactly those of the whole batch.
     """
 
     def __init__(
@@ -101,6 +106,7 @@ class BatchPipeline:
         threads: int = 4,
         load_images: bool = True,
         sharding: "jax.sharding.Sharding | None" = None,
+        rows: tuple[int, int] | None = None,
     ):
         self.ds = ds
         self.spec = ds.spec
@@ -127,6 +133,11 @@ class BatchPipeline:
         self.seed = int(seed)
         if self.seed < 0:
             raise ValueError(f"{where}: seed must be >= 0, got {seed}")
+        lo, hi = (0, self.batch_size) if rows is None else (int(rows[0]), int(rows[1]))
+        if not 0 <= lo < hi <= self.batch_size:
+            raise ValueError(f"{where}: rows {rows} is not a range of rows of a batch of "
+                             f"{self.batch_size} (expected 0 <= lo < hi <= {self.batch_size})")
+        self.rows = (lo, hi)
         self.augment = AugmentConfig.make(augment)
         self.render_fn = render_fn
         self.load_images = bool(load_images)
@@ -145,7 +156,7 @@ class BatchPipeline:
             )
 
         if render_fn is not None:
-            self.image_shape = render_image_shape(ds, render_fn, self.batch_size, where)
+            self.image_shape = render_image_shape(ds, render_fn, hi - lo, where)
         else:
             self.image_shape = ds.image_shape if ds.stores_images else None
         V.check_image_size(self.image_shape, image_size, where)
@@ -165,7 +176,8 @@ class BatchPipeline:
         self.envelope = statistics.envelope(ds, self.frames)
         self._stats_arrays = self.chain.stats_arrays()
         self.sharding = sharding
-        fn = functools.partial(device_batch, self.chain, self.augment, self.render_fn)
+        fn = functools.partial(device_batch, self.chain, self.augment, self.render_fn,
+                               (lo, self.batch_size))
         if sharding is None:
             self._device_fn = jax.jit(fn)
         else:
@@ -179,8 +191,10 @@ class BatchPipeline:
         return self.frames.sample(step)
 
     def host_batch(self, step: int) -> dict[str, np.ndarray]:
-        """Everything batch(step) needs, gathered on the host (numpy)."""
-        return self.gather.batch(*self.sample_indices(step))
+        """Everything batch(step) needs (this pipeline's rows of it), gathered on the host."""
+        lo, hi = self.rows
+        ep, t = self.sample_indices(step)
+        return self.gather.batch(ep[lo:hi], t[lo:hi])
 
     # ------------------------------------------------------------------------------------
     # device side
@@ -194,7 +208,8 @@ class BatchPipeline:
         return self._device_fn(host, self._key(step), self._stats_arrays)
 
     def batch(self, step: int) -> dict[str, jnp.ndarray]:
-        """The batch of `step` (device arrays); see the module docstring for the keys."""
+        """The batch of `step` (device arrays; this pipeline's rows of it); see the module
+        docstring for the keys."""
         return self._to_device(self.host_batch(step), step)
 
     def iterate(self, start: int = 0, stop: int | None = None, prefetch: int = 2) -> Iterator:

@@ -20,7 +20,6 @@ import dataclasses
 import functools
 import hashlib
 import json
-import math
 import os
 import shutil
 import signal
@@ -171,7 +170,13 @@ def make_train_step(act_cfg: ACTConfig, grad_clip: float, weight_decay: float,
 
 # ------------------------------------------------------------------------------ data feeding
 class Feeder:
-    """Puts (slices of) the global batch on the mesh: batch axis sharded over 'data'."""
+    """Puts batches on the mesh: batch axis sharded over 'data'.
+
+    Each process builds only its own rows of the global batch (`rows`, contiguous: the rows
+    the global sharding gives to this process's devices), on its own devices
+    (`local_sharding`, the pipeline's output sharding); `__call__` then joins the processes'
+    shards into one global array without a copy. Host (numpy) arrays of this process's rows
+    are placed directly. In one process, the local and global shardings are the same."""
 
     def __init__(self, mesh: Mesh, global_batch: int):
         self.mesh = mesh
@@ -182,19 +187,38 @@ class Feeder:
             raise ValueError(f"global batch {global_batch} is not divisible by the {n_dev} "
                              "devices (pass --batch-size as a multiple of the device count)")
         self.global_batch = global_batch
-        self.local = global_batch // n_proc
-        self.pid = jax.process_index()
+        self.multi_process = n_proc > 1
+        starts = {d: (idx[0].start or 0)
+                  for d, idx in self.sharding.devices_indices_map((global_batch,)).items()
+                  if d.process_index == jax.process_index()}
+        local = sorted(starts, key=starts.get)
+        per_device = global_batch // n_dev
+        lo = starts[local[0]]
+        if [starts[d] for d in local] != [lo + i * per_device for i in range(len(local))]:
+            raise ValueError(f"process {jax.process_index()}'s devices do not hold one "
+                             f"contiguous block of the global batch: {starts}")
+        self.rows = (lo, lo + per_device * len(local))
+        self.local = self.rows[1] - lo
+        self.local_sharding = (self.sharding if not self.multi_process else
+                               NamedSharding(Mesh(np.asarray(local), ("data",)), P("data")))
 
     def __call__(self, batch: dict) -> dict:
-        if jax.process_count() == 1:
-            return jax.device_put(batch, self.sharding)
-        out = {}
-        lo = self.pid * self.local
-        for k, v in batch.items():
-            local = np.asarray(v)[lo: lo + self.local]
-            out[k] = jax.make_array_from_process_local_data(
-                self.sharding, local, (self.global_batch, *local.shape[1:]))
-        return out
+        if not self.multi_process:
+            return jax.device_put(batch, self.sharding)  # a no-op where already so placed
+        return {k: self._global(k, v) for k, v in batch.items()}
+
+    def _global(self, key: str, v):
+        shape = (self.global_batch, *v.shape[1:])
+        if v.shape[0] != self.local:
+            raise ValueError(f"batch[{key!r}] has {v.shape[0]} rows; this process feeds rows "
+                             f"{self.rows[0]}..{self.rows[1] - 1} ({self.local}) of the global "
+                             f"batch of {self.global_batch}")
+        if not isinstance(v, jax.Array):
+            return jax.make_array_from_process_local_data(self.sharding, np.asarray(v), shape)
+        if v.sharding != self.local_sharding:
+            v = jax.device_put(v, self.local_sharding)
+        return jax.make_array_from_single_device_arrays(
+            shape, self.sharding, [s.data for s in v.addressable_shards])
 
 
 # -------------------------------------------------------------------------------- the run
@@ -271,8 +295,10 @@ def _stats_shift(old: dict, new: dict) -> str:
     return ", ".join(out)
 
 
-def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict | None = None):
-    """(dataset, train pipeline, validation pipeline or None, the split's record).
+def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict | None = None,
+               feed: "Feeder | None" = None):
+    """(dataset, train pipeline, validation pipeline or None, the split's record). With `feed`,
+    the pipelines build this process's rows of each batch on its devices.
 
     The split (`jaxact.datasets.split_episodes`, stable under appends): a fresh run splits the
     dataset; --resume keeps the checkpoint's split, and episodes appended since it was written
@@ -335,12 +361,13 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
     if render is not None and cfg.cache_backbone_features:
         raise ValueError(f"{path}: --cache-backbone-features needs stored images; this dataset "
                          "re-renders its frames on device")
+    placement = {} if feed is None else {"rows": feed.rows, "sharding": feed.local_sharding}
     # With cached backbone features the batches carry no images: gathering, transferring and
     # augmenting frames that the step then drops would be most of a cached step's data cost.
     pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                             batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
                             seed=cfg.seed, stats=stats, render_fn=render,
-                            load_images=not cfg.cache_backbone_features)
+                            load_images=not cfg.cache_backbone_features, **placement)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
     if origin is not None:
@@ -353,7 +380,8 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
     if val_ids.size and cfg.val_every:
         val = jd.BatchPipeline(ds, episodes=val_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                                batch_size=cfg.batch_size, norm_mode=cfg.norm_mode,
-                               seed=cfg.seed + 1, stats=pipe.stats, render_fn=render)
+                               seed=cfg.seed + 1, stats=pipe.stats, render_fn=render,
+                               **placement)
     record = {"abs_path": str(ds.root.absolute()), "total_episodes": int(ds.num_episodes),
               "parts": dataset_fingerprint(ds),
               "split": {**split, "val_episodes": val_ids.tolist()}}
@@ -437,9 +465,15 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
 
     out = Path(cfg.out).absolute()
     primary = jax.process_index() == 0
-    log = log if primary else (lambda *a, **k: None)
+    log_every_process, log = log, log if primary else (lambda *a, **k: None)
     # Checks that need no run directory come first, so a refused run leaves nothing behind.
     cfg.check_run_inputs()
+    mesh = Mesh(np.asarray(jax.devices()), ("data",))
+    feed = Feeder(mesh, cfg.batch_size)
+    if feed.multi_process:
+        log_every_process(f"jaxact.train: process {jax.process_index()} of {jax.process_count()} "
+                          f"builds rows {feed.rows[0]}..{feed.rows[1] - 1} of each global batch "
+                          f"of {cfg.batch_size} on its {len(jax.local_devices())} device(s)")
     if not Path(cfg.dataset).exists():
         raise ValueError(f"--dataset {cfg.dataset}: no such directory")
     if cfg.resume and not (out / "checkpoints").is_dir():
@@ -464,7 +498,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
             init = load_init(cfg.init_from)
         ds, pipe, val_pipe, data_record = _open_data(
-            cfg, restored_meta, log, init_meta=None if init is None else init["meta"])
+            cfg, restored_meta, log, init_meta=None if init is None else init["meta"], feed=feed)
     except ValueError:
         if created and primary:
             shutil.rmtree(out, ignore_errors=True)
@@ -472,8 +506,6 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     spec = pipe.spec
     act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
     image_shape = _model_image_shape(cfg, pipe)
-    mesh = Mesh(np.asarray(jax.devices()), ("data",))
-    feed = Feeder(mesh, cfg.batch_size)
 
     try:
         state = init_state(cfg, act_cfg, image_shape, log)
