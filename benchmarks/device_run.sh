@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Run the GPU benchmarks in one device call (the device tool: carry [".whl"], and
-# "benchmarks/baseline" for render_ab).
+# "benchmarks/baseline" for render_ab, ".carry" for train_loop_sim).
 #   bash benchmarks/device_run.sh [sim] [render] [pipeline] [train] [expert] ...   (NAME:SECONDS
 #   overrides one benchmark's time limit, e.g. sim:200)
 #
@@ -91,6 +91,11 @@ item() {  # one benchmark entry; D is its output folder
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
+  # Issue 15 item 2: the whole jaxact.train loop (sim preset, the carried pilot dataset
+  # re-rendered at 64^2 on the device) against its step alone and the data alone.
+  train_loop_sim) [ -d data/study ] || { mkdir -p data && tar -xf .carry/study_data.txz -C data; }
+            if [ "$PHASE" = warm ]; then run train_loop_sim 200 python3 -m jaxact.train --preset sim --dataset data/study --steps 2 --no-progress --out /tmp/warm_loop_$$
+            else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study; fi ;;
   # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2
   # cameras through the training path, arm-shelf contacts on); env-only and render-only beside.
   rollout_sim)   run rollout_sim 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --baselines --json "$D/rollout_sim.json" ;;

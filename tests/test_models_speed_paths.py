@@ -97,10 +97,10 @@ def test_attention_path_selection_and_overrides(monkeypatch):
     assert attention_path(bf16, 64, compute_capability=(7, 5)) == "xla"
     assert attention_path(bf16, 64, backend="cpu") == "xla"
     assert jax.default_backend() != "cpu" or attention_path(bf16, 64) == "xla"
-    with speed_paths(attention="xla_seqlen", dropout="packed"):
+    with speed_paths(attention="xla_seqlen", dropout="flax"):
         assert attention_path(bf16, 64, compute_capability=hopper) == "xla_seqlen"
-        assert layers.dropout_path() == "packed"
-    assert layers.dropout_path() == "flax"  # the default (see jaxact.models.layers)
+        assert layers.dropout_path() == "flax"
+    assert layers.dropout_path() == "packed"  # the default (see jaxact.models.layers)
     monkeypatch.setenv("JAXACT_ATTENTION", "xla")
     assert attention_path(bf16, 64, compute_capability=hopper) == "xla"
     monkeypatch.setenv("JAXACT_ATTENTION", "flash")

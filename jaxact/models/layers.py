@@ -11,13 +11,13 @@ computes (parameters, layer order, norms, epsilons) is the same on every path:
   a multiple of 8 and at most 128 -- else "xla" (boolean masks, XLA's unfused softmax: CPU,
   fp32, export). "xla_seqlen" is the cuDNN branch's masking through XLA (a CPU stand-in for
   tests). `JAXACT_ATTENTION=auto|xla|cudnn|xla_seqlen` or `speed_paths(attention=...)`.
-- dropout: "flax" (default) is flax's `nn.Dropout`, one hash per activation; "packed" (opt-in)
-  draws the keep mask from the caller's threefry key with one threefry hash per FOUR
-  activations (the two 32-bit words of a hash split into four 16-bit lanes, each compared with
-  round(rate * 2**16)). Same keep probability to within 2**-17, and its mask alone is sharding-
-  invariant (checked on 8 CPU devices) — but with it the 8-device training run of
-  tests/test_train_run.py::test_eight_devices_match_one no longer matched the 1-device run
-  (step-1 loss 1.1585 vs 1.1934), so it stays off until that is understood.
+- dropout: "packed" (default) draws the keep mask from the caller's threefry key with one
+  threefry hash per FOUR activations (the two 32-bit words of a hash split into four 16-bit
+  lanes, each compared with round(rate * 2**16)); "flax" is flax's `nn.Dropout`, one hash per
+  activation. Same keep probability to within 2**-17; the mask is a counter-based hash of the
+  element's index (like jax's partitionable threefry), so it is the same however the batch is
+  sharded: `python -m jaxact.train` at dropout 0.1 on 8 CPU devices gave the 1-device losses
+  to 2e-7 over 6 steps (benchmarks/RESULTS.md, 2026-12-15 evening).
   `JAXACT_DROPOUT=packed|flax` or `speed_paths(dropout=...)`.
 
 The choice is read when a function is traced: set it before the first call of a jitted step
@@ -66,7 +66,7 @@ def speed_paths(attention: str | None = None, dropout: str | None = None):
 
 
 def dropout_path() -> str:
-    return _setting("dropout", "JAXACT_DROPOUT", DROPOUT_CHOICES, "flax")
+    return _setting("dropout", "JAXACT_DROPOUT", DROPOUT_CHOICES, "packed")
 
 
 def _cuda_compute_capability(backend: str | None) -> tuple[int, int] | None:
