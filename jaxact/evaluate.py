@@ -321,6 +321,15 @@ def load_demonstrations(pol, log) -> dict:
         raise ValueError(f"--replay: {path} records no simulator layouts (sim_episode keys "
                          f"{sorted(ds.sim_episode_keys)}, expected {sorted(want)})")
     ids = np.asarray(pol.meta["data"].get("episodes", range(ds.num_episodes)), np.int64)
+    # A branch that continues another episode (an "origin" of its own) is a few steps from a
+    # visited state, not a demonstration to replay from the start.
+    branches = {int(i) for i in ids if "origin" in ds.meta["episodes"][int(i)]}
+    ids = np.asarray([i for i in ids if int(i) not in branches], np.int64)
+    if branches:
+        log(f"--replay: {len(branches)} branch episodes (they start mid-episode) left out")
+    if ids.size == 0:
+        raise ValueError(f"--replay: {path} has no whole demonstrations among the training "
+                         f"episodes")
     eps = [ds.episode(int(i)) for i in ids]
     t_max = max(len(e["action"]) for e in eps)
     plans = np.stack([np.concatenate([e["action"], np.repeat(e["action"][-1:],

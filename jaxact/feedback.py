@@ -43,7 +43,17 @@ metrics.jsonl (one JSON line per round: ID/OOD/probe score and success with inte
 episodes and their spread), tb/ (TensorBoard scalars, step = round), feedback.png, and per round
 round_RR/{probe, train, monitor, round.json}.
 
-`--strategy dagger` is refused (see DAGGER_UNAVAILABLE).
+`--strategy dagger` replaces step 3: the policy is rolled again on the selected layouts (the
+probe's reset keys, so it revisits the probe's episodes) and its whole simulator state kept at
+`dagger_points` control steps spread over the episode; at each draw's visited state the
+simulation is branched and the scripted expert takes over for one chunk (the policy's chunk H
+steps; `sims.expert.Expert.resume`: it plans afresh from the live hand pose and where the bottle
+lies, as its own regrasp does). The label of that state is the expert's next H actions, so each
+branch is an episode of H frames that records its own origin: the s0 and F/T zero of the
+policy's episode (`origin` in the dataset format), so the `eps` and F/T encodings of the label
+are those of the state the policy was in. The expert cannot take over where the bottle is in
+the hand or already upright (its turn and placement follow a grasp it made itself): those
+visited states get no branch, and a draw whose layout has none is dropped and counted.
 """
 
 from __future__ import annotations
@@ -67,12 +77,7 @@ STRATEGIES = ("expert", "uniform", "dagger")
 PROBE_SEED = 7_000_003  # + 1000 * seed + round: the probe's layout seeds
 EXPERT_SEED = 9_000_011  # + 1000 * seed + round: the new demonstrations' episode keys
 STAGES = 4
-DAGGER_UNAVAILABLE = (
-    "--strategy dagger is not available: its labels (the expert's next H actions from a state "
-    "the policy visited) must be encoded against that policy episode's own s0 and F/T origin, "
-    "which the dataset format cannot record (an episode's reference is its first frame), and "
-    "jaxact.rollout returns no full simulator state to branch the expert from; use --strategy "
-    "expert")
+DAGGER_SEED = 9_500_017  # + 1000 * seed + round: the branches' expert keys
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +88,11 @@ class FeedbackConfig:
     episodes: int = _f(8, "new demonstrations per round")
     strategy: str = _f("expert", "expert: fresh expert episodes at the layouts where the policy "
                        "failed; uniform: at uniformly drawn probe layouts (the control arm); "
-                       "dagger: refused (not implemented)", choices=STRATEGIES)
+                       "dagger: the expert's next chunk of actions from states the policy "
+                       "visited at those layouts (one branch per new episode)",
+                       choices=STRATEGIES)
+    dagger_points: int = _f(4, "dagger: control steps of each policy episode, spread evenly "
+                            "over it, at which its state is kept to branch from")
     probe_episodes: int = _f(16, "probe layouts per round the policy is scored on to find its "
                              "failures (training distribution, environments A+B)")
     probe_split: str = _f("id", "probe layouts: in-distribution factors (the training "
@@ -124,6 +133,7 @@ class FeedbackConfig:
             (self.eval_steps >= 0, "--eval-steps must be >= 0"),
             (self.batch >= 1 and self.expert_batch >= 1, "--batch and --expert-batch must be >= 1"),
             (self.expert_retries >= 0, "--expert-retries must be >= 0"),
+            (self.dagger_points >= 1, "--dagger-points must be >= 1"),
             (0 < self.cell_cap <= 1, "--cell-cap must be in (0, 1]"),
             (self.probe_dx >= 0 and self.probe_dz >= 0, "--probe-dx and --probe-dz must be >= 0"),
             (self.seed >= 0 and self.monitor_seed >= 0, "--seed and --monitor-seed must be >= 0"),
@@ -162,7 +172,7 @@ def _check_before_writing(cfg: FeedbackConfig) -> None:
     if cfg.dataset and not Path(cfg.dataset).is_dir():
         raise ValueError(f"--dataset {cfg.dataset}: no such dataset directory")
     run_dir = Path(cfg.run)
-    if cfg.strategy == "dagger" or not (run_dir / "checkpoints").is_dir():
+    if not (run_dir / "checkpoints").is_dir():
         return
     try:
         chunk = read_meta(_latest_step_dir(run_dir))["act_config"]["chunk"]
@@ -329,6 +339,29 @@ def _render_frames(render, qpos: np.ndarray, layout_arrays: dict, chunk: int = 6
     return np.concatenate(out)
 
 
+def _layout_arrays(lay_np, b: int) -> dict[str, np.ndarray]:
+    """World b's layout as a dataset's sim_episode arrays (sims.collect's fields)."""
+    from sims import collect
+
+    return {"layout_" + f: np.asarray(getattr(lay_np, f)[b]) for f in collect.LAYOUT_FIELDS}
+
+
+def _layout_meta(arrays: dict, key: int, seed: int, split: str) -> dict[str, Any]:
+    """The per-episode meta sims.collect writes, for a new episode at that layout."""
+    from sims import world
+
+    e = int(arrays["layout_environment"])
+    return {
+        "episode_key": int(key), "seed": int(seed), "split": split,
+        "environment": world.ENVIRONMENTS[e].name,
+        "cabinet": int(arrays["layout_cabinet"]), "level": int(arrays["layout_level"]),
+        "bottle_type": world.BOTTLE_TYPES[int(arrays["layout_bottle_type"])].name,
+        "bottle_pos": [round(float(v), 6) for v in arrays["layout_bottle_pos"]],
+        "bottle_yaw": round(float(arrays["layout_bottle_yaw"]), 6),
+        "rail_start": [round(float(v), 6) for v in arrays["layout_rail_start"]],
+    }
+
+
 def expert_demos(env, layouts, targets: np.ndarray, key_seed: int, batch: int, retries: int,
                  image_shape, cameras, provenance: list[dict], split: str,
                  progress: bool = True) -> tuple[list[dict], list[int]]:
@@ -339,7 +372,7 @@ def expert_demos(env, layouts, targets: np.ndarray, key_seed: int, batch: int, r
     import jax
     from tqdm import tqdm
 
-    from sims import collect, world
+    from sims import collect
 
     bot = collect.expert_for(env)
     steps = bot.max_steps + collect.TAIL_STEPS
@@ -373,17 +406,10 @@ def expert_demos(env, layouts, targets: np.ndarray, key_seed: int, batch: int, r
                     failed.append(j)
                     bar.update(1)
                 continue
-            arrays = {"layout_" + f: np.asarray(getattr(lay_np, f)[b]) for f in collect.LAYOUT_FIELDS}
+            arrays = _layout_arrays(lay_np, b)
             phase = np.asarray(traj.phase[b][:length])
-            e = int(arrays["layout_environment"])
             meta = {
-                "episode_key": int(j), "seed": int(key_seed), "split": split,
-                "environment": world.ENVIRONMENTS[e].name,
-                "cabinet": int(arrays["layout_cabinet"]), "level": int(arrays["layout_level"]),
-                "bottle_type": world.BOTTLE_TYPES[int(arrays["layout_bottle_type"])].name,
-                "bottle_pos": [round(float(v), 6) for v in arrays["layout_bottle_pos"]],
-                "bottle_yaw": round(float(arrays["layout_bottle_yaw"]), 6),
-                "rail_start": [round(float(v), 6) for v in arrays["layout_rail_start"]],
+                **_layout_meta(arrays, j, key_seed, split),
                 "score": stage, "success": True, "length": length,
                 "regrasps": int(np.sum(np.diff(phase) < 0)),
                 "feedback": {**provenance[j], "attempt": int(a)},
@@ -400,6 +426,109 @@ def expert_demos(env, layouts, targets: np.ndarray, key_seed: int, batch: int, r
             bar.update(1)
     bar.close()
     return [kept[j] for j in sorted(kept)], sorted(failed)
+
+
+def branch_points(steps: int, points: int) -> tuple[int, ...]:
+    """`points` control steps spread evenly over an episode of `steps` (never 0 or the end)."""
+    return tuple(sorted({max(1, min(steps - 1, round(steps * (j + 1) / (points + 1))))
+                         for j in range(points)}))
+
+
+def assign_branches(targets: np.ndarray, usable: dict[int, np.ndarray],
+                    seed: int = 0) -> list[int | None]:
+    """For each draw j of layout targets[j], the index of the visited state it branches from:
+    a layout's draws take its usable points in a seeded random order (cycling when drawn more
+    often than it has points), so single draws spread over the whole episode rather than all
+    taking its first point; None where it has none. `usable[layout]` is a bool vector over
+    the branch points."""
+    rng = np.random.default_rng([int(seed), 0xDA66])
+    order = {t: rng.permutation(np.flatnonzero(usable[t])) for t in sorted(usable)}
+    seen: dict[int, int] = {}
+    out: list[int | None] = []
+    for t in (int(x) for x in targets):
+        ok = order[t]
+        k = seen.get(t, 0)
+        seen[t] = k + 1
+        out.append(int(ok[k % ok.size]) if ok.size else None)
+    return out
+
+
+def dagger_branches(env, policy_dir: str, cfg: FeedbackConfig, layouts, probe_keys,
+                    targets: np.ndarray, key_seed: int, image_shape, cameras,
+                    provenance: list[dict], log) -> tuple[list[dict], list[int]]:
+    """DAgger labels: (episodes as write_dataset dicts in draw order, the draws without a
+    usable visited state). The policy revisits the probe episodes of the drawn layouts (same
+    reset keys) with its state kept at `branch_points`; a usable state is one the episode had
+    not ended before and the expert can take over from (`Expert.resume`); the expert then
+    acts for the policy's chunk H from there (key fold_in(PRNGKey(key_seed), j) for draw j)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxact import policy as policy_lib, rollout
+    from sims import collect
+
+    pol = policy_lib.load(policy_dir, exec=cfg.exec)
+    horizon = int(pol.core.chunk)
+    steps = cfg.eval_steps or env.episode_length
+    at = branch_points(steps, cfg.dagger_points)
+    uniq = np.unique(targets)
+    n = cfg.batch
+    visited: dict[int, Any] = {}  # layout -> (states at the points (P, ...), start state, ok (P,))
+    bot = collect.expert_for(env)
+    reset = jax.jit(jax.vmap(env.reset))
+    resume_ok = jax.jit(jax.vmap(jax.vmap(lambda s, s0: bot.resume(s, jax.random.PRNGKey(0), s0)[1],
+                                          in_axes=(0, None)), in_axes=(1, 0)))
+    for b in range(0, uniq.size, n):
+        idx = uniq[b:b + n]
+        pad = np.concatenate([idx, np.repeat(idx[-1:], n - idx.size)])
+        lay, keys = _take(layouts, pad), probe_keys[pad]
+        ep, snaps = rollout.run_with_snapshots(pol, env, lay, None, at, steps=steps, keys=keys)
+        starts = reset(keys, lay)
+        able = np.asarray(resume_ok(snaps, starts))  # (n, P)
+        live = np.asarray(ep.steps)[:, None] > np.asarray(at)[None, :]
+        for i, t in enumerate(idx):
+            visited[int(t)] = (jax.tree_util.tree_map(lambda x: x[:, i], snaps),
+                               _take(starts, i), able[i] & live[i])
+    which = assign_branches(targets, {t: v[2] for t, v in visited.items()}, key_seed)
+    failed = [j for j, w in enumerate(which) if w is None]
+    draws = [j for j, w in enumerate(which) if w is not None]
+    render = jax.jit(collect.render_fn(tuple(image_shape), cameras)) if image_shape else None
+    base = jax.random.PRNGKey(int(key_seed))
+    episodes: list[dict] = []
+    for b in range(0, len(draws), cfg.expert_batch):
+        chunk = draws[b:b + cfg.expert_batch]
+        chunk_p = chunk + [chunk[-1]] * (cfg.expert_batch - len(chunk))
+        pick = [(visited[int(targets[j])], which[j]) for j in chunk_p]
+        states = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
+                                        *[_take(v[0], w) for v, w in pick])
+        starts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[v[1] for v, _ in pick])
+        keys = jnp.stack([jax.random.fold_in(base, j) for j in chunk_p])
+        traj, _ = collect.run_branches(env, bot, keys, states, starts, horizon)
+        traj = jax.device_get(traj)
+        s0 = np.asarray(jax.vmap(env.joint_state)(starts))
+        ft0 = np.asarray(starts.data.sensordata[:, env.ft_ids])
+        lay_np = jax.device_get(states.layout)
+        for k, j in enumerate(chunk):
+            arrays = _layout_arrays(lay_np, k)
+            meta = {
+                **_layout_meta(arrays, j, key_seed, cfg.probe_split),
+                "length": horizon,
+                "feedback": {**provenance[j], "branch_step": int(at[which[j]]),
+                             "label": f"the expert's next {horizon} actions from a visited state"},
+            }
+            ep_d = {"state": np.asarray(traj.state[k], np.float32),
+                    "ft": np.asarray(traj.ft[k], np.float32),
+                    "action": np.asarray(traj.action[k], np.float32),
+                    "sim": {"qpos": np.asarray(traj.qpos[k], np.float32)},
+                    "sim_episode": arrays,
+                    "origin": {"state": s0[k], "ft": ft0[k]}, "meta": meta}
+            if render is not None:
+                frames = _render_frames(render, ep_d["sim"]["qpos"], arrays)
+                ep_d["images"] = {c: np.ascontiguousarray(frames[:, i]) for i, c in enumerate(cameras)}
+            episodes.append(ep_d)
+    log(f"dagger: {len(episodes)} branches of {horizon} steps from the states at control steps "
+        f"{list(at)}")
+    return episodes, failed
 
 
 def round_episodes(ds, run_id: str, round_: int) -> list[int]:
@@ -564,8 +693,6 @@ class FeedbackResult:
 
 def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     """Run (or continue) the feedback rounds of `cfg`; see the module doc."""
-    if cfg.strategy == "dagger":
-        raise ValueError(DAGGER_UNAVAILABLE)
     import jaxact.datasets as jd
     import sims
 
@@ -644,7 +771,7 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
     seed = probe_seed(cfg, r)
     probe = None
     scores = None
-    if cfg.strategy == "expert":
+    if cfg.strategy in ("expert", "dagger"):
         log(f"round {r}: probing {prev} on {cfg.probe_episodes} layouts (environments A+B, "
             f"{cfg.probe_split}, seed {seed})")
         got = score_probe(prev, env, layouts, seed, cfg, rdir / "probe", log)
@@ -670,14 +797,27 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
                        "probe_index": int(i), "policy": prev, "policy_step": policy_step,
                        "policy_score": None if scores is None else int(scores[i]),
                        "cell": str(cells[i])} for i in targets]
-        log(f"round {r}: collecting {targets.size} expert demonstrations at "
-            f"{len(np.unique(targets))} probe layouts")
-        episodes, failed = expert_demos(
-            env, layouts, targets, EXPERT_SEED + 1000 * cfg.seed + r, cfg.expert_batch,
-            cfg.expert_retries, ds.image_shape if ds.stores_images else None, ds.spec.cameras,
-            provenance, cfg.probe_split, cfg.progress)
-        if failed:
-            log(f"round {r}: the expert failed at {len(failed)} of them on every try (dropped)")
+        image_shape = ds.image_shape if ds.stores_images else None
+        if cfg.strategy == "dagger":
+            log(f"round {r}: branching the expert from states {prev} visited at "
+                f"{len(np.unique(targets))} probe layouts ({targets.size} branches)")
+            episodes, failed = dagger_branches(
+                env, prev, cfg, layouts, _reset_keys(seed, cfg.probe_episodes), targets,
+                DAGGER_SEED + 1000 * cfg.seed + r, image_shape, ds.spec.cameras, provenance,
+                log)
+            if failed:
+                log(f"round {r}: {len(failed)} draws had no visited state the expert can take "
+                    f"over from (bottle in the hand or upright at every point; dropped)")
+        else:
+            log(f"round {r}: collecting {targets.size} expert demonstrations at "
+                f"{len(np.unique(targets))} probe layouts")
+            episodes, failed = expert_demos(
+                env, layouts, targets, EXPERT_SEED + 1000 * cfg.seed + r, cfg.expert_batch,
+                cfg.expert_retries, image_shape, ds.spec.cameras, provenance, cfg.probe_split,
+                cfg.progress)
+            if failed:
+                log(f"round {r}: the expert failed at {len(failed)} of them on every try "
+                    f"(dropped)")
         if episodes:
             log(f"round {r}: appending {len(episodes)} episodes to {ds.root} (version "
                 f"{ds.version})")

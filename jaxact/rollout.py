@@ -132,9 +132,11 @@ def _episodes(env, states, track: _Track, clamps, traj) -> Episodes:
 
 @functools.lru_cache(maxsize=16)
 def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: int,
-           contacts: bool, flat: bool):
+           contacts: bool, flat: bool, snapshots: tuple[int, ...] = ()):
     """The jitted rollout of one static configuration (cached: every call with the same
-    policy configuration, env and schedule shares one compilation)."""
+    policy configuration, env and schedule shares one compilation). `snapshots`: control
+    steps after which every world's whole env State is kept (None in the carry without them,
+    so plain rollouts compile as before)."""
     mode = core.mode
     k = mode.k
     h = core.chunk
@@ -144,6 +146,16 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
     fifo_len = latency // k + 1  # chunks in flight: queried at most latency//k blocks ago
     absorb_at = latency % k  # position in the block where the delayed chunk lands
     rec = np.asarray(record, np.int32)
+    snap_at = jnp.asarray(snapshots, jnp.int32)
+
+    def snap(snaps, states, t):
+        if snaps is None:
+            return None
+        hit = snap_at == t + 1  # (S,): the state after t + 1 control steps
+
+        def keep(old, new):
+            return jnp.where(hit.reshape((-1,) + (1,) * new.ndim), new[None], old)
+        return jax.tree_util.tree_map(keep, snaps, states)
 
     def observe(states):
         return jax.vmap(lambda s: env.observe_as_trained(s, core.input_image_shape, core.cameras))(states)
@@ -164,13 +176,13 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
         return states, pcarry, track
 
     def block(params, carry, b):
-        states, pcarry, track, fifo, traj = carry
+        states, pcarry, track, fifo, traj, snaps = carry
         chunk = predict(params, pcarry, observe(states))
         fifo = jnp.concatenate([fifo[1:], chunk[None]])
         track = track._replace(queries=track.queries + ~track.done)
 
         def inner(c, pos):
-            states, pcarry, track, fifo = c
+            states, pcarry, track, fifo, snaps = c
             t = b * k + pos
             # The chunk queried latency steps ago lands now (real control flow: `pos` is not
             # batched over worlds).
@@ -179,12 +191,12 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
             states, pcarry, track = jax.lax.cond(
                 t < steps, lambda a: control_step(params, *a, t), lambda a: a,
                 (states, pcarry, track))
-            return (states, pcarry, track, fifo), states.data.qpos[rec]
+            return (states, pcarry, track, fifo, snap(snaps, states, t)), states.data.qpos[rec]
 
-        (states, pcarry, track, fifo), qpos = jax.lax.scan(
-            inner, (states, pcarry, track, fifo), jnp.arange(k))
+        (states, pcarry, track, fifo, snaps), qpos = jax.lax.scan(
+            inner, (states, pcarry, track, fifo, snaps), jnp.arange(k))
         traj = jax.lax.dynamic_update_slice_in_dim(traj, jnp.swapaxes(qpos, 0, 1), b * k, axis=1)
-        return states, pcarry, track, fifo, traj
+        return states, pcarry, track, fifo, traj, snaps
 
     def rollout(params, keys, layouts):
         n = keys.shape[0]
@@ -195,7 +207,11 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
         fifo = jnp.zeros((fifo_len, n, h, d), jnp.float32)
         nq = states.data.qpos.shape[-1]
         traj = jnp.zeros((len(rec), n_blocks * k, nq), jnp.float32)
-        carry = (states, pcarry, track, fifo, traj)
+        snaps = None
+        if snapshots:
+            snaps = jax.tree_util.tree_map(
+                lambda x: jnp.broadcast_to(x[None], (len(snapshots), *x.shape)), states)
+        carry = (states, pcarry, track, fifo, traj, snaps)
         if flat:  # every block, no early exit (the reference schedule for tests)
             carry = jax.lax.fori_loop(0, n_blocks, lambda b, c: block(params, c, b), carry)
         else:
@@ -204,8 +220,9 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
                 return (b < n_blocks) & ~jnp.all(c[2].done)
             _, carry = jax.lax.while_loop(cond, lambda bc: (bc[0] + 1, block(params, bc[1], bc[0])),
                                           (jnp.int32(0), carry))
-        states, pcarry, track, _, traj = carry
-        return _episodes(env, states, track, pcarry["clamps"], traj[:, :steps])
+        states, pcarry, track, _, traj, snaps = carry
+        ep = _episodes(env, states, track, pcarry["clamps"], traj[:, :steps])
+        return ep if snaps is None else (ep, snaps)
 
     return jax.jit(rollout)
 
@@ -239,6 +256,24 @@ def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Seq
     fn = _build(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat))
     keys, layouts = _shard((keys, layouts), n)
     return fn(policy.params if params is None else params, keys, layouts)
+
+
+def run_with_snapshots(policy: Policy, env, layouts, rng, at: Sequence[int],
+                       steps: int | None = None, latency_steps: int = 0, keys=None):
+    """`run`, also keeping every world's whole env State after each control step in `at`:
+    (Episodes, States stacked (len(at), N, ...)) -- the states a policy visited, to branch the
+    simulation from (DAgger). A world that had ended before step a has its final state there
+    (`Episodes.steps` <= a tells which)."""
+    n = int(jax.tree_util.tree_leaves(layouts)[0].shape[0])
+    steps = env.episode_length if steps is None else int(steps)
+    at = tuple(int(a) for a in at)
+    if not at or any(not 1 <= a <= steps for a in at) or len(set(at)) != len(at):
+        raise ValueError(f"rollout: snapshot steps {list(at)} must be distinct and in "
+                         f"[1, {steps}]")
+    keys = reset_keys(rng, n) if keys is None else keys
+    fn = _build(policy.core, env, steps, (), int(latency_steps), True, False, at)
+    keys, layouts = _shard((keys, layouts), n)
+    return fn(policy.params, keys, layouts)
 
 
 @functools.lru_cache(maxsize=8)

@@ -79,6 +79,11 @@ def _episode(env, bot, key, layout, steps: int):
     k_reset, k_init, k_steps = episode_keys(key)
     s = env.reset(k_reset, layout)
     es = bot.init(s, k_init)
+    return _expert_scan(env, bot, s, es, k_steps, steps)
+
+
+def _expert_scan(env, bot, s, es, k_steps, steps: int, final_state: bool = False):
+    """The expert acting for `steps` control steps from (env state s, expert state es)."""
 
     def body(carry, t):
         s, es = carry
@@ -90,6 +95,8 @@ def _episode(env, bot, key, layout, steps: int):
         return (s2, es), rec
 
     (s, es), rec = jax.lax.scan(body, (s, es), jnp.arange(steps))
+    if final_state:
+        return rec, s.diverged, env.episode_score(s), s
     return rec, s.diverged, env.episode_score(s)
 
 
@@ -114,6 +121,29 @@ def run_episodes(env, bot, keys: jax.Array, layout, steps: int) -> Trajectory:
     rec, diverged, final = fn(keys, layout)
     state, ft, action, qpos, phase, stage, done = rec
     return Trajectory(state, ft, action, qpos, phase, stage, done, diverged, final)
+
+
+def _branch(env, bot, key, state, start, steps: int):
+    k_init, k_steps = jax.random.split(key)
+    es, able = bot.resume(state, k_init, start)
+    rec, diverged, final, end = _expert_scan(env, bot, state, es, k_steps, steps, True)
+    return rec, diverged, final, able, end
+
+
+def run_branches(env, bot, keys: jax.Array, states, start_states, steps: int,
+                 final_state: bool = False):
+    """The expert taking over at each of `states` (env States, batched; `start_states` the
+    states their episodes began at) for `steps` control steps (`Expert.resume`): (Trajectory,
+    able (B,) bool -- False where it could not take over; those rows are not labels), and the
+    env States it left if `final_state`."""
+    fn = _ROLLOUTS.get(("branch", id(env), id(bot), steps))
+    if fn is None:
+        fn = jax.jit(jax.vmap(lambda k, s, s0: _branch(env, bot, k, s, s0, steps)))
+        _ROLLOUTS[("branch", id(env), id(bot), steps)] = fn
+    rec, diverged, final, able, end = fn(keys, states, start_states)
+    state, ft, action, qpos, phase, stage, done = rec
+    traj = Trajectory(state, ft, action, qpos, phase, stage, done, diverged, final)
+    return (traj, able, end) if final_state else (traj, able)
 
 
 # ---- rendering from stored qpos ------------------------------------------------------------

@@ -343,6 +343,37 @@ class Expert:
             pick_pos=centre, retries=jnp.int32(0), style=style,
         )
 
+    def resume(self, env_state, rng: jax.Array, start_state) -> tuple[ExpertState, jax.Array]:
+        """The expert taking over at `env_state`, a state some other controller (a policy)
+        reached in an episode that began at `start_state` (its home pose and rail origin come
+        from there): it plans afresh from the live hand pose and where the bottle now lies, as
+        its own regrasp does -- phase "approach", the bottle's frames from its live axis.
+
+        Returns (expert state, able). `able` is False where it cannot take over: the bottle is
+        between the pads (the turn is planned from a grasp the expert made itself, and this
+        grasp is not one it would make) or already stands upright (its placement and release
+        follow a turn it did not make). Those states get no branch."""
+        facts = self.facts
+        k_init, k_time = jax.random.split(rng)
+        es = self.init(start_state, k_init)
+        centre, axis = self._bottle(env_state)
+        sx, grasp_quat, upright_quat = self._frames(es.style, axis)
+        pos, mat = self._tcp(env_state)
+        quat = mat_to_quat(mat)
+        rail = env_state.data.qpos[facts.rail_qpos]
+        grip = env_state.data.qpos[facts.gripper_qpos]
+        duration, pause, left = self._draw_timing(k_time, P["approach"], es.style.speed,
+                                                  MAX_PAUSES_S / self.dt)
+        es = es._replace(
+            phase=jnp.int32(P["approach"]), t_phase=jnp.int32(0), t=env_state.t,
+            duration=duration, pause=pause, pause_left=jnp.asarray(left, jnp.float32),
+            start_pos=pos, start_quat=quat, start_rail=rail, start_grip=grip,
+            cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=grip,
+            q_arm=env_state.data.qpos[facts.arm_qpos], neck_sign=sx, grasp_quat=grasp_quat,
+            upright_quat=upright_quat, pick_pos=centre)
+        upright = axis[2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
+        return es, ~self.holds_bottle(env_state) & ~upright
+
     # -- per-phase targets ----------------------------------------------------------------------
     def _targets(self, es: ExpertState, env_state):
         """Target (pos, quat, rail, grip) of every phase, from the live privileged state."""

@@ -622,7 +622,8 @@ def test_export_cli_refuses(case, capsys, run, old_statefree_run, tmp_path):
 
 FEEDBACK_CASES = [  # (id, flags after --run RUN, match)
     ("unknown flag", ["--bogus"], r"unrecognized arguments: --bogus"),
-    ("--strategy dagger", ["--strategy", "dagger"], r"--strategy dagger is not available"),
+    ("no dagger points", ["--strategy", "dagger", "--dagger-points", "0"],
+     r"--dagger-points must be >= 1"),
     ("negative rounds", ["--rounds", "-1"], r"--rounds must be >= 0"),
     ("non-integer episodes", ["--episodes", "x"], r"--episodes: invalid int value: 'x'"),
     ("cell cap 0", ["--cell-cap", "0"], r"--cell-cap must be in \(0, 1\]"),

@@ -467,9 +467,9 @@ NATIVE_CASES = {
                            r"v000002/meta\.json: not valid JSON"),
     "meta.json not an object": (lambda d: (d / "v000002/meta.json").write_text("[1, 2]"),
                                 r"v000002/meta\.json: holds a JSON list, expected an object"),
-    "unknown format version": (_edit_meta(lambda m: m.__setitem__("format_version", 2)),
-                               r"meta\.json: unknown format version 2 \(this jaxact reads "
-                               r"versions \[1\]; upgrade jaxact\)"),
+    "unknown format version": (_edit_meta(lambda m: m.__setitem__("format_version", 3)),
+                               r"meta\.json: unknown format version 3 \(this jaxact reads "
+                               r"versions \[1, 2\]; upgrade jaxact\)"),
     "another format": (_edit_meta(lambda m: m.__setitem__("format", "lerobot")),
                        r"meta\.json: key 'format' is 'lerobot', expected 'jaxact-dataset'"),
     "missing meta key": (_edit_meta(lambda m: m.pop("arrays")),

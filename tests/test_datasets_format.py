@@ -203,3 +203,68 @@ def test_compact_and_prune(tmp_path):
     assert ds.num_episodes == 7 and jd.validate_dataset(path).version == 5
     with pytest.raises(ValueError, match="version 'v000003' not found"):
         jd.open_dataset(path, version=3)
+
+
+# ------------------------------------------------------------------ episode origins (DAgger)
+def _branch(e, rng):
+    """An episode that continues another: its own s0 / F-T zero, not its first frame."""
+    return {**e, "origin": {"state": rng.normal(size=10).astype(np.float32),
+                            "ft": rng.normal(size=6).astype(np.float32)}}
+
+
+def test_an_episode_origin_round_trips_and_raises_the_format_version(tmp_path):
+    from conftest import digest
+
+    rng = np.random.default_rng(5)
+    eps = make_episodes(4, length=(5, 9), image_shape=(4, 4), seed=11)
+    path = tmp_path / "d"
+    ds = jd.write_dataset(path, eps[:2], GHOST)
+    assert ds.meta["format_version"] == 1  # no origins: the format is unchanged
+    np.testing.assert_array_equal(ds.origin_state, [e["state"][0] for e in eps[:2]])
+    np.testing.assert_array_equal(ds.origin_ft, [e["ft"][0] for e in eps[:2]])
+    branches = [_branch(eps[2], rng), eps[3]]
+    ds = jd.append_episodes(path, branches)
+    assert ds.meta["format_version"] == 2 and jd.open_dataset(path, version=1).meta["format_version"] == 1
+    o = branches[0]["origin"]
+    np.testing.assert_array_equal(ds.origin_state[2], o["state"])  # float32 through JSON: exact
+    np.testing.assert_array_equal(ds.origin_ft[2], o["ft"])
+    np.testing.assert_array_equal(ds.origin_state[3], eps[3]["state"][0])
+    np.testing.assert_array_equal(ds.episode(2)["origin"]["state"], o["state"])
+    assert "origin" not in ds.episode(3)
+    jd.validate_dataset(path)
+    ds = jd.compact_dataset(path)  # compaction keeps them
+    np.testing.assert_array_equal(ds.origin_state[2], o["state"])
+    assert ds.meta["format_version"] == 2
+    # Bad origins are refused, naming the episode and key, and nothing is written.
+    before = digest(path)
+    for bad, match in (({"state": o["state"]}, r"episode 4, key 'origin': keys \['state'\], "
+                        r"expected \['state', 'ft'\]"),
+                       ({"state": o["state"][:9], "ft": o["ft"]}, r"key 'origin/state': shape \(9,\)"),
+                       ({"state": np.full(10, np.nan), "ft": o["ft"]}, r"'origin/state': non-finite"),
+                       ([1, 2], r"key 'origin': expected a dict")):
+        with pytest.raises(ValueError, match=match):
+            jd.append_episodes(path, [{**eps[0], "origin": bad}])
+    assert digest(path) == before
+
+
+def test_the_pipeline_encodes_a_branch_against_its_origin(tmp_path):
+    rng = np.random.default_rng(6)
+    eps = make_episodes(3, length=(6, 8), image_shape=(4, 4), seed=12)
+    ds = jd.write_dataset(tmp_path / "d", [eps[0], _branch(eps[1], rng), eps[2]], GHOST)
+    pipe = jd.BatchPipeline(ds, encoding="eps", chunk=4, batch_size=64)
+    b = {k: np.asarray(v) for k, v in pipe.batch(0).items()}
+    assert (b["episode_index"] == 1).any() and (b["episode_index"] != 1).any()
+    first = np.stack([e["state"][0] for e in eps])
+    origin = np.stack([first[0], _branch_origin(ds), first[2]])
+    np.testing.assert_array_equal(b["state0"], origin[b["episode_index"]])
+    # the model's state is the eps encoding against that s0: rails s_t - s0, normalised
+    st = pipe.stats["state"]
+    want = b["state_raw"].copy()
+    rails = list(GHOST.rail_dims)
+    want[:, rails] -= origin[b["episode_index"]][:, rails]
+    np.testing.assert_allclose(b["state"], (want - st.mean) / np.maximum(st.std, st.floor),
+                               rtol=1e-5, atol=1e-5)
+
+
+def _branch_origin(ds):
+    return np.asarray(ds.meta["episodes"][1]["origin"]["state"], np.float32)

@@ -145,7 +145,7 @@ def test_unknown_format_version(tmp_path):
     meta["format_version"] = 99
     f.write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"v000001/meta.json: unknown format version 99 \(this "
-                                         r"jaxact reads versions \[1\]"):
+                                         r"jaxact reads versions \[1, 2\]"):
         jd.open_dataset(tmp_path / "d")
 
 

@@ -164,3 +164,30 @@ def test_tip_clearance_keeps_the_open_fingertips_off_the_board(env):
         else:
             assert floor == pytest.approx(ex.TIP_CLEARANCE_MAX)  # the fingertip may touch the board
     assert np.all(np.diff(floors) >= 0) and floors[0] < floors[-1]
+
+
+def test_the_expert_takes_over_mid_episode_and_still_finishes(env, bot, fixed_layouts):
+    """DAgger's labeller (Expert.resume): a fresh expert taking over from a state some other
+    controller left (here: another expert, 40 steps into its approach, with a different style)
+    plans from the live hand pose and still completes the task; where the bottle stands upright
+    it declines."""
+    keys = collect.episode_keys_for(321, 0, B)
+    starts = jax.jit(jax.vmap(env.reset))(jax.vmap(lambda k: collect.episode_keys(k)[0])(keys),
+                                          fixed_layouts)
+    _, able, mid = collect.run_branches(env, bot, keys, starts, starts, 40, final_state=True)
+    assert np.asarray(able).all()
+    assert np.asarray(mid.t).tolist() == [40] * B
+    steps = bot.max_steps + collect.TAIL_STEPS
+    other = collect.episode_keys_for(654, 0, B)
+    traj, able, end = collect.run_branches(env, bot, other, mid, starts, steps, final_state=True)
+    traj = jax.device_get(traj)
+    assert np.asarray(able).all() and not np.asarray(traj.diverged).any()
+    np.testing.assert_array_equal(np.asarray(traj.final_stage), [4] * B)
+    phase = np.asarray(traj.phase)
+    assert (phase[:, 0] == ex.P["approach"]).all()  # it starts from the approach, as a regrasp
+    # The first command continues from where the hand was: no jump in the arm's targets.
+    arm = list(env.facts.arm_qpos)
+    first = np.asarray(traj.action)[:, 0, 2:9]
+    np.testing.assert_allclose(first, np.asarray(mid.data.qpos)[:, arm], atol=0.05)
+    declined = jax.vmap(lambda s, s0: bot.resume(s, jax.random.PRNGKey(0), s0)[1])(end, starts)
+    assert not np.asarray(declined).any()  # the bottle stands upright on the shelf

@@ -219,6 +219,21 @@ def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
     assert len(u) == 7 and sorted(u[:5]) == list(range(5))
 
 
+def test_dagger_branch_points_and_their_assignment():
+    assert feedback.branch_points(500, 4) == (100, 200, 300, 400)
+    assert feedback.branch_points(3, 4) == (1, 2)  # never step 0 or the end; no repeats
+    usable = {0: np.array([True, False, True, True]), 5: np.zeros(4, bool),
+              7: np.array([False, False, False, True])}
+    # a layout's draws take its usable points in a seeded order, each once before any repeats;
+    # none usable -> None
+    got = feedback.assign_branches(np.array([0, 0, 5, 7, 0, 7, 0]), usable, seed=3)
+    assert got[2] is None and got[3] == got[5] == 3
+    assert sorted(got[i] for i in (0, 1, 4)) == [0, 2, 3] and got[6] == got[0]
+    assert got == feedback.assign_branches(np.array([0, 0, 5, 7, 0, 7, 0]), usable, seed=3)
+    firsts = {feedback.assign_branches(np.array([0]), usable, seed=s)[0] for s in range(40)}
+    assert firsts == {0, 2, 3}  # a single draw can land anywhere in the episode
+
+
 def test_probe_layouts_are_the_training_distribution_not_the_benchmark():
     import sims
     from jaxact import evaluate
@@ -239,10 +254,11 @@ def test_probe_layouts_are_the_training_distribution_not_the_benchmark():
             assert not np.any(np.all(np.isclose(pos[:, None], o[None], atol=1e-6), -1))
 
 
-def test_cli_refuses_dagger_and_bad_flags_in_one_line(capsys, tmp_path):
-    assert feedback.main(["--run", str(tmp_path), "--strategy", "dagger"]) == 2
+def test_cli_refuses_bad_flags_in_one_line(capsys, tmp_path):
+    assert feedback.main(["--run", str(tmp_path), "--strategy", "dagger", "--dagger-points",
+                          "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--strategy dagger is not available" in err[0]
+    assert len(err) == 1 and "--dagger-points must be >= 1" in err[0]
     assert feedback.main(["--run", str(tmp_path / "none")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no such run directory" in err[0]

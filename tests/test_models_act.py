@@ -189,3 +189,15 @@ def test_nine_decoder_layers_run_and_every_one_shapes_the_output():
         layer = jax.tree_util.tree_map(lambda x: x + 0.5 * rng.standard_normal(x.shape, np.float32),
                                        params[f"dec_layer_{i}"])
         assert float(jnp.abs(infer({**params, f"dec_layer_{i}": layer}) - base).max()) > 1e-4, i
+
+
+def test_an_abstract_init_first_leaves_the_real_init_working():
+    """The policy checks restored weights against jax.eval_shape(init_params) before a
+    feedback round trains (init_params for real, same config, same process). The cached
+    initialiser used to keep the zero batch it built under that trace: UnexpectedTracerError."""
+    cfg = dataclasses.replace(CFG, latent=6)  # a config no other test has initialised yet
+    abstract = jax.eval_shape(lambda: init_params(cfg, 0, (HW, HW)))
+    real = init_params(cfg, 0, (HW, HW))
+    assert jax.tree_util.tree_structure(abstract) == jax.tree_util.tree_structure(real)
+    for a, r in zip(jax.tree_util.tree_leaves(abstract), jax.tree_util.tree_leaves(real)):
+        assert a.shape == r.shape and np.isfinite(np.asarray(r)).all()

@@ -50,13 +50,37 @@ def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
 
 
 def test_a_diverged_world_leaves_the_others_bit_identical(setup):
+    """... and the rollout that also keeps whole states (DAgger's branch points) is the same
+    rollout: its snapshots are the states a Python loop reaches after that many steps."""
     pol, env, layouts, ep = setup
     bad = layouts._replace(bottle_pos=layouts.bottle_pos.at[1].set(jnp.nan))
-    ep2 = jax.device_get(rollout.run(pol, env, bad, jax.random.PRNGKey(7), steps=STEPS))
+    def with_snapshots(lay):
+        return jax.device_get(rollout.run_with_snapshots(pol, env, lay, jax.random.PRNGKey(7),
+                                                         at=(5, STEPS), steps=STEPS))
+
+    (ep_good, _), (ep2, snaps) = with_snapshots(layouts), with_snapshots(bad)
     assert ep2.diverged[1] and ep2.score[1] == 0
     others = [0, 2, 3]
-    np.testing.assert_array_equal(ep2.final_qpos[others], ep.final_qpos[others])
-    np.testing.assert_array_equal(ep2.score[others], ep.score[others])
+    np.testing.assert_array_equal(ep2.final_qpos[others], ep_good.final_qpos[others])
+    np.testing.assert_array_equal(ep2.score[others], ep_good.score[others])
+    # Another compiled program than rollout.run's (its carry holds the snapshots): the same
+    # episodes up to float rounding, which contacts amplify (1.5e-4 measured after 12 steps).
+    np.testing.assert_allclose(ep_good.final_qpos, ep.final_qpos, atol=1e-3)
+    np.testing.assert_array_equal(ep_good.score, ep.score)
+    np.testing.assert_array_equal(snaps.data.qpos[1], ep2.final_qpos)  # after the last step
+    np.testing.assert_array_equal(snaps.t[0][others], [5] * 3)  # world 1 froze at its divergence
+    i = 2
+    state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(7), N)[i],
+                               jax.tree_util.tree_map(lambda x: x[i], layouts))
+    observe = jax.jit(lambda s: env.observe_as_trained(s, pol.core.input_image_shape, pol.cameras))
+    step = jax.jit(env.step)
+    pol.reset()
+    for _ in range(5):
+        state = step(state, pol.act(jax.device_get(observe(state))))
+    np.testing.assert_allclose(snaps.data.qpos[0, i], np.asarray(state.data.qpos), atol=1e-4)
+    np.testing.assert_allclose(snaps.data.qvel[0, i], np.asarray(state.data.qvel), atol=1e-3)
+    with pytest.raises(ValueError, match="snapshot steps"):
+        rollout.run_with_snapshots(pol, env, layouts, jax.random.PRNGKey(7), at=(0,), steps=STEPS)
 
 
 def test_record_arguments_are_checked(setup):

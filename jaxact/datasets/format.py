@@ -32,7 +32,11 @@ from jaxact.spec import RobotSpec
 
 FORMAT_NAME = "jaxact-dataset"
 FORMAT_VERSION = 1
-SUPPORTED_FORMAT_VERSIONS = (1,)
+# Version 2: some episode records carry an "origin" (the s0 / F-T zero of the episode a branch
+# continues, e.g. a DAgger label). A reader that ignored it would encode those episodes against
+# their first frame, so older readers are refused; a dataset without origins stays version 1.
+ORIGIN_FORMAT_VERSION = 2
+SUPPORTED_FORMAT_VERSIONS = (1, 2)
 CURRENT_FILE = "CURRENT"
 META_FILE = "meta.json"
 PARTS_DIR = "parts"
@@ -245,10 +249,15 @@ def _episode_records(checked, part_index: int, info: dict) -> list[dict]:
             "part_episode": j,
             "start": int(info["starts"][j]),
             "length": int(info["lengths"][j]),
+            **({"origin": c["origin"]} if c.get("origin") is not None else {}),
             "meta": c["meta"],
         }
         for j, c in enumerate(checked)
     ]
+
+
+def _format_version(records: list[dict], at_least: int = FORMAT_VERSION) -> int:
+    return max(at_least, ORIGIN_FORMAT_VERSION if any("origin" in r for r in records) else 1)
 
 
 def write_dataset(
@@ -286,7 +295,7 @@ def write_dataset(
         image_shape = checked[0]["image_shape"] if stores_images else render_shape
         meta = {
             "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
+            "format_version": _format_version(_episode_records(checked, 0, info)),
             "version": 1,
             "created": created or _now(),
             "updated": created or _now(),
@@ -496,6 +505,7 @@ def _commit_with_part(root: Path, ds: "Dataset", checked: list[dict], parts: lis
         new = dict(ds.meta)
         new["parts"] = parts + [part]
         new["episodes"] = episodes + _episode_records(checked, len(parts), part)
+        new["format_version"] = _format_version(new["episodes"], int(ds.meta["format_version"]))
         _commit_version(root, new)
     except OSError as e:
         recover(root)
@@ -637,6 +647,7 @@ class Dataset:
         self.version_name = version_name
         self.meta = meta
         self.spec = RobotSpec.from_dict(meta["spec"])
+        self._origin_cache = None
         eps = meta["episodes"]
         self.episode_lengths = np.array([e["length"] for e in eps], np.int64)
         part_frames = np.array([p["num_frames"] for p in meta["parts"]], np.int64)
@@ -721,8 +732,35 @@ class Dataset:
             out["sim"] = {k: self.columns[f"sim/{k}"].slice(a, b) for k in self.sim_keys}
         if self.sim_episode:
             out["sim_episode"] = {k: col.take(np.array(i)) for k, col in self.sim_episode.items()}
+        origin = self.meta["episodes"][i].get("origin")
+        if origin is not None:
+            out["origin"] = {k: np.asarray(v, np.float32) for k, v in origin.items()}
         out["meta"] = self.episode_meta(i)
         return out
+
+    @property
+    def origin_state(self) -> np.ndarray:
+        """(episodes, D) float32: the state each episode is encoded against (s0): its first
+        frame's, or the recorded "origin" of an episode that continues another."""
+        return self._origins()[0]
+
+    @property
+    def origin_ft(self) -> np.ndarray | None:
+        """(episodes, 6) float32: the F/T reading each episode's F/T is zeroed at (None
+        without F/T)."""
+        return self._origins()[1]
+
+    def _origins(self):
+        if self._origin_cache is None:
+            state = self.columns["state"].take(self.episode_starts)
+            ft = self.columns["ft"].take(self.episode_starts) if self.spec.has_ft else None
+            for i, rec in enumerate(self.meta["episodes"]):
+                if "origin" in rec:
+                    state[i] = rec["origin"]["state"]
+                    if ft is not None:
+                        ft[i] = rec["origin"]["ft"]
+            self._origin_cache = (state, ft)
+        return self._origin_cache
 
     def episodes(self) -> Iterable[dict[str, Any]]:
         for i in range(self.num_episodes):
@@ -951,4 +989,8 @@ def validate_dataset(path, version=None, check_values: bool = True) -> Dataset:
                                 f"{where(part['name'], key)}: episode {e}, key {key!r}: non-finite "
                                 f"value at frame {int(fri[r])} (expected finite numbers)"
                             )
+    for i, rec in enumerate(ds.meta["episodes"]):  # an origin is checked as when it was written
+        if "origin" in rec:
+            V._check_origin(f"{ds.root / ds.version_name / META_FILE}: episode {i}",
+                            rec["origin"], ds.spec)
     return ds

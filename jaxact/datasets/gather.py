@@ -57,13 +57,15 @@ class HostGather:
         start = ds.episode_starts[ep]
         length = ds.episode_lengths[ep]
         row = start + t
+        # s0 and the F/T zero: the episode's first frame, or the origin recorded for an episode
+        # that continues another (a branch from a state a policy visited).
         out = {
             "state": ds.columns["state"].take(row),
-            "state0": ds.columns["state"].take(start),
+            "state0": ds.origin_state[ep],
         }
         if self.spec.has_ft:
             out["ft"] = ds.columns["ft"].take(row)
-            out["ft0"] = ds.columns["ft"].take(start)
+            out["ft0"] = ds.origin_ft[ep]
         if with_actions:
             k = np.arange(self.chunk)
             mask = (t[:, None] + k) < length[:, None]

@@ -13,7 +13,8 @@ import numpy as np
 
 from jaxact.spec import RobotSpec
 
-EPISODE_KEYS = ("state", "action", "ft", "images", "sim", "sim_episode", "meta")
+EPISODE_KEYS = ("state", "action", "ft", "images", "sim", "sim_episode", "origin", "meta")
+ORIGIN_KEYS = ("state", "ft")
 
 
 def _finite_check(where: str, key: str, x: np.ndarray) -> None:
@@ -130,10 +131,37 @@ def check_episode(
             f"{where}: keys {clash} appear in both 'sim' and 'sim_episode' (render_fn receives "
             f"one dict of both, so names must be distinct)"
         )
+    out["origin"] = _check_origin(where, ep.get("origin"), spec)
     meta = ep.get("meta") or {}
     if not isinstance(meta, Mapping):
         raise ValueError(f"{where}, key 'meta': expected a dict, got {type(meta).__name__}")
     out["meta"] = _json_able(where, dict(meta))
+    return out
+
+
+def _check_origin(where: str, origin: Any, spec: RobotSpec) -> dict[str, list] | None:
+    """An episode's own reference, when it is not its first frame: {"state": (D,), "ft": (6,)}
+    -- s0 and the F/T zero of the episode it continues (a branch that starts mid-episode
+    learns in that episode's frame). None: the first frame is the reference."""
+    if origin is None:
+        return None
+    if not isinstance(origin, Mapping):
+        raise ValueError(f"{where}, key 'origin': expected a dict with keys {list(ORIGIN_KEYS)}, "
+                         f"got {type(origin).__name__}")
+    want = ["state"] + (["ft"] if spec.has_ft else [])
+    if sorted(origin) != sorted(want):
+        raise ValueError(f"{where}, key 'origin': keys {sorted(origin)}, expected {want} (the "
+                         f"state and F/T reading the episode's encoding is relative to)")
+    out = {}
+    for k in want:
+        width = spec.state_dim if k == "state" else spec.ft_dim
+        a = np.asarray(origin[k])
+        if a.dtype.kind not in "fiu" or a.shape != (width,):
+            raise ValueError(f"{where}, key 'origin/{k}': shape {a.shape} dtype {a.dtype}, "
+                             f"expected ({width},) numbers")
+        a = a.astype(np.float32)
+        _finite_check(where, f"origin/{k}", a)
+        out[k] = [float(v) for v in a]  # float32 -> JSON -> float32 is exact
     return out
 
 

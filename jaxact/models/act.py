@@ -24,6 +24,7 @@ import functools
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxact.models.backbones import BACKBONES, make_backbone, preprocess_images
 from jaxact.models.layers import DecoderLayer, EncoderLayer, sinusoidal_1d, sinusoidal_2d
@@ -247,12 +248,14 @@ def init_params(cfg: ACTConfig, seed: int, image_shape: tuple[int, int]):
 def _init_fn(cfg: ACTConfig, image_shape: tuple[int, int]):
     """One compiled initialiser per (config, image size), shared by every caller."""
     h, w = image_shape
+    # numpy, not jnp: this function is cached, and a first call under a trace (jax.eval_shape
+    # of init_params, as the policy's weight check does) would otherwise keep tracers here.
     batch = {
-        "images": jnp.zeros((1, cfg.n_cameras, h, w, 3), jnp.uint8),
-        "state": jnp.zeros((1, cfg.state_dim)),
-        "ft": jnp.zeros((1, cfg.ft_dim)),
-        "actions": jnp.zeros((1, cfg.chunk, cfg.action_dim)),
-        "action_mask": jnp.ones((1, cfg.chunk), bool),
+        "images": np.zeros((1, cfg.n_cameras, h, w, 3), np.uint8),
+        "state": np.zeros((1, cfg.state_dim), np.float32),
+        "ft": np.zeros((1, cfg.ft_dim), np.float32),
+        "actions": np.zeros((1, cfg.chunk, cfg.action_dim), np.float32),
+        "action_mask": np.ones((1, cfg.chunk), bool),
     }
     return jax.jit(lambda rngs: ACT(cfg).init(rngs, batch, train=True)["params"])
 
