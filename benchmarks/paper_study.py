@@ -156,8 +156,13 @@ def _check_stage_args(a) -> None:
         raise ValueError(f"--dataset {a.dataset}: not a jaxact dataset (no CURRENT file)")
 
 
+def arm_name(encoding: str, variant: str = "") -> str:
+    """A study arm: an encoding, or an encoding trained another way (an ablation)."""
+    return f"{encoding}+{variant}" if variant else encoding
+
+
 def stage(a) -> int:
-    name = f"{a.encoding}_s{a.seed}"
+    name = f"{arm_name(a.encoding, getattr(a, 'variant', ''))}_s{a.seed}"
     sdir = Path(a.out) / name
     result = sdir / "stage.json"
     if result.exists() and not a.force:
@@ -233,6 +238,7 @@ def stage(a) -> int:
         ckmeta = {"state_checksum": meta.get("state_checksum"), "step": final}
     doc = {
         "schema_version": STAGE_SCHEMA, "encoding": a.encoding, "seed": a.seed,
+        "variant": getattr(a, "variant", ""),
         "dataset": a.dataset, "preset": a.preset, "steps": a.steps, "image_size": a.image_size,
         "precision": a.precision, "train_rc": rc, "train_wall_s": round(train_wall, 1),
         "cut_short_at": final if cut.is_set() else None,
@@ -305,7 +311,8 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
         row = _final_row(doc, exec_mode)
         if row is None:
             continue
-        enc = res.setdefault(doc["encoding"], {"seeds": [], "rows": [], "probes": []})
+        enc = res.setdefault(arm_name(doc["encoding"], doc.get("variant", "")),
+                             {"seeds": [], "rows": [], "probes": []})
         enc["seeds"].append(doc["seed"])
         enc["rows"].append(row["policy"])
         enc["probes"].append([(e["step"], e["policy"]["id"]["success"]["value"])
@@ -365,8 +372,13 @@ def _table(res: dict, encs: list[str], cell, paper: dict, paper_fmt) -> list[str
     return lines
 
 
+def _arms(res: dict) -> list[str]:
+    """The encodings in the paper's order, then the ablation arms."""
+    return [e for e in ENCODINGS if e in res] + sorted(k for k in res if "+" in k)
+
+
 def format_report(res: dict) -> str:
-    encs = [e for e in ENCODINGS if e in res]
+    encs = _arms(res)
     lines = ["Table I: score (mean +- SD over every episode of every seed); [95% interval of the "
              "mean over training seeds]; paper (real robot) beside", ""]
     lines += _table(res, encs, _score_cell, PAPER_SCORE, lambda pm: f"{pm[0]:.2f} +- {pm[1]:.2f}")
@@ -408,7 +420,7 @@ def bar_plot(path: Path, res: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    encs = [e for e in ENCODINGS if e in res]
+    encs = _arms(res)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(encs), 3.2))
     width = 0.26
     for i, split in enumerate(SPLIT_ORDER):
@@ -460,13 +472,19 @@ def run_all(a) -> int:
     bad = sorted(set(encodings) - set(ENCODINGS))
     if bad:
         raise ValueError(f"--encodings: unknown {bad}; expected some of {list(ENCODINGS)}")
-    jobs = [(e, s) for s in range(a.seeds) for e in encodings]
-    _log(f"{len(jobs)} stages ({len(encodings)} encodings x {a.seeds} seeds), one GPU job each")
+    jobs = [(e, s, "", []) for s in range(a.seeds) for e in encodings]
+    # The ablation: eps trained with noise on s0 (the same data, seeds and budget).
+    jobs += [("eps", s, f"s0noise{v:g}", [f"--s0-noise={v:g}"])
+             for v in a.s0_noise_ablation for s in range(a.seeds)]
+    _log(f"{len(jobs)} stages ({len(encodings)} encodings x {a.seeds} seeds"
+         + (f" + eps with s0 noise {a.s0_noise_ablation} m x {a.seeds} seeds"
+            if a.s0_noise_ablation else "") + "), one GPU job each")
     failed = []
-    for enc, seed in jobs:
-        sa = argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed})
+    for enc, seed, variant, extra in jobs:
+        sa = argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed, "variant": variant,
+                                   "train_arg": [*a.train_arg, *extra]})
         if stage(sa) != 0:
-            failed.append(f"{enc}_s{seed}")
+            failed.append(f"{arm_name(enc, variant)}_s{seed}")
     if failed:
         _log(f"unfinished stages: {failed}; rerun the same command to resume them")
     report(argparse.Namespace(out=a.out, exec=None))
@@ -520,6 +538,8 @@ def main(argv=None) -> int:
     ps = sub.add_parser("stage", help="train + evaluate one (encoding, seed): one GPU job")
     ps.add_argument("--encoding", default="eps", choices=ENCODINGS)
     ps.add_argument("--seed", type=int, default=0)
+    ps.add_argument("--variant", default="", help="name of an ablation arm (its stage directory "
+                    "is ENCODING+VARIANT_sSEED; pass its training change with --train-arg)")
     _add_stage_flags(ps)
     ps.set_defaults(func=stage)
     pa = sub.add_parser("run", help="the whole study: collect, every stage, report (resumes)")
@@ -528,6 +548,9 @@ def main(argv=None) -> int:
     pa.add_argument("--demos", type=int, default=2500, help="expert demonstrations to collect")
     pa.add_argument("--data-seed", type=int, default=0)
     pa.add_argument("--collect-batch", type=int, default=512)
+    pa.add_argument("--s0-noise-ablation", type=float, nargs="*", default=[],
+                    help="also train eps with this s0 noise (m; jaxact.train --s0-noise) for "
+                         "every seed: the ablation arm(s) eps+s0noiseV")
     _add_stage_flags(pa)
     pa.set_defaults(func=run_all)
     pr = sub.add_parser("report", help="Tables I/II, plots and report.md from finished stages")

@@ -121,6 +121,9 @@ class TrainConfig:
     norm_mode: str = _f("mean_std", "normalization of state/F-T/actions", choices=normalize.MODES)
     val_fraction: float = _f(0.1, "episodes held out for validation")
     augment_shift: int = _f(0, "random image shift augmentation, pixels (0 = off)")
+    s0_noise: float = _f(0.0, "std (m) of Gaussian noise on s0's rail dims, drawn per training "
+                         "sample (eps only; 0 = off): how exactly the policy may rely on where "
+                         "its episode started (an ablation)")
     cache_backbone_features: bool = _f(
         False, "with a frozen backbone and no image augmentation: compute backbone features once "
         "per dataset frame and train the rest on the cached features")
@@ -147,6 +150,11 @@ class TrainConfig:
         for name in ("dropout", "val_fraction"):
             _need(0 <= getattr(self, name) < 1,
                   f"{_flag(name)} {getattr(self, name)}: expected a fraction in [0, 1)")
+        _need(math.isfinite(self.s0_noise) and self.s0_noise >= 0,
+              f"--s0-noise {self.s0_noise}: expected a number >= 0 (m)")
+        _need(self.s0_noise == 0 or self.encoding == "eps",
+              f"--s0-noise {self.s0_noise} with --encoding {self.encoding}: only eps encodes "
+              "against s0 (abs ignores it, chunk and statefree use s_t)")
         _need(not (self.val_every and self.val_fraction == 0),
               f"--val-every {self.val_every} needs held-out episodes: --val-fraction is 0")
         _need(not self.vit_weights or self.backbone == "vit_s14",

@@ -395,3 +395,27 @@ def test_batch_of_every_encoding_equals_numpy(name, dataset, split):
     if name in ("chunk", "statefree"):  # the hidden state reaches the model as exactly zero
         hidden = RAILS if name == "chunk" else slice(None)
         assert np.all(np.asarray(b["state"])[:, hidden] == 0)
+
+
+def test_s0_noise_moves_the_reference_of_state_and_targets_together(dataset, split, eps_pipe):
+    """--s0-noise (an ablation): each sample's s0 moves on the rails by one N(0, sigma^2) draw,
+    shared by its state and its whole chunk; nothing else changes."""
+    sigma = 0.05
+    noisy = _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, s0_noise=sigma)
+    a, b = jax.device_get(noisy.batch(2)), jax.device_get(eps_pipe.batch(2))
+    st, ac = eps_pipe.stats["state"], eps_pipe.stats["action"]
+    s_scale = np.maximum(st.std, st.floor)
+    a_scale = np.maximum(ac.std, ac.floor)
+    shift_s = (a["state"] - b["state"]) * s_scale  # = -(noise) on the rails, 0 elsewhere
+    shift_a = (a["actions"] - b["actions"]) * a_scale
+    others = [d for d in range(10) if d not in RAILS]
+    np.testing.assert_allclose(shift_s[:, others], 0, atol=1e-6)
+    np.testing.assert_allclose(shift_a[..., others], 0, atol=1e-6)
+    np.testing.assert_allclose(shift_a[..., RAILS], np.repeat(shift_s[:, None, RAILS], CHUNK, 1),
+                               atol=1e-5)
+    noise = -shift_s[:, RAILS]
+    assert 0.5 * sigma < noise.std() < 1.6 * sigma and abs(noise.mean()) < 3 * sigma / np.sqrt(noise.size)
+    for k in ("images", "state0", "state_raw", "action_mask"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    share = _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, s0_noise=sigma, rows=(3, 9))
+    np.testing.assert_array_equal(jax.device_get(share.batch(2))["state"], a["state"][3:9])

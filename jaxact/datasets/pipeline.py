@@ -42,16 +42,26 @@ from jaxact.datasets.statistics import STATS_KEYS, stats_from_meta  # noqa: F401
 
 
 def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
-                 render_fn: Callable | None, rows: tuple[int, int], h: dict, key,
-                 stats: dict) -> dict:
+                 render_fn: Callable | None, rows: tuple[int, int], s0_noise: float, h: dict,
+                 key, stats: dict) -> dict:
     """The device part of a batch (jitted): the chain's encode -> zero F/T -> normalize with
     the statistics as traced arrays (as in the policy), the rendering and the augmentation.
-    `rows` = (first, global batch size) of the rows in `h` (augmentation draws per global row)."""
+    `rows` = (first, global batch size) of the rows in `h` (augmentation draws per global row).
+    `s0_noise` > 0: the s0 that state and targets are encoded against is moved on the rail dims
+    by N(0, s0_noise^2) per sample (one draw per global row, shared by the state and the whole
+    chunk, so the target relative to the state is unchanged)."""
     chain = chain.with_stats_arrays(stats)
     s, s0 = h["state"], h["state0"]
+    s0_enc = s0
+    if s0_noise:
+        first, total = rows
+        rails = list(chain.spec.rail_dims)
+        keys = jax.random.split(jax.random.fold_in(key, 2), total)[first:first + s.shape[0]]
+        noise = jax.vmap(lambda k: jax.random.normal(k, (len(rails),)))(keys)
+        s0_enc = s0.at[:, rails].add(s0_noise * noise)
     out = {
-        "state": chain.model_state(s, s0, jnp),
-        "actions": chain.model_targets(h["actions"], s, s0, jnp),
+        "state": chain.model_state(s, s0_enc, jnp),
+        "actions": chain.model_targets(h["actions"], s, s0_enc, jnp),
         "action_mask": h["action_mask"],
         "state_raw": s,
         "state0": s0,
@@ -88,6 +98,7 @@ class BatchPipeline:
     `rows` = (lo, hi): this process builds only rows lo..hi-1 of every global batch of
     `batch_size` (multi-process training: each host gathers, transfers, renders and augments
     its own share, on its own devices); the rows are exactly those of the whole batch.
+    `s0_noise` (m): see `device_batch` (training only; the checkpoint's config records it).
     """
 
     def __init__(
@@ -107,6 +118,7 @@ class BatchPipeline:
         load_images: bool = True,
         sharding: "jax.sharding.Sharding | None" = None,
         rows: tuple[int, int] | None = None,
+        s0_noise: float = 0.0,
     ):
         self.ds = ds
         self.spec = ds.spec
@@ -176,8 +188,11 @@ class BatchPipeline:
         self.envelope = statistics.envelope(ds, self.frames)
         self._stats_arrays = self.chain.stats_arrays()
         self.sharding = sharding
+        self.s0_noise = float(s0_noise)
+        if not (np.isfinite(self.s0_noise) and self.s0_noise >= 0):
+            raise ValueError(f"{where}: s0_noise must be a number >= 0 (m), got {s0_noise}")
         fn = functools.partial(device_batch, self.chain, self.augment, self.render_fn,
-                               (lo, self.batch_size))
+                               (lo, self.batch_size), self.s0_noise)
         if sharding is None:
             self._device_fn = jax.jit(fn)
         else:

@@ -367,7 +367,8 @@ def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict 
     pipe = jd.BatchPipeline(ds, episodes=train_ids, encoding=cfg.encoding, chunk=cfg.chunk,
                             batch_size=cfg.batch_size, norm_mode=cfg.norm_mode, augment=augment,
                             seed=cfg.seed, stats=stats, render_fn=render,
-                            load_images=not cfg.cache_backbone_features, **placement)
+                            load_images=not cfg.cache_backbone_features,
+                            s0_noise=cfg.s0_noise, **placement)
     if pipe.image_shape is None:
         raise ValueError(f"{path}: the dataset stores no camera images; ACT needs them")
     if origin is not None:

@@ -1,0 +1,61 @@
+"""benchmarks/paper_study.py's report on synthetic stage results: pooling over seeds against
+a direct computation, the ablation arm beside the encodings, the paper's figures beside ours."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import paper_study as ps  # noqa: E402
+
+
+def _split_row(scores: np.ndarray) -> dict:
+    succ = float(np.mean(scores == 4))
+    return {"episodes": int(scores.size), "score": {"value": float(scores.mean())},
+            "score_sd": float(scores.std(ddof=1)),
+            "success": {"value": succ, "lo": max(0.0, succ - 0.1), "hi": min(1.0, succ + 0.1)}}
+
+
+def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> None:
+    name = f"{ps.arm_name(encoding, variant)}_s{seed}"
+    doc = {"encoding": encoding, "seed": seed, "variant": variant,
+           "checkpoint": {"step": 100}, "args": {"final_split": "all"},
+           "evals": [{"step": 100, "rc": 0, "split": "all", "exec": "chunk:10",
+                      "policy": {sp: _split_row(v) for sp, v in scores.items()}},
+                     {"step": 50, "rc": 0, "split": "id", "exec": "chunk:10",
+                      "policy": {"id": _split_row(scores["id"][:10])}}]}
+    (out / name).mkdir(parents=True)
+    (out / name / "stage.json").write_text(json.dumps(doc))
+
+
+def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
+    rng = np.random.default_rng(0)
+    draws = {}
+    for arm, variant, p in (("eps", "", 0.6), ("eps", "s0noise0.05", 0.4), ("abs", "", 0.2)):
+        for seed in range(3):
+            sc = {sp: np.where(rng.random(50) < p, 4, rng.integers(0, 4, 50)) for sp in ("id", "ood")}
+            sc["total"] = np.concatenate([sc["id"], sc["ood"]])
+            draws.setdefault(ps.arm_name(arm, variant), []).append(sc)
+            _stage(tmp_path, arm, seed, variant, sc)
+    res = ps.collect_results(tmp_path)
+    assert ps._arms(res) == ["abs", "eps", "eps+s0noise0.05"]
+    for arm, runs in draws.items():
+        for split in ("id", "ood", "total"):
+            pooled = np.concatenate([r[split] for r in runs])
+            got = res[arm][split]
+            assert got["episodes"] == pooled.size
+            assert got["score_mean"] == pytest.approx(pooled.mean())
+            assert got["score_sd"] == pytest.approx(pooled.std(ddof=1))
+            assert got["success"] == pytest.approx(np.mean(pooled == 4))
+            mean, lo, hi = got["success_seeds"]
+            assert lo < mean < hi and mean == pytest.approx(np.mean([np.mean(r[split] == 4)
+                                                                     for r in runs]))
+    text = ps.format_report(res)
+    assert "eps+s0noise0.05 (sim) | eps+s0noise0.05 (paper)" in text
+    assert "3.30 +- 0.80" in text.split("Table II")[0]  # the paper's Eps/Eps ID score beside ours
+    assert "| - |" in text  # no paper figure for the ablation arm
+    assert ps.report(type("A", (), {"out": str(tmp_path), "exec": None})()) == 0
+    assert (tmp_path / "report.md").exists() and (tmp_path / "scores.png").exists()
