@@ -47,13 +47,14 @@ round_RR/{probe, train, monitor, round.json}.
 probe's reset keys, so it revisits the probe's episodes) and its whole simulator state kept at
 `dagger_points` control steps spread over the episode; at each draw's visited state the
 simulation is branched and the scripted expert takes over for one chunk (the policy's chunk H
-steps; `sims.expert.Expert.resume`: it plans afresh from the live hand pose and where the bottle
-lies, as its own regrasp does). The label of that state is the expert's next H actions, so each
+steps; `sims.expert.Expert.resume`: its phase from the live state -- approach, close, lift and
+turn from the live grasp, place, back off -- its plan from the live hand pose and where the
+bottle is). The label of that state is the expert's next H actions, so each
 branch is an episode of H frames that records its own origin: the s0 and F/T zero of the
 policy's episode (`origin` in the dataset format), so the `eps` and F/T encodings of the label
-are those of the state the policy was in. The expert cannot take over where the bottle is in
-the hand or already upright (its turn and placement follow a grasp it made itself): those
-visited states get no branch, and a draw whose layout has none is dropped and counted.
+are those of the state the policy was in. The expert declines only where the bottle stands
+released with the hand away from it (nothing left to do); a draw whose layout has no usable
+visited state (all declined, or the episode had ended) is dropped and counted.
 """
 
 from __future__ import annotations
@@ -806,8 +807,8 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
                 DAGGER_SEED + 1000 * cfg.seed + r, image_shape, ds.spec.cameras, provenance,
                 log)
             if failed:
-                log(f"round {r}: {len(failed)} draws had no visited state the expert can take "
-                    f"over from (bottle in the hand or upright at every point; dropped)")
+                log(f"round {r}: {len(failed)} draws had no visited state to branch from (the "
+                    f"episode had ended, or the bottle stood released; dropped)")
         else:
             log(f"round {r}: collecting {targets.size} expert demonstrations at "
                 f"{len(np.unique(targets))} probe layouts")

@@ -346,13 +346,19 @@ class Expert:
     def resume(self, env_state, rng: jax.Array, start_state) -> tuple[ExpertState, jax.Array]:
         """The expert taking over at `env_state`, a state some other controller (a policy)
         reached in an episode that began at `start_state` (its home pose and rail origin come
-        from there): it plans afresh from the live hand pose and where the bottle now lies, as
-        its own regrasp does -- phase "approach", the bottle's frames from its live axis.
+        from there). Its phase comes from the live state, its plan from the live hand pose:
 
-        Returns (expert state, able). `able` is False where it cannot take over: the bottle is
-        between the pads (the turn is planned from a grasp the expert made itself, and this
-        grasp is not one it would make) or already stands upright (its placement and release
-        follow a turn it did not make). Those states get no branch."""
+        - bottle not between the pads, lying: "approach", planned afresh on where the bottle now
+          lies (what its own regrasp does);
+        - between the pads, gripper still open: "close" where the hand is;
+        - closed on it, not upright: "lift", then the turn; the grasp is the live one and the
+          upright hand pose is the live grasp turned as the expert turns its own grasp (the
+          turn's closed loop on the bottle's measured axis then corrects the rest);
+        - in the hand and upright: "place" (lower until the bottom touches), release, back off;
+        - upright between open pads (just released): "backoff", then home.
+
+        Returns (expert state, able). `able` is False where nothing is left that it would do:
+        the bottle stands upright and the hand is away from it."""
         facts = self.facts
         k_init, k_time = jax.random.split(rng)
         es = self.init(start_state, k_init)
@@ -362,17 +368,29 @@ class Expert:
         quat = mat_to_quat(mat)
         rail = env_state.data.qpos[facts.rail_qpos]
         grip = env_state.data.qpos[facts.gripper_qpos]
-        duration, pause, left = self._draw_timing(k_time, P["approach"], es.style.speed,
+        held = self.holds_bottle(env_state)
+        upright = axis[2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
+        radius = layouts.bottle_radius(env_state.layout.bottle_type)
+        closed = 2.0 * grip < 2.0 * radius + 2.0 * scoring.PAD_CONTACT_TOL
+        phase = jnp.where(~held, P["approach"],
+                          jnp.where(upright, jnp.where(closed, P["place"], P["backoff"]),
+                                    jnp.where(closed, P["lift"], P["close"])))
+        # The same world-frame turn the expert applies to its designed grasp, applied to this one.
+        turn = quat_mul(upright_quat, grasp_quat * jnp.array([1.0, -1.0, -1.0, -1.0]))
+        live_upright = quat_mul(turn, quat)
+        duration, pause, left = self._draw_timing(k_time, phase, es.style.speed,
                                                   MAX_PAUSES_S / self.dt)
         es = es._replace(
-            phase=jnp.int32(P["approach"]), t_phase=jnp.int32(0), t=env_state.t,
+            phase=phase.astype(jnp.int32), t_phase=jnp.int32(0), t=env_state.t,
             duration=duration, pause=pause, pause_left=jnp.asarray(left, jnp.float32),
             start_pos=pos, start_quat=quat, start_rail=rail, start_grip=grip,
             cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=grip,
-            q_arm=env_state.data.qpos[facts.arm_qpos], neck_sign=sx, grasp_quat=grasp_quat,
-            upright_quat=upright_quat, pick_pos=centre)
-        upright = axis[2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
-        return es, ~self.holds_bottle(env_state) & ~upright
+            q_arm=env_state.data.qpos[facts.arm_qpos], neck_sign=sx,
+            grasp_quat=jnp.where(held, quat, grasp_quat),
+            upright_quat=jnp.where(held & upright, quat,
+                                   jnp.where(held, live_upright, upright_quat)),
+            pick_pos=centre)
+        return es, held | ~upright
 
     # -- per-phase targets ----------------------------------------------------------------------
     def _targets(self, es: ExpertState, env_state):

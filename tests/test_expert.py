@@ -167,27 +167,38 @@ def test_tip_clearance_keeps_the_open_fingertips_off_the_board(env):
 
 
 def test_the_expert_takes_over_mid_episode_and_still_finishes(env, bot, fixed_layouts):
-    """DAgger's labeller (Expert.resume): a fresh expert taking over from a state some other
-    controller left (here: another expert, 40 steps into its approach, with a different style)
-    plans from the live hand pose and still completes the task; where the bottle stands upright
-    it declines."""
+    """DAgger's labeller (Expert.resume): every SEG control steps a fresh expert of another
+    style takes over from the state the last one left (approaching, with the bottle between
+    open pads, in a closed hand, upright in the hand...), planning from the live hand pose and
+    grasp; the chain still completes the task on every layout, and where the bottle stands
+    released it declines."""
+    SEG = 120  # one compiled branch length serves every segment
     keys = collect.episode_keys_for(321, 0, B)
     starts = jax.jit(jax.vmap(env.reset))(jax.vmap(lambda k: collect.episode_keys(k)[0])(keys),
                                           fixed_layouts)
-    _, able, mid = collect.run_branches(env, bot, keys, starts, starts, 40, final_state=True)
-    assert np.asarray(able).all()
-    assert np.asarray(mid.t).tolist() == [40] * B
-    steps = bot.max_steps + collect.TAIL_STEPS
-    other = collect.episode_keys_for(654, 0, B)
-    traj, able, end = collect.run_branches(env, bot, other, mid, starts, steps, final_state=True)
-    traj = jax.device_get(traj)
-    assert np.asarray(able).all() and not np.asarray(traj.diverged).any()
-    np.testing.assert_array_equal(np.asarray(traj.final_stage), [4] * B)
-    phase = np.asarray(traj.phase)
-    assert (phase[:, 0] == ex.P["approach"]).all()  # it starts from the approach, as a regrasp
-    # The first command continues from where the hand was: no jump in the arm's targets.
+    state, done, chosen = starts, np.zeros(B, bool), []
     arm = list(env.facts.arm_qpos)
-    first = np.asarray(traj.action)[:, 0, 2:9]
-    np.testing.assert_allclose(first, np.asarray(mid.data.qpos)[:, arm], atol=0.05)
-    declined = jax.vmap(lambda s, s0: bot.resume(s, jax.random.PRNGKey(0), s0)[1])(end, starts)
-    assert not np.asarray(declined).any()  # the bottle stands upright on the shelf
+    for seg in range(7):
+        traj, able, state_next = collect.run_branches(
+            env, bot, collect.episode_keys_for(1000 + seg, 0, B), state, starts, SEG,
+            final_state=True)
+        traj = jax.device_get(traj)
+        live = ~done
+        assert np.asarray(able)[live].all(), (seg, np.asarray(able))
+        assert not np.asarray(traj.diverged).any()
+        chosen += [ex.PHASES[k] for k in np.asarray(traj.phase)[live, 0]]
+        # Its first command continues from where the arm was: no jump in the targets.
+        np.testing.assert_allclose(np.asarray(traj.action)[live, 0, 2:9],
+                                   np.asarray(state.data.qpos)[live][:, arm], atol=0.05)
+        done |= np.asarray(traj.final_stage) == 4
+        state = state_next
+        if done.all():
+            break
+    assert done.all(), (np.asarray(traj.final_stage), chosen)
+    assert chosen[:B] == ["approach"] * B  # at the start: a fresh approach
+    assert {"close", "lift", "place"} & set(chosen), chosen  # it took over in the hand too
+    # Where the bottle now stands released, it only backs off (hand still around the bottle)
+    # or declines (hand away): it never grasps a placed bottle again.
+    es, able = jax.vmap(lambda s, s0: bot.resume(s, jax.random.PRNGKey(0), s0))(state, starts)
+    phase = np.asarray(es.phase)
+    assert all(ex.PHASES[k] == "backoff" for k in phase[np.asarray(able)]), phase
