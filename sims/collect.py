@@ -82,14 +82,18 @@ def _episode(env, bot, key, layout, steps: int):
     return _expert_scan(env, bot, s, es, k_steps, steps)
 
 
-def _expert_scan(env, bot, s, es, k_steps, steps: int, final_state: bool = False):
-    """The expert acting for `steps` control steps from (env state s, expert state es)."""
+def _expert_scan(env, bot, s, es, k_steps, steps: int, final_state: bool = False,
+                 hold=None):
+    """The expert acting for `steps` control steps from (env state s, expert state es); with
+    `hold` = (flag, targets), a flagged world holds those joint targets instead."""
 
     def body(carry, t):
         s, es = carry
         obs_state = env.joint_state(s)
         ft = s.data.sensordata[env.ft_ids]
         action, es = bot.step(es, s, jax.random.fold_in(k_steps, t))
+        if hold is not None:
+            action = jnp.where(hold[0], hold[1], action)
         s2 = env.step(s, action)
         rec = (obs_state, ft, action, s.data.qpos, es.phase, s2.score.stage, bot.done(es))
         return (s2, es), rec
@@ -126,7 +130,8 @@ def run_episodes(env, bot, keys: jax.Array, layout, steps: int) -> Trajectory:
 def _branch(env, bot, key, state, start, steps: int):
     k_init, k_steps = jax.random.split(key)
     es, able = bot.resume(state, k_init, start)
-    rec, diverged, final, end = _expert_scan(env, bot, state, es, k_steps, steps, True)
+    rec, diverged, final, end = _expert_scan(env, bot, state, es, k_steps, steps, True,
+                                             hold=(~able, env.joint_state(state)))
     return rec, diverged, final, able, end
 
 
@@ -134,8 +139,8 @@ def run_branches(env, bot, keys: jax.Array, states, start_states, steps: int,
                  final_state: bool = False):
     """The expert taking over at each of `states` (env States, batched; `start_states` the
     states their episodes began at) for `steps` control steps (`Expert.resume`): (Trajectory,
-    able (B,) bool -- False where it could not take over; those rows are not labels), and the
-    env States it left if `final_state`."""
+    able (B,) bool -- False where it declined, and that world held its joints still instead;
+    those rows are not labels), and the env States it left if `final_state`."""
     fn = _ROLLOUTS.get(("branch", id(env), id(bot), steps))
     if fn is None:
         fn = jax.jit(jax.vmap(lambda k, s, s0: _branch(env, bot, k, s, s0, steps)))
