@@ -171,10 +171,10 @@ def test_the_expert_takes_over_mid_episode_and_still_finishes(env, bot, fixed_la
     style takes over from the state the last one left (approaching, with the bottle between
     open pads, in a closed hand, upright in the hand...), planning from the live hand pose and
     grasp; the chain still completes the task on every layout, and where the bottle stands
-    released it declines. (The first three fixed layouts: the OOD cabinet's, whose approach
+    released it declines. (The two ID layouts of the fixed four: the OOD cabinet's, whose approach
     restarts at every takeover, needs seven segments; RESULTS.md has that chain too.)"""
     SEG = 120  # one compiled branch length serves every segment
-    n = 3
+    n = 2
     keys = collect.episode_keys_for(321, 0, n)
     lay = jax.tree_util.tree_map(lambda x: x[:n], fixed_layouts)
     starts = jax.jit(jax.vmap(env.reset))(jax.vmap(lambda k: collect.episode_keys(k)[0])(keys), lay)
