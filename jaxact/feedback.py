@@ -474,23 +474,27 @@ def dagger_branches(env, policy_dir: str, cfg: FeedbackConfig, layouts, probe_ke
     at = branch_points(steps, cfg.dagger_points)
     uniq = np.unique(targets)
     n = cfg.batch
-    visited: dict[int, Any] = {}  # layout -> (states at the points (P, ...), start state, ok (P,))
     bot = collect.expert_for(env)
     reset = jax.jit(jax.vmap(env.reset))
     resume_ok = jax.jit(jax.vmap(jax.vmap(lambda s, s0: bot.resume(s, jax.random.PRNGKey(0), s0)[1],
                                           in_axes=(0, None)), in_axes=(1, 0)))
+    snaps_b, starts_b, usable_b = [], [], []  # per batch of layouts, padding cut off
     for b in range(0, uniq.size, n):
         idx = uniq[b:b + n]
         pad = np.concatenate([idx, np.repeat(idx[-1:], n - idx.size)])
         lay, keys = _take(layouts, pad), probe_keys[pad]
         ep, snaps = rollout.run_with_snapshots(pol, env, lay, None, at, steps=steps, keys=keys)
         starts = reset(keys, lay)
-        able = np.asarray(resume_ok(snaps, starts))  # (n, P)
         live = np.asarray(ep.steps)[:, None] > np.asarray(at)[None, :]
-        for i, t in enumerate(idx):
-            visited[int(t)] = (jax.tree_util.tree_map(lambda x: x[:, i], snaps),
-                               _take(starts, i), able[i] & live[i])
-    which = assign_branches(targets, {t: v[2] for t, v in visited.items()}, key_seed)
+        usable_b.append((np.asarray(resume_ok(snaps, starts)) & live)[:idx.size])  # (layouts, P)
+        snaps_b.append(jax.tree_util.tree_map(lambda x: x[:, :idx.size], snaps))
+        starts_b.append(jax.tree_util.tree_map(lambda x: x[:idx.size], starts))
+    # The visited states of every drawn layout: (P, U, ...), their episodes' starts (U, ...).
+    snaps_all = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, 1), *snaps_b)
+    starts_all = jax.tree_util.tree_map(lambda *x: jnp.concatenate(x, 0), *starts_b)
+    usable = np.concatenate(usable_b)
+    row = {int(t): i for i, t in enumerate(uniq)}
+    which = assign_branches(targets, {int(t): usable[i] for i, t in enumerate(uniq)}, key_seed)
     failed = [j for j, w in enumerate(which) if w is None]
     draws = [j for j, w in enumerate(which) if w is not None]
     render = jax.jit(collect.render_fn(tuple(image_shape), cameras)) if image_shape else None
@@ -499,10 +503,10 @@ def dagger_branches(env, policy_dir: str, cfg: FeedbackConfig, layouts, probe_ke
     for b in range(0, len(draws), cfg.expert_batch):
         chunk = draws[b:b + cfg.expert_batch]
         chunk_p = chunk + [chunk[-1]] * (cfg.expert_batch - len(chunk))
-        pick = [(visited[int(targets[j])], which[j]) for j in chunk_p]
-        states = jax.tree_util.tree_map(lambda *x: jnp.stack(x),
-                                        *[_take(v[0], w) for v, w in pick])
-        starts = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[v[1] for v, _ in pick])
+        u = np.asarray([row[int(targets[j])] for j in chunk_p])
+        w = np.asarray([which[j] for j in chunk_p])
+        states = jax.tree_util.tree_map(lambda x: x[w, u], snaps_all)
+        starts = _take(starts_all, u)
         keys = jnp.stack([jax.random.fold_in(base, j) for j in chunk_p])
         traj, _ = collect.run_branches(env, bot, keys, states, starts, horizon)
         traj = jax.device_get(traj)

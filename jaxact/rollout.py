@@ -120,7 +120,7 @@ def _episodes(env, states, track: _Track, clamps, traj) -> Episodes:
     from sims import scoring  # the rubric's bottle frame and tilt threshold
 
     axis = jax.vmap(lambda s: scoring.bottle_frame(env.facts, s.data)[1])(states)
-    upright = axis[:, 2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
+    upright = scoring.is_upright(axis)
     return Episodes(
         score=stage.astype(jnp.int32), success=stage >= STAGES, stage_step=track.stage_step,
         steps=track.steps, upright_at_end=upright & ~states.diverged,
@@ -242,6 +242,23 @@ def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Seq
     into videos with `env.render_qpos`); `keys` overrides the reset keys (N, 2); `params`
     another checkpoint's params for the same configuration (no recompilation).
     """
+    return _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, keys, flat,
+                   params, None)
+
+
+def run_with_snapshots(policy: Policy, env, layouts, rng, at: Sequence[int],
+                       steps: int | None = None, latency_steps: int = 0, keys=None):
+    """`run`, also keeping every world's whole env State after each control step in `at`:
+    (Episodes, States stacked (len(at), N, ...)) -- the states a policy visited, to branch the
+    simulation from (DAgger). A world that had ended before step a has its final state there
+    (`Episodes.steps` <= a tells which)."""
+    return _launch(policy, env, layouts, rng, steps, (), latency_steps, True, keys, False, None,
+                   tuple(int(a) for a in at))
+
+
+def _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, keys, flat,
+            params, snapshots: tuple[int, ...] | None):
+    """The checks and the call shared by `run` and `run_with_snapshots` (snapshots None)."""
     n = int(jax.tree_util.tree_leaves(layouts)[0].shape[0])
     steps = env.episode_length if steps is None else int(steps)
     if steps < 1:
@@ -252,28 +269,15 @@ def run(policy: Policy, env, layouts, rng, steps: int | None = None, record: Seq
         raise ValueError(f"rollout: record indices {bad} out of range for {n} worlds")
     if latency_steps < 0:
         raise ValueError(f"rollout: latency_steps must be >= 0, got {latency_steps}")
-    keys = reset_keys(rng, n) if keys is None else keys
-    fn = _build(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat))
-    keys, layouts = _shard((keys, layouts), n)
-    return fn(policy.params if params is None else params, keys, layouts)
-
-
-def run_with_snapshots(policy: Policy, env, layouts, rng, at: Sequence[int],
-                       steps: int | None = None, latency_steps: int = 0, keys=None):
-    """`run`, also keeping every world's whole env State after each control step in `at`:
-    (Episodes, States stacked (len(at), N, ...)) -- the states a policy visited, to branch the
-    simulation from (DAgger). A world that had ended before step a has its final state there
-    (`Episodes.steps` <= a tells which)."""
-    n = int(jax.tree_util.tree_leaves(layouts)[0].shape[0])
-    steps = env.episode_length if steps is None else int(steps)
-    at = tuple(int(a) for a in at)
-    if not at or any(not 1 <= a <= steps for a in at) or len(set(at)) != len(at):
-        raise ValueError(f"rollout: snapshot steps {list(at)} must be distinct and in "
+    if snapshots is not None and (not snapshots or len(set(snapshots)) != len(snapshots)
+                                  or any(not 1 <= a <= steps for a in snapshots)):
+        raise ValueError(f"rollout: snapshot steps {list(snapshots)} must be distinct and in "
                          f"[1, {steps}]")
     keys = reset_keys(rng, n) if keys is None else keys
-    fn = _build(policy.core, env, steps, (), int(latency_steps), True, False, at)
+    fn = _build(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat),
+                snapshots or ())
     keys, layouts = _shard((keys, layouts), n)
-    return fn(policy.params, keys, layouts)
+    return fn(policy.params if params is None else params, keys, layouts)
 
 
 @functools.lru_cache(maxsize=8)

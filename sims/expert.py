@@ -369,9 +369,8 @@ class Expert:
         rail = env_state.data.qpos[facts.rail_qpos]
         grip = env_state.data.qpos[facts.gripper_qpos]
         held = self.holds_bottle(env_state)
-        upright = axis[2] > np.cos(np.radians(scoring.UPRIGHT_DEG))
-        radius = layouts.bottle_radius(env_state.layout.bottle_type)
-        closed = 2.0 * grip < 2.0 * radius + 2.0 * scoring.PAD_CONTACT_TOL
+        upright = scoring.is_upright(axis)
+        closed = scoring.pads_closed(2.0 * grip, layouts.bottle_radius(env_state.layout.bottle_type))
         phase = jnp.where(~held, P["approach"],
                           jnp.where(upright, jnp.where(closed, P["place"], P["backoff"]),
                                     jnp.where(closed, P["lift"], P["close"])))

@@ -69,6 +69,16 @@ def bottle_frame(facts: TaskFacts, data):
     return data.xpos[b], data.xmat[b][:, 2]
 
 
+def is_upright(axis: jax.Array) -> jax.Array:
+    """The bottle's axis (neck up, last dim xyz) within UPRIGHT_DEG of vertical."""
+    return axis[..., 2] > np.cos(np.radians(UPRIGHT_DEG))
+
+
+def pads_closed(gap: jax.Array, radius: jax.Array) -> jax.Array:
+    """The pads (`gap` apart) are no wider than the bottle, within the contact tolerance."""
+    return gap < 2 * radius + 2 * PAD_CONTACT_TOL
+
+
 def stage_flags(facts: TaskFacts, data, layout) -> StageFlags:
     """The instantaneous conditions behind the rubric, from a (single-world) MJX state."""
     half_h = layouts.bottle_half_height(layout.bottle_type)
@@ -90,14 +100,14 @@ def stage_flags(facts: TaskFacts, data, layout) -> StageFlags:
                         & (jnp.abs(along) < half_h))
         sides.append(radial)
     opposite = (sides[0] @ sides[1]) < 0
-    closed_on = touching[0] & touching[1] & opposite & (gap < 2 * radius + 2 * PAD_CONTACT_TOL)
+    closed_on = touching[0] & touching[1] & opposite & pads_closed(gap, radius)
 
     # Lowest point of the bottle (a cylinder): the bottom rim point lowest in z.
     horiz = jnp.sqrt(jnp.maximum(1.0 - axis[2] ** 2, 0.0))
     lowest = jnp.minimum(centre[2] - half_h * axis[2], centre[2] + half_h * axis[2]) - radius * horiz
     lifted = lowest > top + LIFT_CLEARANCE
 
-    upright = axis[2] > np.cos(np.radians(UPRIGHT_DEG))
+    upright = is_upright(axis)
     bottom = centre - half_h * axis
     x_c = layouts.cabinet_x(layout.environment, layout.cabinet)
     y0 = layouts.rail_distance(layout.environment)

@@ -106,6 +106,12 @@ def augment_image(img, key, cfg: AugmentConfig):
     return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
 
 
+def share_keys(key, total: int, first: int, count: int):
+    """The keys of rows first..first+count-1 of split(key, total), so that a process building
+    only its share of a batch draws what those rows draw in the whole batch."""
+    return jax.random.split(key, total)[first:first + count]
+
+
 def augment_images(images, key, cfg: AugmentConfig | None, rows: tuple[int, int] | None = None):
     """(..., H, W, 3) uint8 -> same shape, every leading index augmented independently.
 
@@ -118,6 +124,6 @@ def augment_images(images, key, cfg: AugmentConfig | None, rows: tuple[int, int]
     flat = images.reshape(-1, *images.shape[-3:])
     first, total = rows if rows is not None else (0, lead[0] if lead else 1)
     per_row = flat.shape[0] // max(lead[0], 1) if lead else 1
-    keys = jax.random.split(key, total * per_row)[first * per_row: first * per_row + flat.shape[0]]
+    keys = share_keys(key, total * per_row, first * per_row, flat.shape[0])
     out = jax.vmap(lambda im, k: augment_image(im, k, cfg))(flat, keys)
     return out.reshape(*lead, *images.shape[-3:])

@@ -36,7 +36,7 @@ from jaxact.datasets import statistics
 from jaxact.datasets import validate as V
 from jaxact.datasets.format import Dataset
 from jaxact.datasets.gather import HostGather, render_image_shape
-from jaxact.datasets.image_augment import AugmentConfig, augment_images
+from jaxact.datasets.image_augment import AugmentConfig, augment_images, share_keys
 from jaxact.datasets.sampling import SPLIT_RULE, FrameSampler, split_episodes  # noqa: F401
 from jaxact.datasets.statistics import STATS_KEYS, stats_from_meta  # noqa: F401
 
@@ -56,7 +56,7 @@ def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
     if s0_noise:
         first, total = rows
         rails = list(chain.spec.rail_dims)
-        keys = jax.random.split(jax.random.fold_in(key, 2), total)[first:first + s.shape[0]]
+        keys = share_keys(jax.random.fold_in(key, 2), total, first, s.shape[0])
         noise = jax.vmap(lambda k: jax.random.normal(k, (len(rails),)))(keys)
         s0_enc = s0.at[:, rails].add(s0_noise * noise)
     out = {
