@@ -46,8 +46,11 @@ SPLITS = ("id", "ood")
 class EvalConfig:
     checkpoint: str = _f("runs/quickstart", "run (or checkpoints/<step>) directory to evaluate")
     step: int = _f(-1, "checkpoint step (-1: the newest intact one)")
-    split: str = _f("all", "which layouts", choices=("id", "ood", "all"))
-    episodes: int = _f(32, "episodes per split (--grid random)")
+    split: str = _f("all", "which layouts: in distribution, out of it, both, or the "
+                    "checkpoint's own training demonstrations (their layouts and start poses: "
+                    "can the policy redo what it was shown?)", choices=("id", "ood", "all", "train"))
+    episodes: int = _f(32, "episodes per split (--grid random; --split train: at most this many "
+                       "training demonstrations)")
     grid: str = _f("random", "independent random layouts, or the paper-style grid (36 X slots x "
                    "levels)", choices=("random", "paper"))
     ood: str = _f("all", "OOD factor: unseen levels, the unseen cabinet, the unseen bottle, or "
@@ -101,6 +104,10 @@ def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
     p = OneLineParser(prog="python -m jaxact.evaluate", description=__doc__.split("\n\n")[0])
     add_dataclass_flags(p, EvalConfig, EvalConfig(), "default")
     given = vars(p.parse_args(argv))  # only the flags given (the rest are EvalConfig's defaults)
+    if given.get("split") == "train" and (given.get("grid") == "paper" or "environment" in given
+                                          or given.get("ood", "all") != "all"):
+        raise ValueError("--split train: the layouts are the training demonstrations' own "
+                         "(--grid, --environment and --ood do not apply)")
     if given.get("grid") == "paper" and "episodes" in given:
         raise ValueError(f"--episodes {given['episodes']} applies to --grid random only (the "
                          "paper grid has its own layouts per split)")
@@ -110,8 +117,9 @@ def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
 def check_before_writing(cfg: EvalConfig) -> None:
     """What evaluate() would find wrong only after it has written into --out (or after it has
     built the simulator): a --out that is a file, a run given twice, a --latency-steps the
-    policies' chunks cannot hold. Reads the checkpoints' metadata only."""
-    from jaxact import checkpoint, policy as policy_lib
+    policies' chunks cannot hold, a --split train whose dataset records no layouts. Reads the
+    checkpoints' metadata (and that dataset's) only."""
+    from jaxact import policy as policy_lib
 
     if cfg.out and Path(cfg.out).exists() and not Path(cfg.out).is_dir():
         raise ValueError(f"--out {cfg.out}: exists and is not a directory")
@@ -126,30 +134,43 @@ def check_before_writing(cfg: EvalConfig) -> None:
     if repeated:
         raise ValueError(f"--compare: {repeated} given more than once (with --checkpoint): "
                          "each run is evaluated once")
-    if cfg.latency_steps:
-        for (path, _), (run, step) in zip(runs, resolved):
-            if not (run / "checkpoints").is_dir():
-                continue  # policy.load reports it
-            ck = checkpoint.Checkpointer(run)
-            try:
-                steps = ck.steps()
-                meta = ck.read_meta(step if step is not None else steps[-1]) if steps else None
-            except Exception:  # noqa: BLE001 — unreadable: policy.load reports it
-                meta = None
-            finally:
-                ck.close()
-            chunk = (meta or {}).get("act_config", {}).get("chunk")
-            if chunk is not None and cfg.latency_steps >= int(chunk):
-                raise ValueError(f"--latency-steps {cfg.latency_steps} must be < the chunk length "
-                                 f"{chunk} of {path} (a query's result must arrive before its "
-                                 "chunk has been used up)")
+    for i, ((path, _), (run, step)) in enumerate(zip(runs, resolved)):
+        if not (cfg.latency_steps or (cfg.split == "train" and i == 0)):
+            continue
+        meta = _read_meta(run, step)
+        if meta is None:
+            continue  # policy.load reports it
+        chunk = meta.get("act_config", {}).get("chunk")
+        if cfg.latency_steps and chunk is not None and cfg.latency_steps >= int(chunk):
+            raise ValueError(f"--latency-steps {cfg.latency_steps} must be < the chunk length "
+                             f"{chunk} of {path} (a query's result must arrive before its "
+                             "chunk has been used up)")
+        if cfg.split == "train" and i == 0:
+            _training_demonstrations(meta, lambda *a: None, "--split train")
+
+
+def _read_meta(run: Path, step: int | None) -> dict | None:
+    """A run's checkpoint metadata (its newest step unless `step`), None where unreadable."""
+    from jaxact import checkpoint
+
+    if not (run / "checkpoints").is_dir():
+        return None
+    ck = checkpoint.Checkpointer(run)
+    try:
+        steps = ck.steps()
+        return ck.read_meta(step if step is not None else steps[-1]) if steps else None
+    except Exception:  # noqa: BLE001 — unreadable: policy.load reports it
+        return None
+    finally:
+        ck.close()
 
 
 # ------------------------------------------------------------------------------- layouts
 
 def layout_sets(env, cfg: EvalConfig) -> dict[str, Any]:
-    """{split: batched Layout} for the configured splits (and the sweep)."""
-    splits = SPLITS if cfg.split == "all" else (cfg.split,)
+    """{split: batched Layout} for the configured splits (and the sweep); --split train's layouts
+    come from the checkpoint (`training_layouts`)."""
+    splits = {"all": SPLITS, "train": ()}.get(cfg.split, (cfg.split,))
     out = {}
     for i, split in enumerate(splits):
         if cfg.grid == "random":
@@ -308,38 +329,79 @@ def _open_loop_fn(env, cfg: EvalConfig, steps: int, demos: dict | None = None):
     return fn
 
 
-def load_demonstrations(pol, log) -> dict:
-    """The training demonstrations of `pol`'s checkpoint (its dataset, its training episodes):
-    layouts, action plans padded with their last target, first states."""
+def _training_demonstrations(meta: dict, log, what: str):
+    """(dataset, episode ids): the whole demonstrations among a checkpoint's training episodes
+    (`meta`: its metadata), which must record their simulator layouts."""
     import jaxact.datasets as jd
     from sims import collect
 
-    path = pol.meta["config"]["dataset"]
+    path = meta["config"]["dataset"]
+    if not Path(path).exists():
+        raise ValueError(f"{what}: the checkpoint's dataset {path} does not exist (its training "
+                         "demonstrations are the layouts)")
     ds = jd.open_dataset(path)
     want = {"layout_" + f for f in collect.LAYOUT_FIELDS}
     if not want <= set(ds.sim_episode_keys):
-        raise ValueError(f"--replay: {path} records no simulator layouts (sim_episode keys "
+        raise ValueError(f"{what}: {path} records no simulator layouts (sim_episode keys "
                          f"{sorted(ds.sim_episode_keys)}, expected {sorted(want)})")
-    ids = np.asarray(pol.meta["data"].get("episodes", range(ds.num_episodes)), np.int64)
+    ids = np.asarray(meta["data"].get("episodes", range(ds.num_episodes)), np.int64)
     # A branch that continues another episode (an "origin" of its own) is a few steps from a
-    # visited state, not a demonstration to replay from the start.
+    # visited state, not a demonstration from the start.
     branches = {int(i) for i in ids if "origin" in ds.meta["episodes"][int(i)]}
     ids = np.asarray([i for i in ids if int(i) not in branches], np.int64)
     if branches:
-        log(f"--replay: {len(branches)} branch episodes (they start mid-episode) left out")
+        log(f"{what}: {len(branches)} branch episodes (they start mid-episode) left out")
     if ids.size == 0:
-        raise ValueError(f"--replay: {path} has no whole demonstrations among the training "
+        raise ValueError(f"{what}: {path} has no whole demonstrations among the training "
                          f"episodes")
+    return ds, ids
+
+
+def load_demonstrations(pol, log) -> dict:
+    """The training demonstrations of `pol`'s checkpoint (its dataset, its training episodes):
+    layouts, action plans padded with their last target, first states."""
+    from sims import collect
+
+    ds, ids = _training_demonstrations(pol.meta, log, "--replay")
     eps = [ds.episode(int(i)) for i in ids]
     t_max = max(len(e["action"]) for e in eps)
     plans = np.stack([np.concatenate([e["action"], np.repeat(e["action"][-1:],
                                                              t_max - len(e["action"]), 0)])
                       for e in eps]).astype(np.float32)
-    lay = {k[len("layout_"):]: np.stack([np.asarray(e["sim_episode"][k]) for e in eps])
-           for k in want}
-    log(f"--replay: {len(eps)} training demonstrations of {path} (up to {t_max} steps)")
+    lay = {f: np.stack([np.asarray(e["sim_episode"]["layout_" + f]) for e in eps])
+           for f in collect.LAYOUT_FIELDS}
+    log(f"--replay: {len(eps)} training demonstrations of {ds.root} (up to {t_max} steps)")
     return {"layouts": lay, "plans": plans,
             "state0": np.stack([e["state"][0] for e in eps]).astype(np.float32)}
+
+
+def training_layouts(pol, n: int, log):
+    """(batched Layout, reset keys) of the first `n` whole training demonstrations of `pol`'s
+    checkpoint: each world starts as its demonstration did (same layout; for sims.collect's
+    episodes the same reset key, hence the same arm pose)."""
+    import jax
+    import jax.numpy as jnp
+
+    from sims import collect
+
+    ds, ids = _training_demonstrations(pol.meta, log, "--split train")
+    ids = ids[:n]
+    layouts = collect.layout_from_arrays(
+        {"layout_" + f: ds.sim_episode["layout_" + f].take(ids) for f in collect.LAYOUT_FIELDS})
+    keys, unknown = [], 0
+    for i in ids:
+        m = ds.episode_meta(int(i))
+        # sims.collect's episodes: episode `episode_key` of `seed` (jaxact.feedback draws its
+        # demonstrations' keys another way and marks them "feedback").
+        if "seed" in m and "episode_key" in m and "feedback" not in m:
+            key = collect.episode_keys_for(int(m["seed"]), int(m["episode_key"]), 1)[0]
+            keys.append(collect.episode_keys(key)[0])
+        else:  # recorded elsewhere: the layout is known, the start pose's noise is not
+            unknown += 1
+            keys.append(jax.random.fold_in(jax.random.PRNGKey(0), int(i)))
+    log(f"--split train: {len(ids)} training demonstrations of {ds.root}"
+        + (f" ({unknown} without a recorded reset key: fresh start noise)" if unknown else ""))
+    return layouts, jnp.stack(keys)
 
 
 # Public names for the top layer's other users (jaxact.feedback scores its probe layouts with
@@ -643,6 +705,9 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     base = jax.random.PRNGKey(cfg.seed)
     keys = {s: rollout.reset_keys(jax.random.fold_in(base, i), _count(l))
             for i, (s, l) in enumerate(sets.items())}
+    if cfg.split == "train":
+        train = training_layouts(policies[0], cfg.episodes, log)
+        sets, keys = {"train": train[0], **sets}, {"train": train[1], **keys}
     labels = [_label(p, i) for i, p in enumerate(policies)]
     if len(set(labels)) < len(labels):  # e.g. two runs' train/ directories at the same step
         labels = [f"{lab} [{i}]" for i, lab in enumerate(labels)]

@@ -247,3 +247,37 @@ def test_open_loop_references_replay_a_demo_and_hold_the_floor(expert_demo):
     t_end = int(out.steps[1])
     target = actions[min(t_end, len(actions)) - 1, 0] + 0.04
     assert abs(out.final_qpos[1][rail_x] - target) < 0.01
+
+
+def test_split_train_starts_each_world_as_its_demonstration_did(expert_demo, tmp_path):
+    """--split train's worlds: a sims.collect episode's own layout and reset key (the reset
+    reproduces its recorded first state); an episode jaxact.feedback added keeps its layout but
+    gets fresh start noise (its keys are drawn another way); a branch episode is left out."""
+    import types
+
+    import sims
+    from sims import collect
+
+    import jaxact.datasets as jd
+    from jaxact.spec import GHOST
+
+    ep, layout, k_reset = expert_demo
+    fed = {**ep, "meta": {**ep["meta"], "feedback": {"round": 1}}}
+    branch = {**ep, "origin": {"state": np.asarray(ep["state"][0]), "ft": np.zeros(6, np.float32)}}
+    jd.write_dataset(tmp_path / "ds", [ep, fed, branch], GHOST, source=collect.SOURCE)
+    meta = {"config": {"dataset": str(tmp_path / "ds")}, "data": {"episodes": [2, 1, 0]}}
+    logged = []
+    lay, keys = evaluate.training_layouts(types.SimpleNamespace(meta=meta), 5, logged.append)
+    assert keys.shape == (2, 2) and evaluate._count(lay) == 2  # episodes 1 and 0, in that order
+    for f in lay._fields:
+        np.testing.assert_array_equal(np.asarray(getattr(lay, f))[1], np.asarray(getattr(layout, f)))
+        np.testing.assert_array_equal(np.asarray(getattr(lay, f))[0], np.asarray(getattr(layout, f)))
+    np.testing.assert_array_equal(np.asarray(keys[1]), np.asarray(k_reset))
+    assert not np.array_equal(np.asarray(keys[0]), np.asarray(k_reset))
+    env = sims.make("bottle_recovery", image_size=None)
+    first = np.asarray(env.joint_state(jax.jit(env.reset)(keys[1], layout)))
+    np.testing.assert_allclose(first, np.asarray(ep["state"][0]), atol=1e-6)
+    assert any("1 branch episodes" in m for m in logged)
+    assert any("1 without a recorded reset key" in m for m in logged)
+    one, _ = evaluate.training_layouts(types.SimpleNamespace(meta=meta), 1, logged.append)
+    assert evaluate._count(one) == 1
