@@ -44,6 +44,11 @@ from jaxact.encodings import default_xp
 
 DEFAULT_ENSEMBLE_M = 0.01  # the original ACT's exp(-m i)
 DEFAULT_ENVELOPE_MARGIN = 1.5
+# A clamp is counted (a "dangerous movement") only where it moved a joint's target by more than
+# this fraction of the joint's envelope distance. Smaller corrections are a regression's
+# overshoot at a limit the demonstrations command exactly (the gripper's 0 and 0.045 m: the
+# quickstart policy overshoots them by 0.2-1.2 mm on most steps); the clamp still applies.
+CLAMP_COUNT_FRACTION = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,7 +142,8 @@ def envelope_distance(max_abs_delta, margin: float = DEFAULT_ENVELOPE_MARGIN,
 
 
 def clamp(target, state, envelope: Mapping[str, Any], xp=None):
-    """(clamped target, per-joint bool: was it changed). Limits win over the distance."""
+    """(clamped target, per-joint bool: was it moved by more than CLAMP_COUNT_FRACTION of the
+    joint's envelope distance). Limits win over the distance."""
     xp = xp or default_xp()
     lower, upper = xp.asarray(envelope["lower"]), xp.asarray(envelope["upper"])
     d = xp.asarray(envelope["max_delta"])
@@ -148,7 +154,7 @@ def clamp(target, state, envelope: Mapping[str, Any], xp=None):
     lo = xp.minimum(lo, upper)
     hi = xp.maximum(hi, lower)
     out = xp.minimum(xp.maximum(target, lo), hi)
-    return out, out != target
+    return out, xp.abs(out - target) > CLAMP_COUNT_FRACTION * d
 
 
 def init_carry(state0, ft0, chunk: int, xp=None) -> dict:

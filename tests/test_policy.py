@@ -138,6 +138,8 @@ def test_chunk_k_runs_k_actions_open_loop_then_requeries():
        st.lists(st.floats(-5, 5, width=32), min_size=6, max_size=6),
        st.lists(st.floats(0.0625, 3, width=32), min_size=3, max_size=3))
 def test_envelope_never_lets_a_target_past_a_limit(target, state, bounds, max_delta):
+    """Limits and distance hold; a clamp is counted only where it moved the target noticeably
+    (an overshoot of a limit by a hair is clamped but not counted)."""
     lo = np.minimum(bounds[:3], bounds[3:])
     hi = np.maximum(bounds[:3], bounds[3:])
     env = execution.Envelope(lo, hi, max_delta)
@@ -147,7 +149,11 @@ def test_envelope_never_lets_a_target_past_a_limit(target, state, bounds, max_de
     inside = (state >= env.lower) & (state <= env.upper)
     # within the limits, never further from the measured state than max_delta
     assert np.all(np.abs(out - state)[inside] <= env.max_delta[inside] * (1 + 1e-6) + 1e-6)
-    assert np.array_equal(clamped, out != target)
+    # counted where the envelope moved the target by more than 5% of the joint's distance
+    moved = np.abs(out.astype(np.float64) - target)
+    assert np.all(clamped <= (out != target))
+    assert np.all(clamped[moved > 0.051 * env.max_delta])
+    assert not np.any(clamped[moved < 0.049 * env.max_delta])
     # a target already inside the envelope passes unchanged
     ok = (target >= np.maximum(lo, state - env.max_delta)) & (target <= np.minimum(hi, state + env.max_delta))
     assert np.array_equal(out[ok], target[ok])
@@ -390,3 +396,17 @@ def test_policy_acts_on_the_simulator(eps_policy):
     assert targets.shape == (10,) and np.all(np.isfinite(targets))
     assert np.all(targets >= pol.envelope.lower) and np.all(targets <= pol.envelope.upper)
     assert np.all(np.abs(targets - obs["state"]) <= pol.envelope.max_delta + 1e-6)
+
+
+def test_a_hair_past_the_open_gripper_is_clamped_but_not_counted():
+    """The demonstrations command the gripper's limits exactly; a policy's 0.4 mm overshoot of
+    the open limit is clamped to it and not counted as a clamp; a joint's target 0.1 beyond
+    its envelope distance (0.5) is both."""
+    env = execution.Envelope([0.0, -1.0], [0.045, 1.0], [0.036, 0.5])
+    state = np.float32([0.0445, 0.0])
+    out, counted = env.clamp(np.float32([0.0454, 0.2]), state, np)
+    np.testing.assert_allclose(out, [0.045, 0.2])
+    assert not counted.any()
+    out, counted = env.clamp(np.float32([0.0445, 0.6]), state, np)
+    np.testing.assert_allclose(out, [0.0445, 0.5])
+    assert counted.tolist() == [False, True]
