@@ -12,7 +12,8 @@ evaluates the checkpoints named by `--eval-at` with `python -m jaxact.evaluate` 
 `--probe-episodes`), so one job measures success at several step counts (the pilot's question:
 how many steps does the task need). The last checkpoint — fixed in advance, never picked — is
 evaluated on `--episodes` independent layouts per split (ID and OOD, environment B, seed 0:
-the same layouts for every encoding and seed) in every `--final-exec` mode. The stage writes
+the same layouts for every encoding and seed) in every `--final-exec` mode, and with
+`--fit-probe N` on N of its own training demonstrations (fit or generalization?). The stage writes
 `<out>/<encoding>_s<seed>/stage.json` (JSON only: the figures, the checkpoint's hash, the
 timings) and is skipped when that file exists, so `run` resumes where it stopped. Everything
 runs in subprocesses with the JAX persistent compilation cache on, so the evaluator's
@@ -94,8 +95,9 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
               out: Path, references: bool) -> dict:
     cmd = [sys.executable, "-m", "jaxact.evaluate", "--checkpoint", str(train_dir),
            "--step", str(step), "--split", split, "--episodes", str(episodes),
-           "--batch", str(a.eval_batch), "--exec", exec_mode, "--seed", str(a.eval_seed),
-           "--environment", "B", "--out", str(out), "--no-progress"]
+           "--batch", str(a.eval_batch), "--exec", exec_mode, "--out", str(out), "--no-progress"]
+    if split != "train":  # --split train: the checkpoint's own demonstrations are the layouts
+        cmd += ["--seed", str(a.eval_seed), "--environment", "B"]
     # The references beside the first final evaluation: the expert (the ceiling), the floor
     # (hold the start pose) and the nearest demonstration replayed open-loop (needs cameras?).
     cmd += ["--expert", "--hold", "--replay"] if references else ["--no-expert"]
@@ -231,6 +233,12 @@ def stage(a) -> int:
             evals.append(_evaluate(a, train_dir, final, a.final_split, a.episodes, mode,
                                    sdir / f"final_{mode.replace(':', '')}",
                                    references=a.references and i == 0))
+        if a.fit_probe:
+            if deadline and time.time() > deadline - a.final_reserve_s:
+                _log("skip the fit probe (--split train): the deadline is near")
+            else:
+                evals.append(_evaluate(a, train_dir, final, "train", a.fit_probe,
+                                       a.final_exec[0], sdir / "final_train", references=False))
     ckmeta = {}
     if final is not None:
         from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
@@ -511,6 +519,11 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=2000, help="final evaluation, per split")
     p.add_argument("--final-split", default="all", choices=("id", "ood", "all"))
     p.add_argument("--final-exec", nargs="+", default=["chunk:10"])
+    p.add_argument("--fit-probe", type=int, default=0,
+                   help="after the final evaluations, also evaluate the last checkpoint on up to "
+                        "this many of its own training demonstrations (jaxact.evaluate --split "
+                        "train, the first --final-exec mode): does it fit its data, or fail to "
+                        "generalize? (0: off; skipped when the deadline is near)")
     p.add_argument("--eval-batch", type=int, default=1024)
     p.add_argument("--eval-seed", type=int, default=0, help="layouts of every evaluation")
     p.add_argument("--references", action=argparse.BooleanOptionalAction, default=True,
