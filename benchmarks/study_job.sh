@@ -21,6 +21,7 @@ d = pathlib.Path("/tmp/site/jaxact_checkout-0.dist-info"); d.mkdir(parents=True,
     f"[{g}]\n" + "".join(f"{k} = {v}\n" for k, v in m.items()) for g, m in eps.items()))
 EOF
 export PYTHONPATH="/tmp/site:$PWD" PYTHONUNBUFFERED=1
+python3 benchmarks/device_deps.py || exit 1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1; fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
