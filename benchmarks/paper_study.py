@@ -180,6 +180,10 @@ def stage(a) -> int:
     _log("train: " + " ".join(cmd[2:]))
     tlog = open(sdir / "train.log", "a")
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=tlog, stderr=subprocess.STDOUT)
+    # When the trainer really exited: the loop below may be inside a probe's evaluation then.
+    exited_at: list[float] = []
+    threading.Thread(target=lambda: (proc.wait(), exited_at.append(time.time())),
+                     daemon=True).start()
     probes = sorted({s for s in a.eval_at if 0 < s < a.steps})
     evals, pending = [], list(probes)
     cut = threading.Event()
@@ -216,8 +220,12 @@ def stage(a) -> int:
     if timer:
         timer.cancel()
     tlog.close()
-    train_wall = time.time() - t0
-    _log(f"train exited rc {rc} after {train_wall:.0f} s; checkpoints {sorted(_done_steps(train_dir))}")
+    seen = time.time()
+    train_wall = (exited_at[0] if exited_at else seen) - t0
+    _log(f"train exited rc {rc} after {train_wall:.0f} s"
+         + (f" (seen {seen - t0 - train_wall:.0f} s later: a probe was running)"
+            if seen - t0 - train_wall > 5 else "")
+         + f"; checkpoints {sorted(_done_steps(train_dir))}")
     if rc == 2 and not _done_steps(train_dir):  # the trainer refused its configuration
         lines = (sdir / "train.log").read_text().strip().splitlines()
         if made is not None:  # a refused run leaves nothing: remove what this stage made
