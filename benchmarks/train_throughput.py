@@ -298,7 +298,8 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
     batch = feed(host)
     peak = {"fp32": args.peak_fp32, "tf32": args.peak_tf32, "bf16": args.peak_bf16}[precision]
     head = {"variant": name, "precision": precision, "baseline": bool(args.baseline),
-            "paths": paths_of(act_cfg), "matmul_precision": act_cfg.matmul_precision}
+            "paths": paths_of(act_cfg), "matmul_precision": act_cfg.matmul_precision,
+            "global_batch": cfg.batch_size, "image": list(hw)}
     if args.flops_only:
         return {**head, **_flops_row(cfg, step_fn, state, batch, rng, feed, act_cfg)}
     if args.compile_only:  # the warm phase: fill the persistent compilation cache, run nothing
@@ -431,6 +432,12 @@ def main(argv=None) -> int:
                    help="also time backbone fwd, backbone fwd+bwd and model fwd+bwd on their own")
     p.add_argument("--variant", default=None,
                    help="only the variants whose name contains this (e.g. resnet18)")
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=None,
+                   help="one row per global batch size instead of each variant's own (how "
+                        "samples/s grows with the batch: a latency-bound step is nearly flat)")
+    p.add_argument("--image", type=int, default=None,
+                   help="camera images of this size (square) for every variant, e.g. 64 for "
+                        "the study's sim runs (the sim variant's own is 96)")
     args = p.parse_args(argv)
     if args.baseline:
         os.environ.update(BASELINE_ENV)  # read when the step is traced, i.e. below
@@ -448,10 +455,14 @@ def main(argv=None) -> int:
     for name, cfg, n_cam, hw in variants(args.quick, args.config):
         if args.variant and args.variant not in name:
             continue
-        for prec in precisions:
-            row = bench_one(name, cfg, n_cam, hw, prec, args)
-            rows.append(row)
-            print(json.dumps({k: v for k, v in row.items() if k != "losses"}), flush=True)
+        if args.image:
+            hw = (args.image, args.image)
+        for batch in args.batch_sizes or (cfg.batch_size,):
+            for prec in precisions:
+                row = bench_one(name, dataclasses.replace(cfg, batch_size=batch), n_cam, hw,
+                                prec, args)
+                rows.append(row)
+                print(json.dumps({k: v for k, v in row.items() if k != "losses"}), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(rows, f, indent=1)
