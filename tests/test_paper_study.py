@@ -23,7 +23,10 @@ def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> N
     name = f"{ps.arm_name(encoding, variant)}_s{seed}"
     doc = {"encoding": encoding, "seed": seed, "variant": variant,
            "checkpoint": {"step": 100}, "args": {"final_split": "all"},
-           "evals": [{"step": 100, "rc": 0, "split": "all", "exec": "chunk:10",
+           # the fit probe (--fit-probe) at the last step, listed first: never the final row
+           "evals": [{"step": 100, "rc": 0, "split": "train", "exec": "chunk:10",
+                      "policy": {sp: _split_row(np.full(8, 4)) for sp in ("train", "total")}},
+                     {"step": 100, "rc": 0, "split": "all", "exec": "chunk:10",
                       "policy": {sp: _split_row(v) for sp, v in scores.items()}},
                      {"step": 50, "rc": 0, "split": "id", "exec": "chunk:10",
                       "policy": {"id": _split_row(scores["id"][:10])}}]}
@@ -59,3 +62,16 @@ def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
     assert "| - |" in text  # no paper figure for the ablation arm
     assert ps.report(type("A", (), {"out": str(tmp_path), "exec": None})()) == 0
     assert (tmp_path / "report.md").exists() and (tmp_path / "scores.png").exists()
+
+
+def test_device_deps_names_a_missing_core_dependency(tmp_path, monkeypatch):
+    """benchmarks/device_deps.py: every core dependency is importable in the test venv; one
+    that is not (by module: mujoco-mjx is `mujoco.mjx`) is named."""
+    import device_deps
+
+    assert device_deps.missing() == []
+    (tmp_path / "pyproject.toml").write_text(
+        '[project]\ndependencies = ["numpy>=1.26,<3", "mujoco-mjx>=3.3", '
+        '"surely-not-installed-pkg>=1 ; python_version >= \'3.9\'"]\n')
+    monkeypatch.setattr(device_deps, "ROOT", tmp_path)
+    assert device_deps.missing() == ["surely-not-installed-pkg"]
