@@ -234,19 +234,20 @@ def stage(a) -> int:
     have = _done_steps(train_dir)
     final = a.steps if a.steps in have else (max(have) if cut.is_set() and have else None)
     if final is not None:
-        for i, mode in enumerate(a.final_exec):
-            if deadline and i > 0 and time.time() > deadline - a.final_reserve_s:
-                _log(f"skip the final {mode} evaluation: the deadline is near")
-                continue
-            evals.append(_evaluate(a, train_dir, final, a.final_split, a.episodes, mode,
-                                   sdir / f"final_{mode.replace(':', '')}",
-                                   references=a.references and i == 0))
+        # The first mode always; then the fit probe (it reuses the first mode's compiled
+        # rollout, so it is cheap), then the other modes, each skipped near the deadline.
+        jobs = [(a.final_split, a.episodes, a.final_exec[0], "")]
         if a.fit_probe:
-            if deadline and time.time() > deadline - a.final_reserve_s:
-                _log("skip the fit probe (--split train): the deadline is near")
-            else:
-                evals.append(_evaluate(a, train_dir, final, "train", a.fit_probe,
-                                       a.final_exec[0], sdir / "final_train", references=False))
+            jobs.append(("train", a.fit_probe, a.final_exec[0], "train"))
+        jobs += [(a.final_split, a.episodes, mode, "") for mode in a.final_exec[1:]]
+        for i, (split, episodes, mode, tag) in enumerate(jobs):
+            what = "the fit probe (--split train)" if tag else f"the final {mode} evaluation"
+            if deadline and i > 0 and time.time() > deadline - a.final_reserve_s:
+                _log(f"skip {what}: the deadline is near")
+                continue
+            evals.append(_evaluate(a, train_dir, final, split, episodes, mode,
+                                   sdir / ("final_train" if tag else f"final_{mode.replace(':', '')}"),
+                                   references=a.references and i == 0))
     ckmeta = {}
     if final is not None:
         from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
