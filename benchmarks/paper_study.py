@@ -236,17 +236,18 @@ def stage(a) -> int:
     if final is not None:
         # The first mode always; then the fit probe (it reuses the first mode's compiled
         # rollout, so it is cheap), then the other modes, each skipped near the deadline.
-        jobs = [(a.final_split, a.episodes, a.final_exec[0], "")]
+        jobs = [(a.final_split, a.episodes, a.final_exec[0])]
         if a.fit_probe:
-            jobs.append(("train", a.fit_probe, a.final_exec[0], "train"))
-        jobs += [(a.final_split, a.episodes, mode, "") for mode in a.final_exec[1:]]
-        for i, (split, episodes, mode, tag) in enumerate(jobs):
-            what = "the fit probe (--split train)" if tag else f"the final {mode} evaluation"
+            jobs.append(("train", a.fit_probe, a.final_exec[0]))
+        jobs += [(a.final_split, a.episodes, mode) for mode in a.final_exec[1:]]
+        for i, (split, episodes, mode) in enumerate(jobs):
+            fit = split == "train"  # --final-split is never "train"
             if deadline and i > 0 and time.time() > deadline - a.final_reserve_s:
-                _log(f"skip {what}: the deadline is near")
+                _log(f"skip {'the fit probe (--split train)' if fit else f'the final {mode} evaluation'}:"
+                     " the deadline is near")
                 continue
             evals.append(_evaluate(a, train_dir, final, split, episodes, mode,
-                                   sdir / ("final_train" if tag else f"final_{mode.replace(':', '')}"),
+                                   sdir / ("final_train" if fit else f"final_{mode.replace(':', '')}"),
                                    references=a.references and i == 0))
     ckmeta = {}
     if final is not None:
@@ -529,10 +530,10 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--final-split", default="all", choices=("id", "ood", "all"))
     p.add_argument("--final-exec", nargs="+", default=["chunk:10"])
     p.add_argument("--fit-probe", type=int, default=0,
-                   help="after the final evaluations, also evaluate the last checkpoint on up to "
-                        "this many of its own training demonstrations (jaxact.evaluate --split "
-                        "train, the first --final-exec mode): does it fit its data, or fail to "
-                        "generalize? (0: off; skipped when the deadline is near)")
+                   help="after the first final evaluation, also evaluate the last checkpoint on "
+                        "up to this many of its own training demonstrations (jaxact.evaluate "
+                        "--split train, the first --final-exec mode): does it fit its data, or "
+                        "fail to generalize? (0: off; skipped when the deadline is near)")
     p.add_argument("--eval-batch", type=int, default=1024)
     p.add_argument("--eval-seed", type=int, default=0, help="layouts of every evaluation")
     p.add_argument("--references", action=argparse.BooleanOptionalAction, default=True,

@@ -316,8 +316,8 @@ def bench_one(name, cfg: TrainConfig, n_cam, hw, precision, args):
                                                            args.steps, args.warmup)
     row = {
         **head, "backbone": cfg.backbone,
-        "frozen_backbone": cfg.freeze_backbone, "global_batch": cfg.batch_size,
-        "cameras": n_cam, "image": list(hw), "hidden": cfg.hidden, "ff": cfg.ff,
+        "frozen_backbone": cfg.freeze_backbone,
+        "cameras": n_cam, "hidden": cfg.hidden, "ff": cfg.ff,
         "heads": cfg.heads, "enc_layers": cfg.enc_layers, "dec_layers": cfg.dec_layers,
         "cvae_layers": cfg.cvae_layers, "chunk": cfg.chunk, "latent": cfg.latent,
         "dropout": cfg.dropout, "devices": len(jax.devices()),
@@ -391,8 +391,7 @@ def _flops_row(cfg, step_fn, state, batch, rng, feed, act_cfg) -> dict:
     XLA's count of the lowered step beside it where the backend has one."""
     lowered = step_fn.lower(state, batch, rng, np.float32(1e-4))
     hlo = _xla_flops(lowered)
-    row = {"global_batch": cfg.batch_size,
-           "gflops_per_step": step_flops(step_fn, state, batch, rng) / 1e9,
+    row = {"gflops_per_step": step_flops(step_fn, state, batch, rng) / 1e9,
            "hlo_gflops_per_step": hlo / 1e9 if hlo else None}
     if cfg.freeze_backbone:
         fbatch = _feature_batch(cfg, act_cfg, state, batch, feed)
