@@ -154,6 +154,8 @@ def _check_stage_args(a) -> None:
                         ("--eval-batch", a.eval_batch)):
         if value < 1:
             raise ValueError(f"{flag} must be >= 1, got {value}")
+    if a.fit_probe < 0:
+        raise ValueError(f"--fit-probe must be >= 0 (0: off), got {a.fit_probe}")
     if not (ROOT / a.dataset / "CURRENT").exists():
         raise ValueError(f"--dataset {a.dataset}: not a jaxact dataset (no CURRENT file)")
 
