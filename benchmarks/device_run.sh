@@ -107,6 +107,12 @@ item() {  # one benchmark entry; D is its output folder
   rollout_ens)   run rollout_ens 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:ensemble --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_ens.json" ;;
   rollout_more)  run rollout_more 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs quickstart:chunk:10 sim:chunk:50 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_more.json" ;;
   rollout_scale) run rollout_scale 300 python3 benchmarks/rollout_throughput.py --worlds 1024 16384 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_scale.json" ;;
+  # The study's evaluation cost (issue 13's target): 3 encodings x 2000 worlds to the
+  # episode's end. The warm phase compiles them (cold: its log holds each compile time); the
+  # timed run loads them from the cache.
+  rollout_full) local a=(--full-episodes ${FULL_WORLDS:-2000} --encodings abs,eps,chunk --json "$D/rollout_full.json")
+            [ "$PHASE" = warm ] && a+=(--compile-only)
+            run rollout_full 300 python3 benchmarks/rollout_throughput.py "${a[@]}" ;;
   train_sim)    run train_sim 300 python3 benchmarks/train_throughput.py --config sim --steps 10 --warmup 2 --breakdown $PEAKS --json "$D/train_sim.json" ;;
   # 1024 ID + 1024 OOD layouts in two batches of 1024: the ID split's wall time includes the
   # compilation (or, after the warm phase, the cache load), the OOD split's is the rollout alone.

@@ -34,7 +34,8 @@ import numpy as np  # noqa: E402
 IMAGE = 64
 
 
-def make_policy(preset: str, exec_mode: str, precision: str | None = None):
+def make_policy(preset: str, exec_mode: str, precision: str | None = None,
+                encoding: str | None = None):
     """A Policy of `preset`'s architecture with random weights, built without training."""
     import jaxact.datasets as jd
     from jaxact import policy as policy_lib
@@ -45,6 +46,8 @@ def make_policy(preset: str, exec_mode: str, precision: str | None = None):
     from jaxact.spec import GHOST
 
     kw = {"precision": precision} if precision else {}
+    if encoding:
+        kw["encoding"] = encoding
     cfg = make_preset(preset, **kw)
     act_cfg = cfg.act_config(len(GHOST.cameras), GHOST.state_dim, GHOST.ft_dim, GHOST.action_dim)
     with tempfile.TemporaryDirectory() as tmp:
@@ -80,6 +83,41 @@ def time_rollout(pol, env, n: int, steps: int, contacts: bool) -> dict:
     return {"compile_and_first_s": first, "run_s": run_s,
             "control_steps_per_s": n * steps / run_s, "queries_per_world": int(np.asarray(ep.queries)[0]),
             "episodes_ended_early": done_early, "diverged": int(np.sum(np.asarray(ep.diverged)))}
+
+
+def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | None,
+                       preset: str = "sim", compile_only: bool = False) -> dict:
+    """The study's evaluation cost: `n` worlds of `preset` to the episode's end for each
+    encoding, one after the other, the wall time counted from building the policy (so it holds
+    every compilation; run it with an empty compilation cache for the cold figure). Random
+    weights never reach stage 4, so every episode runs to the timeout: the worst case."""
+    from jaxact import rollout
+
+    lay = _layouts(env, n)
+    t_all = time.perf_counter()
+    per = {}
+    for enc in encodings:
+        t0 = time.perf_counter()
+        pol = make_policy(preset, exec_mode, precision, encoding=enc)
+        if compile_only:  # fill the persistent compilation cache only (rollout.run's program)
+            fn = rollout._build(pol.core, env, env.episode_length, (), 0, True, False)
+            keys, lay_s = rollout._shard((rollout.reset_keys(jax.random.PRNGKey(0), n), lay), n)
+            fn.lower(pol.params, keys, lay_s).compile()
+            per[enc] = {"compile_s": round(time.perf_counter() - t0, 1)}
+            print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
+            continue
+        ep = jax.block_until_ready(rollout.run(pol, env, lay, jax.random.PRNGKey(0)))
+        steps = np.asarray(ep.steps)
+        per[enc] = {"wall_s": round(time.perf_counter() - t0, 1),
+                    "env_steps": int(steps.sum()), "max_steps": int(steps.max())}
+        print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
+    total = time.perf_counter() - t_all
+    if compile_only:
+        return {"config": f"{preset}:{exec_mode} compile only", "worlds": n, "encodings": per,
+                "total_wall_s": round(total, 1)}
+    return {"config": f"{preset}:{exec_mode} full episodes", "worlds": n, "episode_length":
+            env.episode_length, "encodings": per, "total_wall_s": round(total, 1),
+            "env_steps_per_s_overall": sum(v["env_steps"] for v in per.values()) / total}
 
 
 def time_env_only(env, n: int, steps: int) -> dict:
@@ -129,12 +167,29 @@ def main(argv=None) -> int:
     p.add_argument("--precision", default=None, help="override the presets' precision")
     p.add_argument("--no-contacts", action="store_true", help="skip the arm-shelf contact checks")
     p.add_argument("--baselines", action="store_true", help="also time env-only and render-only")
+    p.add_argument("--full-episodes", type=int, default=0, metavar="N",
+                   help="instead: N worlds of --preset to the episode's end for each of "
+                        "--encodings, wall time including compilation")
+    p.add_argument("--encodings", default="abs,eps,chunk")
+    p.add_argument("--exec", dest="exec_mode", default="chunk:10", help="with --full-episodes")
+    p.add_argument("--preset", default="sim", help="with --full-episodes")
+    p.add_argument("--compile-only", action="store_true",
+                   help="with --full-episodes: only compile (fills the compilation cache)")
     p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.quick:
         a.worlds, a.steps, a.configs, a.baselines = [8], 10, ["quickstart:chunk:5"], True
     env = sims.make("bottle_recovery", image_size=None)
+    if a.full_episodes:
+        r = time_full_episodes(env, a.full_episodes, a.encodings.split(","), a.exec_mode,
+                               a.precision, a.preset, a.compile_only)
+        r.update(device=str(jax.devices()[0]), jax=jax.__version__)
+        print(json.dumps(r), flush=True)
+        if a.json:
+            with open(a.json, "w") as f:
+                json.dump(r, f, indent=1)
+        return 0
     rows = []
     info = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
             "jax": jax.__version__, "python": platform.python_version(), "image": IMAGE,
