@@ -76,7 +76,7 @@ item() {  # one benchmark entry; D is its output folder
   # command buffers off so every kernel names its HLO op (a different compile: its timing is
   # not the figure). t15_micro: attention and dropout paths alone.
   # The study's step at 64^2 against its global batch (the pilot's samples/s lever).
-  t15_batch_sim) local a=(--config sim --precision bf16 --image 64 --batch-sizes 128 256 512 --steps 20 --warmup 3 --no-cache $PEAKS --json "$D/t15_batch_sim.json")
+  t15_batch_sim) local a=(--config sim --precision bf16 --image 64 --batch-sizes ${T15_BATCHES:-128 256 512} --steps 20 --warmup 3 --no-cache $PEAKS --json "$D/t15_batch_sim.json")
             [ "$PHASE" = warm ] && a+=(--compile-only)
             run t15_batch_sim 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
   t15_micro) [ "$PHASE" = warm ] || run t15_micro 90 python3 benchmarks/speed_paths_micro.py --json "$D/t15_micro.json" ;;
@@ -96,9 +96,17 @@ item() {  # one benchmark entry; D is its output folder
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
+  # The pilot's dataset collected here by the expert, in the warm phase beside the compilations
+  # (a later study_job.sh call on this still-warm machine finds it in data/study).
+  collect_study) if [ ! -f data/study/CURRENT ]; then rm -rf data/study
+              run collect_study 300 python3 -m sims.collect ${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704} --no-progress --out data/study
+            fi ;;
   # Issue 15 item 2: the whole jaxact.train loop (sim preset, the carried pilot dataset
   # re-rendered at 64^2 on the device) against its step alone and the data alone.
-  train_loop_sim) [ -d data/study ] || { mkdir -p data && tar -xf .carry/study_data.txz -C data; }
+  train_loop_sim) if [ ! -f data/study/CURRENT ]; then  # carried, or collected here (~1 min)
+              if [ -f .carry/study_data.txz ]; then mkdir -p data && tar -xf .carry/study_data.txz -C data
+              else python3 -m sims.collect ${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704} --no-progress --out data/study > "$D/collect.log" 2>&1; fi
+            fi
             if [ "$PHASE" = warm ]; then run train_loop_sim 200 python3 -m jaxact.train --preset sim --dataset data/study --steps 2 --no-progress --out /tmp/warm_loop_$$
             else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study; fi ;;
   # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2

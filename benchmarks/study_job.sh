@@ -2,6 +2,8 @@
 # One paper-study stage as one device call (the device tool: carry [".whl", ".carry"]).
 #   STUDY_DATA=.carry/study_data.txz bash benchmarks/study_job.sh --encoding eps --seed 0 \
 #       --dataset data/study ...            (the flags of `paper_study.py stage`)
+#   STUDY_COLLECT="--episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64
+#       --batch 704" bash benchmarks/study_job.sh ...   (collect the dataset on the device)
 # Installs the carried wheels, registers the checkout's entry points (the dataset's renderer
 # is found by name, through `jaxact.renderers`) without pip-installing the repo, unpacks the
 # carried dataset, runs the stage, and packs everything but the checkpoints into
@@ -23,7 +25,16 @@ EOF
 export PYTHONPATH="/tmp/site:$PWD" PYTHONUNBUFFERED=1
 python3 benchmarks/device_deps.py || exit 1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1; fi
+# The dataset: carried (STUDY_DATA, a tar of data/study) or collected here by the expert
+# (STUDY_COLLECT, sims.collect's flags; 640 episodes take about a minute on an H100), which
+# leaves the carry's 64 MiB to wheels and a checkpoint.
+if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1
+elif [ -n "${STUDY_COLLECT:-}" ] && [ ! -f data/study/CURRENT ]; then
+  t0=$(date +%s); rm -rf data/study
+  python3 -m sims.collect $STUDY_COLLECT --no-progress --out data/study 2>&1 | tee "$OUT/collect.log" | tail -n 3
+  [ -f data/study/CURRENT ] || { echo "study_job: collect failed (see $OUT/collect.log)"; exit 1; }
+  echo "study_job: collected data/study in $(( $(date +%s) - t0 )) s"
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null; }
