@@ -14,8 +14,10 @@ how many steps does the task need). The last checkpoint — fixed in advance, ne
 evaluated on `--episodes` independent layouts per split (ID and OOD, environment B, seed 0:
 the same layouts for every encoding and seed) in every `--final-exec` mode, and with
 `--fit-probe N` on N of its own training demonstrations (fit or generalization?). The stage writes
-`<out>/<encoding>_s<seed>/stage.json` (JSON only: the figures, the checkpoint's hash, the
-timings) and is skipped when that file exists, so `run` resumes where it stopped. Everything
+`<out>/<encoding>_s<seed>/stage.json` (JSON: the figures, the checkpoint's hash, the
+timings) and `policy_bf16.npz` (the last checkpoint exported with bfloat16 weights: the
+numpy-only policy at half the float32 size) and is skipped when stage.json exists, so `run`
+resumes where it stopped. Everything
 runs in subprocesses with the JAX persistent compilation cache on, so the evaluator's
 compilation (CPU-bound on a GPU host) overlaps training, and later evaluations are cache hits.
 """
@@ -126,6 +128,21 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
                       f"score {v['score']['value']:.2f} (n={v['episodes']})"
                       for s, v in pol.items())
     _log(f"  step {step} {exec_mode}: {brief} ({wall:.0f} s)")
+    return row
+
+
+def _export_bf16(train_dir: Path, step: int, exec_mode: str, out: Path) -> dict:
+    """`python -m jaxact.export --weights-dtype bfloat16` of the final checkpoint: the stage's
+    policy as a numpy-only file half the float32 size (what a job without limits keeps)."""
+    cmd = [sys.executable, "-m", "jaxact.export", "--checkpoint", str(train_dir), "--step",
+           str(step), "--exec", exec_mode, "--weights-dtype", "bfloat16", "--out", str(out)]
+    t0 = time.time()
+    done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True)
+    row = {"path": out.name, "rc": done.returncode, "wall_s": round(time.time() - t0, 1),
+           "printed": (done.stdout + done.stderr).strip().splitlines()[-4:]}
+    if done.returncode == 0 and out.exists():
+        row["bytes"] = out.stat().st_size
+    _log(f"export: rc {done.returncode}, {row.get('bytes', 0) / 1e6:.1f} MB ({row['wall_s']:.0f} s)")
     return row
 
 
@@ -251,6 +268,12 @@ def stage(a) -> int:
             evals.append(_evaluate(a, train_dir, final, split, episodes, mode,
                                    sdir / ("final_train" if fit else f"final_{mode.replace(':', '')}"),
                                    references=a.references and i == 0))
+    exported = None
+    if final is not None:  # the stage's small result: the policy, bfloat16 weights (numpy-only)
+        if deadline and time.time() > deadline - a.final_reserve_s / 2:
+            _log("skip the bfloat16 export: the deadline is near")
+        else:
+            exported = _export_bf16(train_dir, final, a.final_exec[0], sdir / "policy_bf16.npz")
     ckmeta = {}
     if final is not None:
         from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
@@ -263,6 +286,7 @@ def stage(a) -> int:
         "precision": a.precision, "train_rc": rc, "train_wall_s": round(train_wall, 1),
         "cut_short_at": final if cut.is_set() else None,
         "train": _train_summary(train_dir), "checkpoint": ckmeta, "evals": evals,
+        "export": exported,
         "wall_s": round(time.time() - t0, 1), "args": {k: v for k, v in vars(a).items()
                                                         if k != "func"},
     }

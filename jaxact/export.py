@@ -35,9 +35,10 @@ import numpy as np
 from jaxact.models import ACT, ACTConfig, backbone_features
 from jaxact.models.backbones import interpolate_positions
 from jaxact.models.layers import sinusoidal_2d
-from jaxact.numpy_policy import (FORMAT_NAME, FORMAT_VERSION, HASH_KEY, IMAGE_POSITIONS_KEY,
-                                 META_KEY, ONNX_HASH_KEY, ONNX_HASH_PLACEHOLDER, ONNX_META_KEY,
-                                 VIT_POSITIONS_KEY, NumpyPolicy, content_hash)
+from jaxact.numpy_policy import (FLOAT32_FORMAT_VERSION, FORMAT_NAME, FORMAT_VERSION, HASH_KEY,
+                                 IMAGE_POSITIONS_KEY, META_KEY, ONNX_HASH_KEY,
+                                 ONNX_HASH_PLACEHOLDER, ONNX_META_KEY, VIT_POSITIONS_KEY,
+                                 WEIGHT_DTYPES, NumpyPolicy, content_hash)
 
 # Params that only the CVAE encoder (training) reads.
 TRAINING_ONLY_PREFIXES = ("cvae_", "latent_head")
@@ -176,7 +177,7 @@ def policy_metadata(policy, backend: str) -> dict[str, Any]:
     cfg = export_config(core.act_cfg)
     return {
         "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
+        "format_version": FLOAT32_FORMAT_VERSION,
         "backend": backend,
         "act_config": dataclasses.asdict(cfg),
         "trained_dtype": core.act_cfg.dtype,
@@ -265,12 +266,31 @@ def _atomic_write(path: Path, write) -> None:
             tmp.unlink()
 
 
+# Computed tables, not trained weights: kept float32 in a bfloat16 export (they are not
+# bfloat16 values, and the JAX policy computes them in float32).
+_FLOAT32_TABLES = (IMAGE_POSITIONS_KEY, VIT_POSITIONS_KEY)
+
+
+def round_params_to_bfloat16(params):
+    """The float leaves of a network's param tree rounded to the nearest bfloat16, kept as float32: the
+    network a bfloat16 export computes (its JAX reference for the parity check)."""
+    def rnd(x):
+        x = jnp.asarray(x)
+        return x.astype(jnp.bfloat16).astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return jax.tree_util.tree_map(rnd, params)
+
+
 def write_npz(path: Path, weights: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> None:
     meta_text = json.dumps(meta, sort_keys=True)
     bad = [k for k in weights if k in (META_KEY, HASH_KEY)]
     if bad:
         raise ValueError(f"weights use reserved names {bad}")
     arrays = {k: np.ascontiguousarray(v, np.float32) for k, v in weights.items()}
+    if meta.get("weights_dtype") == "bfloat16":  # the bit patterns (exact: already rounded)
+        arrays = {k: v if k in _FLOAT32_TABLES
+                  else np.ascontiguousarray(jnp.asarray(v).astype(jnp.bfloat16)).view(np.uint16)
+                  for k, v in arrays.items()}
     digest = content_hash(arrays, meta_text)
     _atomic_write(path, lambda f: np.savez(f, **arrays, **{META_KEY: np.array(meta_text),
                                                            HASH_KEY: np.array(digest)}))
@@ -287,13 +307,20 @@ class ExportResult:
 
 def export(checkpoint: str | Path, out: str | Path, step: int | None = None,
            exec: str = "ensemble", format: str = "npz",
-           max_parity: float = DEFAULT_MAX_PARITY) -> ExportResult:
+           max_parity: float = DEFAULT_MAX_PARITY, weights_dtype: str = "float32") -> ExportResult:
     """Export a checkpoint's policy to `out`; refuses (ValueError, nothing written) when the
-    measured parity is worse than `max_parity`."""
+    measured parity is worse than `max_parity`. `weights_dtype` "bfloat16" (npz only) stores
+    the network's weights rounded to bfloat16, half the size; the parity is then measured
+    against the JAX policy on the same rounded weights, and the rounding's own effect on the
+    targets is recorded beside it (`parity["bfloat16_rounding_targets_max_abs_diff"]`)."""
     from jaxact import policy as policy_lib
 
     if format not in FORMATS:
         raise ValueError(f"export format {format!r}: expected one of {list(FORMATS)}")
+    if weights_dtype not in WEIGHT_DTYPES:
+        raise ValueError(f"weights dtype {weights_dtype!r}: expected one of {list(WEIGHT_DTYPES)}")
+    if weights_dtype != "float32" and format != "npz":
+        raise ValueError(f"{weights_dtype} weights are written for npz exports only, not {format}")
     out = Path(out)
     if not out.parent.is_dir():
         raise ValueError(f"{out.parent}: the output's directory does not exist")
@@ -311,6 +338,13 @@ def export(checkpoint: str | Path, out: str | Path, step: int | None = None,
     cfg = export_config(pol.core.act_cfg)
     meta = policy_metadata(pol, format)
     observations = random_observations(pol)
+    unrounded = None
+    if weights_dtype == "bfloat16":
+        unrounded = ref
+        params = {**pol.params, "model": round_params_to_bfloat16(pol.params["model"])}
+        pol = policy_lib.Policy(pol.core, params, pol.meta, pol.step_number, pol.source)
+        ref = _parity_reference(pol)
+        meta.update(format_version=FORMAT_VERSION, weights_dtype="bfloat16")
     with jax.default_matmul_precision("highest"):
         if format == "npz":
             weights = inference_weights(pol.params["model"], cfg, pol.core.image_shape)
@@ -319,6 +353,9 @@ def export(checkpoint: str | Path, out: str | Path, step: int | None = None,
             model = to_onnx(pol.params["model"], cfg, pol.core.image_shape)
             exported = NumpyPolicy.from_onnx(onnx_bytes(model, meta), str(out))
         parity = measure_parity(ref, exported, observations)
+        if unrounded is not None:
+            parity["bfloat16_rounding_targets_max_abs_diff"] = measure_parity(
+                unrounded, exported, observations)["targets_max_abs_diff"]
     if not parity["targets_max_abs_diff"] <= max_parity:
         raise ValueError(f"{out}: not written: the {format} policy's targets differ from the JAX "
                          f"policy's by {parity['targets_max_abs_diff']:.3g} (> {max_parity:g})")
@@ -350,6 +387,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="npz (numpy alone) or onnx (onnxruntime); default: from --out's suffix, "
                         "else npz")
+    p.add_argument("--weights-dtype", choices=WEIGHT_DTYPES, default="float32",
+                   help="npz storage of the weights: float32, or bfloat16 (half the size; the "
+                        "policy computes in float32 on the rounded weights)")
     p.add_argument("--max-parity", type=float, default=DEFAULT_MAX_PARITY,
                    help="refuse to write when the targets differ from the JAX policy's by more "
                         f"(default {DEFAULT_MAX_PARITY:g})")
@@ -366,7 +406,8 @@ def main(argv=None) -> int:
                      "and only they do (NumpyPolicy.load tells them by that suffix)")
     fmt = args.format or ("onnx" if str(args.out).endswith(".onnx") else "npz")
     try:
-        result = export(args.checkpoint, args.out, args.step, args.exec, fmt, args.max_parity)
+        result = export(args.checkpoint, args.out, args.step, args.exec, fmt, args.max_parity,
+                        args.weights_dtype)
     except ValueError as e:  # a wrong path, step, exec mode, checkpoint, or parity refusal
         print(f"python -m jaxact.export: error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
@@ -380,6 +421,9 @@ def main(argv=None) -> int:
     print(f"parity vs the JAX policy over {par['observations']} random observations: targets "
           f"max |diff| {par['targets_max_abs_diff']:.2e}, network chunk max |diff| "
           f"{par['chunk_max_abs_diff']:.2e}")
+    if "bfloat16_rounding_targets_max_abs_diff" in par:
+        print(f"bfloat16 weights: targets max |diff| "
+              f"{par['bfloat16_rounding_targets_max_abs_diff']:.2e} from the float32 policy's")
     return 0
 
 

@@ -693,7 +693,12 @@ def forward(weights: Weights, cfg: Mapping, state: np.ndarray, ft: np.ndarray,
 # ------------------------------------------------------------------------------- export format
 
 FORMAT_NAME = "jaxact-policy"
-FORMAT_VERSION = 1
+# 2: an npz may store its weights as bfloat16 bit patterns (metadata "weights_dtype":
+# "bfloat16"; those arrays are uint16), half the size. Float32 exports are still written as
+# version 1, so a reader from before bfloat16 storage loads them.
+FORMAT_VERSION = 2
+FLOAT32_FORMAT_VERSION = 1
+WEIGHT_DTYPES = ("float32", "bfloat16")
 META_KEY = "__meta__"  # npz entry: the metadata JSON (a 0-d unicode array)
 HASH_KEY = "__sha256__"  # npz entry: content_hash(weights, metadata)
 ONNX_META_KEY = "jaxact_meta"  # ONNX metadata_props
@@ -712,6 +717,29 @@ def content_hash(weights: Mapping[str, np.ndarray], meta_text: str) -> str:
         h.update(f"{name}\0{a.dtype.str}\0{a.shape}\0".encode())
         h.update(a.tobytes())
     return h.hexdigest()
+
+
+def bfloat16_bits_to_float32(bits: np.ndarray) -> np.ndarray:
+    """uint16 bfloat16 bit patterns -> the float32 values they encode (exact: a bfloat16 is the
+    top half of a float32)."""
+    return (np.asarray(bits, np.uint16).astype(np.uint32) << 16).view(np.float32)
+
+
+def _decode_weights(weights: dict, meta: Mapping[str, Any], where: str) -> dict:
+    """The float32 weights the forward reads, from an npz's stored arrays (`weights_dtype`:
+    float32, or bfloat16 where the network's arrays are uint16 bit patterns and the
+    precomputed tables stay float32)."""
+    dtype = meta.get("weights_dtype", "float32")
+    if dtype not in WEIGHT_DTYPES:
+        raise ValueError(f"{where}: weights_dtype {dtype!r} is not one jaxact writes "
+                         f"(expected one of {list(WEIGHT_DTYPES)})")
+    allowed = (np.float32,) if dtype == "float32" else (np.float32, np.uint16)
+    bad = sorted(k for k, v in weights.items() if v.dtype.type not in allowed)
+    if bad:
+        raise ValueError(f"{where}: weights {bad[:3]} are {weights[bad[0]].dtype}, expected "
+                         f"{' or '.join(np.dtype(t).name for t in allowed)} for {dtype} storage")
+    return {k: bfloat16_bits_to_float32(v) if v.dtype == np.uint16 else v
+            for k, v in weights.items()}
 
 
 def onnx_content_hash(model_bytes: bytes, digest: str) -> str:
@@ -784,7 +812,7 @@ def read_npz(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     if content_hash(weights, meta_text) != digest:
         raise ValueError(f"{where}: content hash mismatch: the file was modified or damaged "
                          "after export (re-export it)")
-    return weights, meta
+    return _decode_weights(weights, meta, where), meta
 
 
 def _float32_stats(stats: Mapping[str, normalize.Stats]) -> dict[str, normalize.Stats]:

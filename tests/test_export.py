@@ -74,7 +74,8 @@ def test_the_npz_holds_the_policy_and_loads_without_pickle(exports):
         assert all(z[k].dtype == np.float32 for k in z.files if not k.startswith("__"))
         assert "backbone/conv0/kernel" in z.files and npp.IMAGE_POSITIONS_KEY in z.files
         assert not [k for k in z.files if k.startswith("cvae_")]
-    assert meta["format"] == npp.FORMAT_NAME and meta["format_version"] == npp.FORMAT_VERSION
+    # float32 storage stays format version 1 (readers from before bfloat16 storage load it)
+    assert meta["format"] == npp.FORMAT_NAME and meta["format_version"] == npp.FLOAT32_FORMAT_VERSION
     assert meta["chain"]["encoding"] == "eps" and meta["chain"]["rail_dims"] == [0, 1]
     assert meta["chain"]["spec"]["joint_names"] == list(GHOST.joint_names)
     assert meta["cameras"] == list(GHOST.cameras) and meta["fps"] == GHOST.fps
@@ -83,6 +84,42 @@ def test_the_npz_holds_the_policy_and_loads_without_pickle(exports):
     assert meta["envelope"] == jax_pol.envelope.to_dict()
     assert meta["parity"]["targets_max_abs_diff"] <= TOL
     assert meta["source"]["step"] == jax_pol.step_number
+
+
+def test_a_bfloat16_export_is_the_rounded_network_at_half_the_size(exports, tiny_checkpoint,
+                                                                  train_dataset, tmp_path):
+    jax_pol, path32 = exports("eps")
+    path16 = tmp_path / "p16.npz"
+    result = ex.export(tiny_checkpoint("eps"), path16, exec="ensemble", weights_dtype="bfloat16")
+    assert result.bytes < 0.6 * path32.stat().st_size
+    with np.load(path16, allow_pickle=False) as z:
+        meta = json.loads(str(z[npp.META_KEY][()]))
+        stored = {k: z[k] for k in z.files if not k.startswith("__")}
+    assert meta["weights_dtype"] == "bfloat16" and meta["format_version"] == 2
+    assert stored["backbone/conv0/kernel"].dtype == np.uint16
+    assert stored[npp.IMAGE_POSITIONS_KEY].dtype == np.float32  # a computed table, not a weight
+    # Each stored weight is the float32 export's, rounded to the nearest bfloat16 (ties to even),
+    # here by integer arithmetic on the float32 bits.
+    w32, _ = npp.read_npz(path32)
+    for k, bits in stored.items():
+        if bits.dtype == np.uint16:
+            u = w32[k].view(np.uint32).astype(np.uint64)
+            np.testing.assert_array_equal(bits, ((u + 0x7FFF + ((u >> 16) & 1)) >> 16).astype(np.uint16))
+    # It acts as the JAX policy on those rounded weights, and differs from the float32 policy by
+    # the rounding alone.
+    observations = _episode_obs(jd.open_dataset(train_dataset), ep=2, steps=12)
+    model16 = ex.round_params_to_bfloat16(jax_pol.params["model"])
+    rounded = policy_lib.Policy(jax_pol.core, {**jax_pol.params, "model": model16}, jax_pol.meta,
+                                jax_pol.step_number, jax_pol.source)
+    got = _teacher_forced(npp.NumpyPolicy.load(path16), observations)
+    assert np.abs(got - _teacher_forced(rounded, observations)).max() <= TOL
+    rounding = np.abs(got - _teacher_forced(jax_pol, observations)).max()
+    assert 0 < rounding < 0.05, rounding
+    assert meta["parity"]["targets_max_abs_diff"] <= TOL
+    assert 0 < meta["parity"]["bfloat16_rounding_targets_max_abs_diff"] < 0.05
+    with pytest.raises(ValueError, match="npz exports only"):
+        ex.export(tiny_checkpoint("eps"), tmp_path / "p.onnx", format="onnx",
+                  weights_dtype="bfloat16")
 
 
 def test_cli_prints_size_and_parity_and_rejects_mistakes(tiny_checkpoint, tmp_path, capsys):
@@ -194,8 +231,20 @@ def test_damaged_tampered_foreign_and_newer_files_are_refused(exports, tmp_path)
         a[npp.HASH_KEY] = np.array(npp.content_hash(weights, text))
 
     _rewrite_npz(path, tmp_path / "newer.npz", newer)
-    with pytest.raises(ValueError, match="format version 2 is newer than this jaxact reads"):
+    with pytest.raises(ValueError, match=f"format version {npp.FORMAT_VERSION + 1} is newer "
+                                         "than this jaxact reads"):
         npp.NumpyPolicy.load(tmp_path / "newer.npz")
+
+    def half_width_weights(a):  # bfloat16-like arrays in a file that declares float32 storage
+        text = str(a[npp.META_KEY][()])
+        a["backbone/conv0/kernel"] = a["backbone/conv0/kernel"].view(np.uint16)[..., ::2].copy()
+        weights = {k: v for k, v in a.items() if k not in (npp.META_KEY, npp.HASH_KEY)}
+        a[npp.HASH_KEY] = np.array(npp.content_hash(weights, text))
+
+    _rewrite_npz(path, tmp_path / "mixed.npz", half_width_weights)
+    with pytest.raises(ValueError, match=r"mixed.npz: weights \['backbone/conv0/kernel'\] are "
+                                         "uint16, expected float32 for float32 storage"):
+        npp.NumpyPolicy.load(tmp_path / "mixed.npz")
 
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(ValueError, match="other.npz: not a jaxact policy export"):
