@@ -222,13 +222,15 @@ def test_damaged_tampered_foreign_and_newer_files_are_refused(exports, tmp_path)
     with pytest.raises(ValueError, match="content hash mismatch"):
         npp.NumpyPolicy.load(tmp_path / "loosened.npz")
 
+    def rehash(a):  # a consistent file again: what a careless writer, not a tamperer, leaves
+        weights = {k: v for k, v in a.items() if k not in (npp.META_KEY, npp.HASH_KEY)}
+        a[npp.HASH_KEY] = np.array(npp.content_hash(weights, str(a[npp.META_KEY][()])))
+
     def newer(a):
         meta = json.loads(str(a[npp.META_KEY][()]))
         meta["format_version"] = npp.FORMAT_VERSION + 1
-        text = json.dumps(meta, sort_keys=True)
-        a[npp.META_KEY] = np.array(text)
-        weights = {k: v for k, v in a.items() if k not in (npp.META_KEY, npp.HASH_KEY)}
-        a[npp.HASH_KEY] = np.array(npp.content_hash(weights, text))
+        a[npp.META_KEY] = np.array(json.dumps(meta, sort_keys=True))
+        rehash(a)
 
     _rewrite_npz(path, tmp_path / "newer.npz", newer)
     with pytest.raises(ValueError, match=f"format version {npp.FORMAT_VERSION + 1} is newer "
@@ -236,10 +238,8 @@ def test_damaged_tampered_foreign_and_newer_files_are_refused(exports, tmp_path)
         npp.NumpyPolicy.load(tmp_path / "newer.npz")
 
     def half_width_weights(a):  # bfloat16-like arrays in a file that declares float32 storage
-        text = str(a[npp.META_KEY][()])
         a["backbone/conv0/kernel"] = a["backbone/conv0/kernel"].view(np.uint16)[..., ::2].copy()
-        weights = {k: v for k, v in a.items() if k not in (npp.META_KEY, npp.HASH_KEY)}
-        a[npp.HASH_KEY] = np.array(npp.content_hash(weights, text))
+        rehash(a)
 
     _rewrite_npz(path, tmp_path / "mixed.npz", half_width_weights)
     with pytest.raises(ValueError, match=r"mixed.npz: weights \['backbone/conv0/kernel'\] are "
