@@ -44,6 +44,15 @@ run() {  # name default_limit_s cmd...   (in $D, the phase's output folder)
   [ "$PHASE" = timed ] && tail -n 25 "$D/$name.log"
 }
 
+# The pilot's dataset in data/study: carried (.carry/study_data.txz), or collected here by the
+# expert with STUDY_COLLECT's sims.collect flags (~1 min on an H100).
+STUDY_COLLECT=${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704}
+study_data() {
+  [ -f data/study/CURRENT ] && return
+  if [ -f .carry/study_data.txz ]; then mkdir -p data && tar -xf .carry/study_data.txz -C data
+  else rm -rf data/study; run collect_study 300 python3 -m sims.collect $STUDY_COLLECT --no-progress --out data/study; fi
+}
+
 item() {  # one benchmark entry; D is its output folder
   local w=$1
   case $w in
@@ -96,17 +105,12 @@ item() {  # one benchmark entry; D is its output folder
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
             XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
-  # The pilot's dataset collected here by the expert, in the warm phase beside the compilations
-  # (a later study_job.sh call on this still-warm machine finds it in data/study).
-  collect_study) if [ ! -f data/study/CURRENT ]; then rm -rf data/study
-              run collect_study 300 python3 -m sims.collect ${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704} --no-progress --out data/study
-            fi ;;
+  # The pilot's dataset, in the warm phase beside the compilations (a later study_job.sh call
+  # on this still-warm machine finds it in data/study).
+  collect_study) study_data ;;
   # Issue 15 item 2: the whole jaxact.train loop (sim preset, the carried pilot dataset
   # re-rendered at 64^2 on the device) against its step alone and the data alone.
-  train_loop_sim) if [ ! -f data/study/CURRENT ]; then  # carried, or collected here (~1 min)
-              if [ -f .carry/study_data.txz ]; then mkdir -p data && tar -xf .carry/study_data.txz -C data
-              else python3 -m sims.collect ${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704} --no-progress --out data/study > "$D/collect.log" 2>&1; fi
-            fi
+  train_loop_sim) study_data
             if [ "$PHASE" = warm ]; then run train_loop_sim 200 python3 -m jaxact.train --preset sim --dataset data/study --steps 2 --no-progress --out /tmp/warm_loop_$$
             else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study; fi ;;
   # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2

@@ -272,8 +272,8 @@ _FLOAT32_TABLES = (IMAGE_POSITIONS_KEY, VIT_POSITIONS_KEY)
 
 
 def round_params_to_bfloat16(params):
-    """The float leaves of a network's param tree rounded to the nearest bfloat16, kept as float32: the
-    network a bfloat16 export computes (its JAX reference for the parity check)."""
+    """The float leaves of a network's param tree rounded to the nearest bfloat16, kept as
+    float32: the network a bfloat16 export computes (its JAX reference for the parity check)."""
     def rnd(x):
         x = jnp.asarray(x)
         return x.astype(jnp.bfloat16).astype(x.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
