@@ -6,6 +6,10 @@ The flag only affects the CPU backend, so it is harmless where a GPU runs the wo
 XLA builds that still have it accept it: jaxlib 0.11 (seen with 0.11.2 on the GPU machine)
 aborts at start-up with "Unknown flag in XLA_FLAGS: --xla_cpu_use_fusion_emitters=false", so the
 flag is set only for the jaxlib versions known to have it.
+
+JAXACT_COMPILATION_CACHE=DIR turns on JAX's persistent compilation cache in every process that
+imports jaxact or sims (a CLI run as a subprocess too), so a program compiled once -- by a test,
+a benchmark's warm phase or an earlier run -- is loaded, not compiled again (minutes on CPU).
 """
 
 import importlib.metadata
@@ -32,7 +36,33 @@ def cpu_flags() -> str:
     return CPU_FLAG if version is not None and version <= LAST_JAXLIB_WITH_FLAG else ""
 
 
+CACHE_ENV = "JAXACT_COMPILATION_CACHE"
+# JAX's own settings for the cache, with the values we use: every program worth caching on CPU
+# compiles in more than half a second, and small entries are cached too.
+CACHE_SETTINGS = {"jax_compilation_cache_dir": None,
+                  "jax_persistent_cache_min_compile_time_secs": 0.5,
+                  "jax_persistent_cache_min_entry_size_bytes": 0}
+
+
+def use_compilation_cache() -> None:
+    """Point JAX's persistent compilation cache at $JAXACT_COMPILATION_CACHE (if set): through
+    JAX's environment variables before jax is imported, through jax.config after."""
+    cache = os.environ.get(CACHE_ENV)
+    if not cache:
+        return
+    values = {**CACHE_SETTINGS, "jax_compilation_cache_dir": cache}
+    if "jax" in sys.modules:
+        import jax
+
+        for name, value in values.items():
+            jax.config.update(name, value)
+    else:
+        for name, value in values.items():
+            os.environ.setdefault(name.upper(), str(value))
+
+
 def configure() -> None:
+    use_compilation_cache()
     flags = os.environ.get("XLA_FLAGS", "")
     wanted = cpu_flags()
     if not wanted or FLAG_NAME in flags:

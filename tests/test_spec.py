@@ -37,3 +37,25 @@ def test_this_process_runs_with_the_flag_its_jaxlib_supports():
 
     flags = os.environ.get("XLA_FLAGS", "")
     assert (_xla.FLAG_NAME in flags) == bool(_xla.cpu_flags())
+
+
+def test_jaxact_compilation_cache_reaches_a_cli_subprocess(tmp_path):
+    """$JAXACT_COMPILATION_CACHE turns JAX's persistent cache on in any process importing jaxact
+    (e.g. `python -m jaxact.feedback` run by a test), with the settings tests and CI rely on."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    probe = ("import json, jaxact, jax; c = jax.config; print(json.dumps(["
+             "c.jax_compilation_cache_dir, c.jax_persistent_cache_min_compile_time_secs, "
+             "c.jax_persistent_cache_min_entry_size_bytes]))")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")}
+    out = subprocess.run([sys.executable, "-c", probe],
+                         env={**env, "JAXACT_COMPILATION_CACHE": str(tmp_path)},
+                         capture_output=True, text=True, check=True).stdout
+    assert json.loads(out.splitlines()[-1]) == [str(tmp_path), 0.5, 0]
+    env.pop("JAXACT_COMPILATION_CACHE", None)
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True,
+                         check=True).stdout
+    assert json.loads(out.splitlines()[-1])[0] is None

@@ -66,14 +66,6 @@ def maybe_initialize_distributed() -> None:
     _DIST_DONE = True
 
 
-def _maybe_compilation_cache() -> None:
-    cache = os.environ.get("JAXACT_COMPILATION_CACHE")
-    if cache:
-        jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-
-
 # ----------------------------------------------------------------------------- optimisation
 def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
     """Linear warm-up 0 -> lr over `warmup` steps, then cosine lr -> lr_end over `decay_steps`
@@ -461,7 +453,6 @@ class _Writer:
 
 def run(cfg: TrainConfig, log=print) -> RunResult:
     maybe_initialize_distributed()
-    _maybe_compilation_cache()
     from jaxact.checkpoint import CHECKPOINT_SCHEMA, Checkpointer
 
     out = Path(cfg.out).absolute()
