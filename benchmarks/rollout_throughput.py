@@ -100,9 +100,7 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
         t0 = time.perf_counter()
         pol = make_policy(preset, exec_mode, precision, encoding=enc)
         if compile_only:  # fill the persistent compilation cache only (rollout.run's program)
-            fn = rollout._build(pol.core, env, env.episode_length, (), 0, True, False)
-            keys, lay_s = rollout._shard((rollout.reset_keys(jax.random.PRNGKey(0), n), lay), n)
-            fn.lower(pol.params, keys, lay_s).compile()
+            rollout.precompile(pol, env, lay)
             per[enc] = {"compile_s": round(time.perf_counter() - t0, 1)}
             print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
             continue

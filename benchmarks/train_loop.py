@@ -69,10 +69,10 @@ def in_process_rates(flags: list[str], reps: int, workdir: Path) -> dict:
 
     cfg = parse([*flags, "--out", str(workdir / "unused")])
     feed = train.Feeder(Mesh(np.asarray(jax.devices()), ("data",)), cfg.batch_size)
-    ds, pipe, _, _ = train._open_data(cfg, None, lambda *a, **k: None, feed=feed)
+    ds, pipe, _, _ = train.open_data(cfg, None, lambda *a, **k: None, feed=feed)
     act_cfg = cfg.act_config(len(ds.spec.cameras), ds.spec.state_dim, ds.spec.ft_dim,
                              ds.spec.action_dim)
-    state = jax.device_put(train.init_state(cfg, act_cfg, train._model_image_shape(cfg, pipe),
+    state = jax.device_put(train.init_state(cfg, act_cfg, train.model_image_shape(cfg, pipe),
                                             log=lambda *a, **k: None), feed.replicated)
     step_fn, _ = train.make_train_step(*train.step_key(cfg, act_cfg))
     rng = jax.device_put(jax.random.PRNGKey(cfg.seed), feed.replicated)

@@ -256,9 +256,20 @@ def run_with_snapshots(policy: Policy, env, layouts, rng, at: Sequence[int],
                    tuple(int(a) for a in at))
 
 
+def precompile(policy: Policy, env, layouts, steps: int | None = None, latency_steps: int = 0,
+               contacts: bool = True):
+    """Compile, without running it, the program that `run(policy, env, layouts, rng, steps,
+    latency_steps=..., contacts=...)` runs for these layouts' world count: it fills JAX's
+    persistent compilation cache (a benchmark's warm phase). Returns `run_compiled(rng,
+    params=None) -> Episodes`, that program on these layouts."""
+    return _launch(policy, env, layouts, None, steps, (), latency_steps, contacts, None, False,
+                   None, None, compile_only=True)
+
+
 def _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, keys, flat,
-            params, snapshots: tuple[int, ...] | None):
-    """The checks and the call shared by `run` and `run_with_snapshots` (snapshots None)."""
+            params, snapshots: tuple[int, ...] | None, compile_only: bool = False):
+    """The checks and the call shared by `run`, `run_with_snapshots` (snapshots None) and
+    `precompile`."""
     n = int(jax.tree_util.tree_leaves(layouts)[0].shape[0])
     steps = env.episode_length if steps is None else int(steps)
     if steps < 1:
@@ -273,9 +284,18 @@ def _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, k
                                   or any(not 1 <= a <= steps for a in snapshots)):
         raise ValueError(f"rollout: snapshot steps {list(snapshots)} must be distinct and in "
                          f"[1, {steps}]")
-    keys = reset_keys(rng, n) if keys is None else keys
     fn = _build(policy.core, env, steps, record, int(latency_steps), bool(contacts), bool(flat),
                 snapshots or ())
+    if compile_only:
+        placed = _shard(layouts, n)
+        exe = fn.lower(policy.params, _shard(reset_keys(jax.random.PRNGKey(0), n), n),
+                       placed).compile()
+
+        def run_compiled(rng, params=None) -> Episodes:
+            return exe(policy.params if params is None else params,
+                       _shard(reset_keys(rng, n), n), placed)
+        return run_compiled
+    keys = reset_keys(rng, n) if keys is None else keys
     keys, layouts = _shard((keys, layouts), n)
     return fn(policy.params if params is None else params, keys, layouts)
 

@@ -49,6 +49,17 @@ def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
     assert np.all(ep.steps == STEPS)  # nobody succeeds in 12 steps: the cut-off ends them
 
 
+def test_precompile_builds_the_program_run_runs(setup):
+    """rollout.precompile (a benchmark's warm phase) compiles without running; what it returns
+    is run's program: the same episodes, bit for bit, for the same reset key."""
+    pol, env, layouts, ep = setup
+    run_compiled = rollout.precompile(pol, env, layouts, steps=STEPS)
+    again = jax.device_get(run_compiled(jax.random.PRNGKey(7)))
+    np.testing.assert_array_equal(again.final_qpos, ep.final_qpos)
+    np.testing.assert_array_equal(again.score, ep.score)
+    np.testing.assert_array_equal(again.clamps, ep.clamps)
+
+
 def test_a_diverged_world_leaves_the_others_bit_identical(setup):
     """... and the rollout that also keeps whole states (DAgger's branch points) is the same
     rollout: its snapshots are the states a Python loop reaches after that many steps."""

@@ -287,7 +287,7 @@ def _stats_shift(old: dict, new: dict) -> str:
     return ", ".join(out)
 
 
-def _open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict | None = None,
+def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict | None = None,
                feed: "Feeder | None" = None):
     """(dataset, train pipeline, validation pipeline or None, the split's record). With `feed`,
     the pipelines build this process's rows of each batch on its devices.
@@ -393,7 +393,8 @@ def _render_fn(ds, path):
     return load_renderer(ds)(tuple(ds.image_shape), ds.spec.cameras)
 
 
-def _model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
+def model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
+    """The (H, W) the network sees: --image-size, else the pipeline's own image size."""
     return (cfg.image_size, cfg.image_size) if cfg.image_size else tuple(pipe.image_shape)
 
 
@@ -489,7 +490,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         init = None
         if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
             init = load_init(cfg.init_from)
-        ds, pipe, val_pipe, data_record = _open_data(
+        ds, pipe, val_pipe, data_record = open_data(
             cfg, restored_meta, log, init_meta=None if init is None else init["meta"], feed=feed)
     except ValueError:
         if created and primary:
@@ -497,7 +498,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         raise
     spec = pipe.spec
     act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
-    image_shape = _model_image_shape(cfg, pipe)
+    image_shape = model_image_shape(cfg, pipe)
 
     try:
         state = init_state(cfg, act_cfg, image_shape, log)
