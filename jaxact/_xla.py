@@ -51,9 +51,8 @@ def use_compilation_cache() -> None:
     if not cache:
         return
     values = {**CACHE_SETTINGS, "jax_compilation_cache_dir": cache}
-    if "jax" in sys.modules:
-        import jax
-
+    jax = sys.modules.get("jax")  # None where a numpy-only process has blocked it
+    if jax is not None:
         for name, value in values.items():
             jax.config.update(name, value)
     else:
