@@ -43,6 +43,9 @@ REFERENCE_ROWS = {"scripted expert": "expert", "hold start pose (floor)": "hold"
 ENCODINGS = ("abs", "eps", "chunk", "statefree")
 
 
+DEADLINE_MARGIN_S = 15.0  # what the stage needs after its last evaluation: JSON, no export
+
+
 def _log(msg: str) -> None:
     print(f"[paper_study {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
@@ -93,8 +96,31 @@ def _train_cmd(a, train_dir: Path) -> list[str]:
     return cmd
 
 
+def run_until(cmd: list[str], logf, seconds: float | None) -> int | None:
+    """Run `cmd` (output to `logf`) for at most `seconds`: its exit code, or None when it was
+    stopped at the limit (SIGTERM, then SIGKILL 10 s later) -- so a stage under a deadline
+    still writes its results instead of being killed with them by the job's own timeout."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=logf, stderr=subprocess.STDOUT)
+    try:
+        return proc.wait(timeout=None if seconds is None else max(seconds, 1.0))
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        return None
+
+
+def _time_left(deadline: float | None) -> float | None:
+    """Seconds an evaluation may run: up to the deadline, less a margin to write the stage's
+    JSON (None: no deadline)."""
+    return None if deadline is None else deadline - DEADLINE_MARGIN_S - time.time()
+
+
 def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
-              out: Path, references: bool) -> dict:
+              out: Path, references: bool, seconds: float | None = None) -> dict:
     cmd = [sys.executable, "-m", "jaxact.evaluate", "--checkpoint", str(train_dir),
            "--step", str(step), "--split", split, "--episodes", str(episodes),
            "--batch", str(a.eval_batch), "--exec", exec_mode, "--out", str(out), "--no-progress"]
@@ -107,11 +133,15 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
     t0 = time.time()
     _log(f"evaluate step {step} {split} x{episodes} {exec_mode}")
     with open(out.parent / f"{out.name}.log", "w") as logf:
-        rc = subprocess.call(cmd, cwd=ROOT, env=_env(), stdout=logf, stderr=subprocess.STDOUT)
+        rc = run_until(cmd, logf, seconds)
     wall = time.time() - t0
     row = {"step": step, "split": split, "episodes": episodes, "exec": exec_mode, "rc": rc,
            "wall_s": round(wall, 1)}
     doc_path = out / "eval.json"
+    if rc is None:
+        row["cut_by_deadline"] = True
+        _log(f"  evaluate stopped at the deadline after {wall:.0f} s; see {out}.log")
+        return row
     if rc != 0 or not doc_path.exists():
         _log(f"  evaluate failed (rc {rc}); see {out}.log")
         return row
@@ -226,7 +256,8 @@ def stage(a) -> int:
                     _log(f"skip the step-{s} probe: the deadline is near")
                     continue
                 evals.append(_evaluate(a, train_dir, s, "id", a.probe_episodes, a.probe_exec,
-                                       sdir / f"eval_{s}", references=False))
+                                       sdir / f"eval_{s}", references=False,
+                                       seconds=_time_left(deadline)))
                 continue
             if proc.poll() is not None:
                 break
@@ -267,7 +298,8 @@ def stage(a) -> int:
                 continue
             evals.append(_evaluate(a, train_dir, final, split, episodes, mode,
                                    sdir / ("final_train" if fit else f"final_{mode.replace(':', '')}"),
-                                   references=a.references and i == 0))
+                                   references=a.references and i == 0,
+                                   seconds=_time_left(deadline)))
     exported = None
     if final is not None:  # the stage's small result: the policy, bfloat16 weights (numpy-only)
         if deadline and time.time() > deadline - a.final_reserve_s / 2:
@@ -568,7 +600,8 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
                         "replayed open-loop")
     p.add_argument("--deadline-s", type=float, default=0.0,
                    help="wall-clock budget of the job: later probes and extra final modes "
-                        "are skipped to keep it (0: none)")
+                        "are skipped to keep it, and an evaluation still running near it is "
+                        "stopped (recorded as cut_by_deadline) so stage.json is written (0: none)")
     p.add_argument("--final-reserve-s", type=float, default=120.0)
     p.add_argument("--train-budget-s", type=float, default=0.0,
                    help="stop training (SIGTERM: it checkpoints) after this many seconds and "

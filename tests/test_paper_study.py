@@ -75,3 +75,22 @@ def test_device_deps_names_a_missing_core_dependency(tmp_path, monkeypatch):
         '"surely-not-installed-pkg>=1 ; python_version >= \'3.9\'"]\n')
     monkeypatch.setattr(device_deps, "ROOT", tmp_path)
     assert device_deps.missing() == ["surely-not-installed-pkg"]
+
+
+def test_an_evaluation_past_the_deadline_is_stopped_and_its_code_kept_otherwise(tmp_path):
+    """A stage under --deadline-s stops a still-running evaluation (SIGTERM; SIGKILL if it
+    ignores that) instead of being killed by the job's timeout with its results unwritten."""
+    import os
+    import time
+
+    with open(tmp_path / "ok.log", "w") as log:
+        assert ps.run_until([sys.executable, "-c", "import sys; sys.exit(3)"], log, 60) == 3
+    stubborn = ("import os, signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                "print(os.getpid(), flush=True); time.sleep(120)")
+    t0 = time.time()
+    with open(tmp_path / "cut.log", "w") as log:
+        assert ps.run_until([sys.executable, "-c", stubborn], log, 2) is None
+    assert time.time() - t0 < 30  # 2 s, then 10 s of grace before SIGKILL
+    pid = int((tmp_path / "cut.log").read_text().split()[0])
+    with pytest.raises(ProcessLookupError):  # killed and reaped: no such process any more
+        os.kill(pid, 0)
