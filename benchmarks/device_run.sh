@@ -45,8 +45,9 @@ run() {  # name default_limit_s cmd...   (in $D, the phase's output folder)
 }
 
 # The pilot's dataset in data/study: carried (.carry/study_data.txz), or collected here by the
-# expert with STUDY_COLLECT's sims.collect flags (~1 min on an H100).
-STUDY_COLLECT=${STUDY_COLLECT:---episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 704}
+# expert with STUDY_COLLECT's sims.collect flags (default: benchmarks/study_data.env's).
+. benchmarks/study_data.env
+STUDY_COLLECT=${STUDY_COLLECT:-$STUDY_COLLECT_DEFAULT}
 study_data() {
   [ -f data/study/CURRENT ] && return
   if [ -f .carry/study_data.txz ]; then mkdir -p data && tar -xf .carry/study_data.txz -C data

@@ -2,8 +2,8 @@
 # One paper-study stage as one device call (the device tool: carry [".whl", ".carry"]).
 #   STUDY_DATA=.carry/study_data.txz bash benchmarks/study_job.sh --encoding eps --seed 0 \
 #       --dataset data/study ...            (the flags of `paper_study.py stage`)
-#   STUDY_COLLECT="--episodes 640 --environments A,B --seed 0 --image-size 0 --render-size 64
-#       --batch 704" bash benchmarks/study_job.sh ...   (collect the dataset on the device)
+#   bash benchmarks/study_job.sh ...   (no data/study here: collected on the device with
+#       benchmarks/study_data.env's flags, or STUDY_COLLECT="..." for others)
 # Installs the carried wheels, registers the checkout's entry points (the dataset's renderer
 # is found by name, through `jaxact.renderers`) without pip-installing the repo, unpacks the
 # carried dataset, runs the stage, and packs everything but the checkpoints into
@@ -25,11 +25,13 @@ EOF
 export PYTHONPATH="/tmp/site:$PWD" PYTHONUNBUFFERED=1
 python3 benchmarks/device_deps.py || exit 1
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
-# The dataset: carried (STUDY_DATA, a tar of data/study) or collected here by the expert
-# (STUDY_COLLECT, sims.collect's flags; 640 episodes take about a minute on an H100), which
-# leaves the carry's 64 MiB to wheels and a checkpoint.
+# The dataset: carried (STUDY_DATA, a tar of data/study), already here (a warm machine), or
+# collected here by the expert with STUDY_COLLECT's sims.collect flags (default:
+# benchmarks/study_data.env's), which leaves the carry's 64 MiB to wheels and a checkpoint.
+. benchmarks/study_data.env
+STUDY_COLLECT=${STUDY_COLLECT:-$STUDY_COLLECT_DEFAULT}
 if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1
-elif [ -n "${STUDY_COLLECT:-}" ] && [ ! -f data/study/CURRENT ]; then
+elif [ ! -f data/study/CURRENT ]; then
   t0=$(date +%s); rm -rf data/study
   python3 -m sims.collect $STUDY_COLLECT --no-progress --out data/study 2>&1 | tee "$OUT/collect.log" | tail -n 3
   [ -f data/study/CURRENT ] || { echo "study_job: collect failed (see $OUT/collect.log)"; exit 1; }
