@@ -37,11 +37,10 @@ def cpu_flags() -> str:
 
 
 CACHE_ENV = "JAXACT_COMPILATION_CACHE"
-# JAX's own settings for the cache, with the values we use: every program worth caching on CPU
-# compiles in more than half a second, and small entries are cached too.
-CACHE_SETTINGS = {"jax_compilation_cache_dir": None,
-                  "jax_persistent_cache_min_compile_time_secs": 0.5,
-                  "jax_persistent_cache_min_entry_size_bytes": 0}
+# JAX's own thresholds for what the cache keeps, with the values we use: every program worth
+# caching on CPU compiles in more than half a second, and small entries are cached too.
+CACHE_THRESHOLDS = {"jax_persistent_cache_min_compile_time_secs": 0.5,
+                    "jax_persistent_cache_min_entry_size_bytes": 0}
 
 
 def use_compilation_cache() -> None:
@@ -50,7 +49,7 @@ def use_compilation_cache() -> None:
     cache = os.environ.get(CACHE_ENV)
     if not cache:
         return
-    values = {**CACHE_SETTINGS, "jax_compilation_cache_dir": cache}
+    values = {"jax_compilation_cache_dir": cache, **CACHE_THRESHOLDS}
     jax = sys.modules.get("jax")  # None where a numpy-only process has blocked it
     if jax is not None:
         for name, value in values.items():
