@@ -43,7 +43,9 @@ REFERENCE_ROWS = {"scripted expert": "expert", "hold start pose (floor)": "hold"
 ENCODINGS = ("abs", "eps", "chunk", "statefree")
 
 
-DEADLINE_MARGIN_S = 15.0  # what the stage needs after its last evaluation: JSON, no export
+# An evaluation is stopped this long before --deadline-s: the time left to write stage.json
+# (the bf16 export is skipped on its own within final_reserve_s / 2 of the deadline).
+DEADLINE_MARGIN_S = 15.0
 
 
 def _log(msg: str) -> None:
