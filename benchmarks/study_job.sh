@@ -2,6 +2,9 @@
 # One paper-study stage as one device call (the device tool: carry [".whl", ".carry"]).
 #   STUDY_DATA=.carry/study_data.txz bash benchmarks/study_job.sh --encoding eps --seed 0 \
 #       --dataset data/study ...            (the flags of `paper_study.py stage`)
+#   STUDY_CALL_S=580 bash benchmarks/study_job.sh ...   (the stage's deadline: 580 s after this
+#       job began, install and collection counted; STUDY_EVAL_S=M also stops training M s
+#       before that deadline)
 #   bash benchmarks/study_job.sh ...   (no data/study here: collected on the device with
 #       benchmarks/study_data.env's flags, or STUDY_COLLECT="..." for others)
 # Installs the carried wheels, registers the checkout's entry points (the dataset's renderer
@@ -10,6 +13,7 @@
 # $OUT/study.tgz (JSON, logs, plots). A GPU host without limits runs the same stages in a loop:
 # `python benchmarks/paper_study.py run ...`.
 set -u
+JOB_T0=$(date +%s)
 OUT=${OUT:-/tmp/study_out}; mkdir -p "$OUT"
 STUDY_OUT=${STUDY_OUT:-/tmp/paper_study}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -41,4 +45,19 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null; }
 trap pack EXIT TERM
-python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" 2>&1 | tee "$OUT/stage.log"
+# STUDY_CALL_S=N: the whole job must end N s after it began (the device call's limit): the
+# stage's --deadline-s becomes what is left of it after the install and the collection (a
+# --deadline-s given as a flag counts from the stage's own start, after those).
+deadline=()
+if [ -n "${STUDY_CALL_S:-}" ]; then
+  left=$(( STUDY_CALL_S - ($(date +%s) - JOB_T0) ))
+  [ "$left" -gt 60 ] || { echo "study_job: only ${left} s of STUDY_CALL_S=${STUDY_CALL_S} left for the stage"; exit 1; }
+  echo "study_job: the stage gets --deadline-s $left (STUDY_CALL_S=$STUDY_CALL_S)"
+  deadline=(--deadline-s "$left")
+  # STUDY_EVAL_S=M: training stops M s before that deadline (what the final evaluations need)
+  if [ -n "${STUDY_EVAL_S:-}" ]; then
+    echo "study_job: and --train-budget-s $(( left - STUDY_EVAL_S )) (STUDY_EVAL_S=$STUDY_EVAL_S)"
+    deadline+=(--train-budget-s "$(( left - STUDY_EVAL_S ))")
+  fi
+fi
+python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" "${deadline[@]}" 2>&1 | tee "$OUT/stage.log"
