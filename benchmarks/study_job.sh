@@ -61,3 +61,13 @@ if [ -n "${STUDY_CALL_S:-}" ]; then
   fi
 fi
 python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" "${deadline[@]}" 2>&1 | tee "$OUT/stage.log"
+# STUDY_WEIGHTS_BACK=1: the run's last weights (bfloat16, optimizer state left out) come back in
+# $OUT as 15 MB parts (the device returns files of 16 MiB at most): `cat weights.npz.part* >
+# w.npz` here, then carry it and `--train-arg=--init-from=w.npz` continues on a fresh machine.
+if [ -n "${STUDY_WEIGHTS_BACK:-}" ]; then
+  run=$(ls -td "$STUDY_OUT"/*/train 2>/dev/null | head -n 1)
+  if [ -n "$run" ] && python3 -m jaxact.checkpoint weights "$run" --out /tmp/weights.npz; then
+    split -b 15M -d /tmp/weights.npz "$OUT/weights.npz.part"
+    sha256sum /tmp/weights.npz | tee -a "$OUT/stage.log"
+  fi
+fi

@@ -5,6 +5,13 @@ Layout: <run>/checkpoints/<step>/{state, meta}. `state` is the train state pytre
 config, the pipeline's meta() (spec, encoding, chunk, normalization statistics, dataset), the
 model's image size and a checksum of the state.
 
+A weights file (`save_weights`, `python -m jaxact.checkpoint weights RUN --out FILE.npz`) is a
+run's network weights alone, optionally rounded to bfloat16, with the step's metadata: one file
+that a machine of limited transfer can bring home and `jaxact.train --init-from FILE.npz`
+continues from (a fresh optimizer; the sim preset's 21M weights are 42 MB in bfloat16 against the
+Orbax step's ~250 MB with the AdamW moments). Not an inference export (`jaxact.export`): it keeps
+the CVAE encoder and the exact param tree.
+
 Robustness:
 - Orbax writes a step to a temporary directory and renames it when complete, so a run killed at
   any moment (SIGKILL mid-save included) leaves only complete steps visible.
@@ -15,7 +22,10 @@ Robustness:
 
 from __future__ import annotations
 
+import argparse
 import hashlib
+import json
+import os
 import shutil
 import sys
 import time
@@ -231,3 +241,139 @@ def load(run_or_checkpoints_dir: str | Path, step: int | None = None):
     finally:
         ck.close()
     return state["params"], meta
+
+
+# ------------------------------------------------------------------------------ weights file
+
+WEIGHTS_FORMAT = "jaxact-weights"
+WEIGHTS_FORMAT_VERSION = 1
+WEIGHTS_DTYPES = ("float32", "bfloat16")
+_WEIGHTS_META_KEY = "__meta__"
+_PARAM_PREFIX = "params/"
+
+
+def _flat_params(params) -> dict[str, np.ndarray]:
+    out = {}
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        names = [_path_name(e) for e in path]
+        if any("/" in n for n in names):  # "/" separates the levels in the file
+            raise ValueError(f"param path {names} cannot be stored in a weights file")
+        out["/".join(names)] = _host_array(leaf)
+    return out
+
+
+def _to_bfloat16_bits(x: np.ndarray) -> np.ndarray:
+    """float32 -> the uint16 bit patterns of its nearest bfloat16 (round to nearest even)."""
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    return np.ascontiguousarray(np.asarray(jnp.asarray(x, jnp.float32).astype(jnp.bfloat16))
+                                ).view(np.uint16)
+
+
+def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
+                 dtype: str = "bfloat16") -> dict[str, Any]:
+    """Write the network weights of a run's step (default: the newest intact) to `out` (an
+    .npz, atomically): every float param as float32 or as bfloat16 bit patterns (uint16), and
+    the step's metadata with a "weights_file" record (source step and checksum, dtype). Returns
+    that record plus "bytes"."""
+    if dtype not in WEIGHTS_DTYPES:
+        raise ValueError(f"weights dtype {dtype!r}: expected one of {list(WEIGHTS_DTYPES)}")
+    run = Path(run_dir).absolute()
+    if not (run / "checkpoints").is_dir() and not (run.name == "checkpoints" and run.is_dir()):
+        raise ValueError(f"{run_dir}: not a jaxact run (no checkpoints/ in it)")
+    params, meta = load(run_dir, step)
+    arrays = {}
+    for name, a in _flat_params(params).items():
+        a = np.asarray(a)
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"{run_dir}: param {name} is {a.dtype}, not a float")
+        a = a.astype(np.float32)
+        arrays[_PARAM_PREFIX + name] = _to_bfloat16_bits(a) if dtype == "bfloat16" else a
+    record = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_FORMAT_VERSION, "dtype": dtype,
+              "source": str(Path(run_dir).absolute()), "step": int(meta["step"]),
+              "source_state_checksum": meta.get("state_checksum"),
+              "params": len(arrays), "values": int(sum(a.size for a in arrays.values()))}
+    meta = {**meta, "weights_file": record}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays, **{_WEIGHTS_META_KEY: np.array(json.dumps(meta, sort_keys=True))})
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return {**record, "bytes": out.stat().st_size}
+
+
+def load_weights(path: str | Path):
+    """(params as a nested dict of float32 arrays, meta) of a `save_weights` file; a ValueError
+    naming the file and what was wrong when it is not one."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 — any failure to read means "not a weights file"
+        raise ValueError(f"{path}: not a readable weights file ({type(e).__name__}: "
+                         f"{_first_line(e)})") from None
+    if _WEIGHTS_META_KEY not in data:
+        raise ValueError(f"{path}: not a jaxact weights file (no {_WEIGHTS_META_KEY} entry)")
+    meta = json.loads(str(data.pop(_WEIGHTS_META_KEY)))
+    rec = meta.get("weights_file", {})
+    if rec.get("format") != WEIGHTS_FORMAT or rec.get("version") != WEIGHTS_FORMAT_VERSION:
+        raise ValueError(f"{path}: weights file format {rec.get('format')!r} version "
+                         f"{rec.get('version')!r}, expected {WEIGHTS_FORMAT!r} version "
+                         f"{WEIGHTS_FORMAT_VERSION}")
+    check_schema(meta, str(path))
+    want = np.uint16 if rec.get("dtype") == "bfloat16" else np.float32
+    params: dict[str, Any] = {}
+    for key, a in data.items():
+        if not key.startswith(_PARAM_PREFIX) or a.dtype != want:
+            raise ValueError(f"{path}: entry {key!r} ({a.dtype}) is not a {rec.get('dtype')} "
+                             "param of this weights file")
+        if want == np.uint16:  # exact: a bfloat16 is the top half of a float32
+            a = (a.astype(np.uint32) << 16).view(np.float32)
+        node = params
+        *parents, leaf = key[len(_PARAM_PREFIX):].split("/")
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = a
+    if len(data) != rec.get("params"):
+        raise ValueError(f"{path}: {len(data)} params, its record says {rec.get('params')}")
+    return params, meta
+
+
+# ---------------------------------------------------------------------------------------- CLI
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def main(argv=None) -> int:
+    p = _Parser(prog="python -m jaxact.checkpoint",
+                description="Checkpoint tools. weights: one step's network weights as one .npz "
+                            "(for --init-from on another machine).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    w = sub.add_parser("weights", help="write a step's weights (no optimizer state) to an .npz")
+    w.add_argument("run", help="run directory (or its checkpoints/)")
+    w.add_argument("--out", required=True, help="output .npz")
+    w.add_argument("--step", type=int, default=None, help="default: the newest intact step")
+    w.add_argument("--dtype", choices=WEIGHTS_DTYPES, default="bfloat16")
+    a = p.parse_args(argv)
+    try:
+        rec = save_weights(a.run, a.out, a.step, a.dtype)
+    except ValueError as e:
+        print(f"{p.prog}: error: {e}", file=sys.stderr)
+        return 2
+    print(f"{a.out}: step {rec['step']} of {rec['source']}, {rec['values']:,} weights in "
+          f"{rec['dtype']} ({rec['bytes'] / 1e6:.1f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -85,7 +85,8 @@ class TrainConfig:
     batch_size: int = _f(16, "GLOBAL batch size, split over every device of every process")
     resume: bool = _f(False, "continue from the latest complete checkpoint in --out")
     init_from: str = _f("", "start from the weights of this checkpoint (a run directory: its "
-                        "newest intact step, or RUN/checkpoints/STEP): weights only, a fresh "
+                        "newest intact step, or RUN/checkpoints/STEP, or an .npz of `python -m "
+                        "jaxact.checkpoint weights`): weights only, a fresh "
                         "optimizer and learning-rate schedule from step 0")
     feedback_rounds: int = _f(0, "CLI only: after training, run this many rounds of "
                               "`python -m jaxact.feedback` on the run (evaluate -> add expert "

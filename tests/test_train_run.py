@@ -398,3 +398,67 @@ def test_init_from_takes_the_weights_only_and_keeps_the_split(grown, tmp_path):
     with pytest.raises(ValueError, match="its model does not match this configuration"):
         run(dataclasses.replace(cfg, out=str(tmp_path / "wide"), hidden=64, init_from=cfg.out))
     assert not (tmp_path / "wide").exists()
+
+
+def test_init_from_a_bfloat16_weights_file(grown, tmp_path):
+    """`python -m jaxact.checkpoint weights` -> one .npz that --init-from starts from: the new
+    run's weights are the source's rounded to bfloat16 (rounding checked by integer arithmetic on
+    the float32 bits, not by the cast the writer uses), and a float32 file gives them exactly."""
+    from jaxact.checkpoint import load_weights, main as checkpoint_main
+
+    cfg, meta3 = grown
+    bf16, f32 = tmp_path / "w_bf16.npz", tmp_path / "w_f32.npz"
+    assert checkpoint_main(["weights", cfg.out, "--out", str(bf16)]) == 0
+    assert checkpoint_main(["weights", cfg.out, "--out", str(f32), "--dtype", "float32"]) == 0
+    ck = checkpoint.Checkpointer(cfg.out)
+    _, src, _ = ck.restore_latest()
+    ck.close()
+
+    def nearest_bfloat16(x):  # round half to even on the top 16 bits
+        bits = np.asarray(x, np.float32).view(np.uint32).astype(np.uint64)
+        rounded = (bits + 0x7FFF + ((bits >> 16) & 1)) >> 16 << 16
+        return rounded.astype(np.uint32).view(np.float32)
+
+    params, meta = load_weights(bf16)
+    assert meta["weights_file"]["step"] == 3 and meta["weights_file"]["dtype"] == "bfloat16"
+    assert meta["state_checksum"] == meta3["state_checksum"]
+    assert bf16.stat().st_size < 0.6 * f32.stat().st_size
+    for path, leaf in jax.tree_util.tree_flatten_with_path(src["params"])[0]:
+        got = params
+        for e in path:
+            got = got[e.key]
+        np.testing.assert_array_equal(got, nearest_bfloat16(leaf))
+
+    for file, expect in ((bf16, nearest_bfloat16), (f32, lambda x: np.asarray(x, np.float32))):
+        out = tmp_path / f"from_{file.stem}"
+        messages = []
+        # warm-up 2: lr(0) = 0, so after one step the weights are exactly the loaded ones.
+        run(dataclasses.replace(cfg, out=str(out), steps=1, warmup=2, init_from=str(file)),
+            log=messages.append)
+        assert any(m.startswith(f"--init-from: weights of {file}") for m in messages), messages
+        ck = checkpoint.Checkpointer(out)
+        _, state, meta1 = ck.restore_latest()
+        ck.close()
+        for a, b in zip(jax.tree_util.tree_leaves(state["params"]),
+                        jax.tree_util.tree_leaves(src["params"])):
+            np.testing.assert_array_equal(a, expect(b))
+        assert meta1["init_from"] == {"path": str(file), "step": 3,
+                                      "state_checksum": meta3["state_checksum"]}
+        # The file carries the source's split: the appended episodes train.
+        assert meta1["data"]["dataset"]["episodes"] == sorted(
+            meta3["data"]["dataset"]["episodes"] + [8, 9])
+
+
+def test_weights_file_bad_input(grown, tmp_path, capsys):
+    from jaxact.checkpoint import load_weights, main as checkpoint_main
+
+    cfg, _ = grown
+    assert checkpoint_main(["weights", str(tmp_path / "none"), "--out", str(tmp_path / "w.npz")]) == 2
+    assert "not a jaxact run" in capsys.readouterr().err and not (tmp_path / "w.npz").exists()
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    with pytest.raises(ValueError, match=r"other.npz: not a jaxact weights file"):
+        load_weights(other)
+    with pytest.raises(ValueError, match=r"--init-from .*other.npz: not a jaxact weights file"):
+        run(dataclasses.replace(cfg, out=str(tmp_path / "x"), steps=1, init_from=str(other)))
+    assert not (tmp_path / "x").exists()

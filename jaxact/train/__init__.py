@@ -635,10 +635,17 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
 
 def load_init(path: str) -> dict:
     """The checkpoint `--init-from` names (a run directory: its newest intact step; or
-    RUN/checkpoints/STEP): {"params", "meta", "path" (the step directory), "step"}."""
+    RUN/checkpoints/STEP; or a weights file of `python -m jaxact.checkpoint weights`):
+    {"params", "meta", "path" (the step directory or the file), "step"}."""
     from jaxact import checkpoint
 
     p = Path(path).absolute()
+    if p.is_file():
+        try:
+            params, meta = checkpoint.load_weights(p)
+        except ValueError as e:
+            raise ValueError(f"--init-from {e}") from None
+        return {"params": params, "meta": meta, "step": int(meta["step"]), "path": str(p)}
     step = None
     if p.name.isdigit() and p.parent.name == "checkpoints":
         run_dir, step = p.parent.parent, int(p.name)
