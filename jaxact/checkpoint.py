@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import os
 import shutil
 import sys
 import time
@@ -37,6 +36,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxact import encodings
+from jaxact._files import atomic_write
 
 
 # The checkpoint metadata's schema. 1 (unversioned): the first format. 2: the data meta carries
@@ -296,16 +296,8 @@ def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
     meta = {**meta, "weights_file": record}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays, **{_WEIGHTS_META_KEY: np.array(json.dumps(meta, sort_keys=True))})
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    atomic_write(out, lambda f: np.savez(
+        f, **arrays, **{_WEIGHTS_META_KEY: np.array(json.dumps(meta, sort_keys=True))}))
     return {**record, "bytes": out.stat().st_size}
 
 

@@ -22,7 +22,6 @@ import contextlib
 import dataclasses
 import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any, Mapping
@@ -32,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._files import atomic_write
 from jaxact.models import ACT, ACTConfig, backbone_features
 from jaxact.models.backbones import interpolate_positions
 from jaxact.models.layers import sinusoidal_2d
@@ -251,21 +251,6 @@ def _parity_reference(policy):
 
 # ------------------------------------------------------------------------------------ writing
 
-def _atomic_write(path: Path, write) -> None:
-    """write(file object) into a temporary file beside `path`, then rename it into place."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 # Computed tables, not trained weights: kept float32 in a bfloat16 export (they are not
 # bfloat16 values, and the JAX policy computes them in float32).
 _FLOAT32_TABLES = (IMAGE_POSITIONS_KEY, VIT_POSITIONS_KEY)
@@ -292,7 +277,7 @@ def write_npz(path: Path, weights: Mapping[str, np.ndarray], meta: Mapping[str, 
                   else np.ascontiguousarray(jnp.asarray(v).astype(jnp.bfloat16)).view(np.uint16)
                   for k, v in arrays.items()}
     digest = content_hash(arrays, meta_text)
-    _atomic_write(path, lambda f: np.savez(f, **arrays, **{META_KEY: np.array(meta_text),
+    atomic_write(path, lambda f: np.savez(f, **arrays, **{META_KEY: np.array(meta_text),
                                                            HASH_KEY: np.array(digest)}))
 
 
@@ -364,7 +349,7 @@ def export(checkpoint: str | Path, out: str | Path, step: int | None = None,
         write_npz(out, weights, meta)
     else:
         data = onnx_bytes(model, meta)
-        _atomic_write(out, lambda f: f.write(data))
+        atomic_write(out, lambda f: f.write(data))
     return ExportResult(out, format, out.stat().st_size, parity, pol.step_number)
 
 

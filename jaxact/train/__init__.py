@@ -35,6 +35,7 @@ import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from jaxact import encodings, transforms
+from jaxact._files import atomic_write
 from jaxact.config import TrainConfig
 from jaxact.models.act import ACT, ACTConfig, act_loss, init_params
 
@@ -542,7 +543,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         meta["init_from"] = restored_meta["init_from"]
     out.mkdir(parents=True, exist_ok=True)
     if primary:
-        _atomic_write(out / "config.json", json.dumps(meta["config"], indent=2, sort_keys=True))
+        text = json.dumps(meta["config"], indent=2, sort_keys=True).encode()
+        atomic_write(out / "config.json", lambda f: f.write(text))
 
     schedule = lr_schedule(cfg)
     cache = None
@@ -704,12 +706,6 @@ def _validate(val_fn, val_pipe, state, feed, step: int, n_batches: int = 2) -> f
         b = val_pipe.batch(step * n_batches + i)
         vals.append(float(val_fn(state["params"], feed({k: b[k] for k in MODEL_KEYS}))))
     return float(np.mean(vals))
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _in_main_thread() -> bool:
