@@ -8,8 +8,8 @@ model's image size and a checksum of the state.
 A weights file (`save_weights`, `python -m jaxact.checkpoint weights RUN --out FILE.npz`) is a
 run's network weights alone, optionally rounded to bfloat16, with the step's metadata: one file
 that a machine of limited transfer can bring home and `jaxact.train --init-from FILE.npz`
-continues from (a fresh optimizer; the sim preset's 21M weights are 42 MB in bfloat16 against the
-Orbax step's ~250 MB with the AdamW moments). Not an inference export (`jaxact.export`): it keeps
+continues from (a fresh optimizer; the sim preset's 24.0M weights are 48 MB in bfloat16, ~38 MB
+zlib-compressed, against the Orbax step's ~290 MB with the AdamW moments). Not an inference export (`jaxact.export`): it keeps
 the CVAE encoder and the exact param tree.
 
 Robustness:
@@ -272,8 +272,8 @@ def _to_bfloat16_bits(x: np.ndarray) -> np.ndarray:
 
 def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
                  dtype: str = "bfloat16") -> dict[str, Any]:
-    """Write the network weights of a run's step (default: the newest intact) to `out` (an
-    .npz, atomically): every float param as float32 or as bfloat16 bit patterns (uint16), and
+    """Write the network weights of a run's step (default: the newest intact) to `out` (a
+    compressed .npz, atomically): every float param as float32 or as bfloat16 bit patterns (uint16), and
     the step's metadata with a "weights_file" record (source step and checksum, dtype). Returns
     that record plus "bytes"."""
     if dtype not in WEIGHTS_DTYPES:
@@ -296,7 +296,8 @@ def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
     meta = {**meta, "weights_file": record}
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(out, lambda f: np.savez(
+    # zlib (savez_compressed): bfloat16 weights shrink to ~0.79 (their exponents repeat)
+    atomic_write(out, lambda f: np.savez_compressed(
         f, **arrays, **{_WEIGHTS_META_KEY: np.array(json.dumps(meta, sort_keys=True))}))
     return {**record, "bytes": out.stat().st_size}
 
