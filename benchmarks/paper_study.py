@@ -285,7 +285,9 @@ def stage(a) -> int:
         raise ValueError(lines[-1] if lines else "jaxact.train refused the configuration")
     have = _done_steps(train_dir)
     final = a.steps if a.steps in have else (max(have) if cut.is_set() and have else None)
-    if final is not None:
+    if final is not None and not a.final_exec:
+        _log(f"no final evaluation of step {final} (--final-exec with no modes)")
+    if final is not None and a.final_exec:
         # The first mode always; then the fit probe (it reuses the first mode's compiled
         # rollout, so it is cheap), then the other modes, each skipped near the deadline.
         jobs = [(a.final_split, a.episodes, a.final_exec[0])]
@@ -307,7 +309,8 @@ def stage(a) -> int:
         if deadline and time.time() > deadline - a.final_reserve_s / 2:
             _log("skip the bfloat16 export: the deadline is near")
         else:
-            exported = _export_bf16(train_dir, final, a.final_exec[0], sdir / "policy_bf16.npz")
+            exported = _export_bf16(train_dir, final, (a.final_exec or [a.probe_exec])[0],
+                                    sdir / "policy_bf16.npz")
     ckmeta = {}
     if final is not None:
         from jaxact import checkpoint as ck  # noqa: PLC0415  (jax import only when needed)
@@ -588,7 +591,10 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--probe-exec", default="chunk:10")
     p.add_argument("--episodes", type=int, default=2000, help="final evaluation, per split")
     p.add_argument("--final-split", default="all", choices=("id", "ood", "all"))
-    p.add_argument("--final-exec", nargs="+", default=["chunk:10"])
+    p.add_argument("--final-exec", nargs="*", default=["chunk:10"],
+                   help="execution modes of the final evaluation, the first one also for the fit "
+                        "probe and the export (none: train only, e.g. a call whose weights "
+                        "continue elsewhere)")
     p.add_argument("--fit-probe", type=int, default=0,
                    help="after the first final evaluation, also evaluate the last checkpoint on "
                         "up to this many of its own training demonstrations (jaxact.evaluate "
