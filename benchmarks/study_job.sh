@@ -61,6 +61,10 @@ if [ -n "${STUDY_CALL_S:-}" ]; then
   fi
 fi
 python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" "${deadline[@]}" 2>&1 | tee "$OUT/stage.log"
+# How big this machine's compiled programs are (could a later call carry them instead of
+# compiling again? The cache only hits on the same GPU model, jax and flags).
+{ echo "study_job: compilation cache $(du -sh "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | cut -f1), largest:"
+  ls -lS "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | sed -n 2,8p; } | tee -a "$OUT/stage.log"
 # STUDY_WEIGHTS_BACK=1: the run's last weights (bfloat16, optimizer state left out) come back in
 # $OUT as 15 MB parts (the device returns files of 16 MiB at most): `cat weights.npz.part* >
 # w.npz` here, then carry it and `--train-arg=--init-from=w.npz` continues on a fresh machine.
