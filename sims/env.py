@@ -111,6 +111,7 @@ class BottleRecoveryEnv:
         self.bottle_qpos_id = int(m.jnt_qposadr[bottle_joint])
         self.bottle_dof_id = int(m.jnt_dofadr[bottle_joint])
         self.hand_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "hand")
+        self.elbow_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "link4")
         self._lift_body_id = name(mujoco.mjtObj.mjOBJ_BODY, "lift")
         self.tcp_site_id = name(mujoco.mjtObj.mjOBJ_SITE, "tcp")
         self.geom_ids = {g: name(mujoco.mjtObj.mjOBJ_GEOM, g) for g in (
@@ -149,6 +150,7 @@ class BottleRecoveryEnv:
         self.facts = TaskFacts(
             qpos_ids=self.qpos_ids, dof_ids=self.dof_ids, joint_range=m.jnt_range[self.joint_ids],
             tcp_site_id=self.tcp_site_id, hand_body_id=self.hand_body_id,
+            elbow_body_id=self.elbow_body_id,
             bottle_body_id=self.bottle_body_id, bottle_dof_id=self.bottle_dof_id,
             pad_geom_ids=(self.geom_ids["pad_left"], self.geom_ids["pad_right"]),
             control_dt=self.control_dt)

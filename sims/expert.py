@@ -13,17 +13,30 @@ policy never sees any of this. Strategy, per phase of a small state machine (`PH
   wait -> approach -> descend -> close -> lift -> upright -> place -> release -> backoff -> home
   -> done
 
-The fallen bottle is grasped across its axis, from above (tilted up to 12 deg towards the
-robot), as low as the open fingertips allow (`tip_clearance`), with the hand's x axis along the
-bottle pointing towards -X. Lifted clear of the board, it is brought upright by rotating it *in
+The fallen bottle is grasped across its axis, from above (tilted 9-13 deg towards the robot),
+as low as the open fingertips allow (`tip_clearance`), with the hand's x axis along the bottle
+pointing towards -X. Lifted just clear of the board, it is brought upright by rotating it *in
 the grasp*: the wrist turns the hand until its approach axis is horizontal and the bottle axis
 vertical, neck up (the neck ends up pointing where the hand's x axis points, so the approach
 finishes pointing along the neck's original heading, tilted `approach_yaw` into the shelf). It
 is then lowered until its bottom touches the board (closed loop on the live bottle pose),
 released, and the hand backs off along its approach axis before returning home. The Z rail
-rises a few cm while the bottle is turned and comes back down at the end; the X rail mostly
-stays put (as in the paper's data) but sometimes re-centres the carriage on the bottle during
-the approach.
+lowers the shoulder a few cm while the hand works in the shelf and comes back up at the end;
+the X rail mostly stays put (as in the paper's data) but sometimes re-centres the carriage on
+the bottle during the approach.
+
+The arm's links are visual only in the physics, so the plan alone keeps them out of the shelf
+(`sims.contacts` measures it). The gap between two boards (31 cm) is shorter than the open hand
+and wrist standing over the bottle (27 cm above the fingertips, which must pass over the
+bottle's 6.5 cm): the hand comes in tilted ~30 deg towards the robot (`ENTRY_TILT_DEG`, its
+wrist then out of the shelf), to a pre-grasp on that approach's line through the bottle's axis,
+rolls about the axis to the grasp tilt while closing in, and after closing rolls back before
+the turn. While it waits at the start the arm swings its elbow aside and low (the IK's
+null-space task, `ELBOW_ASIDE`): with the Panda's usual elbow-up posture the forearm reaches
+down into the shelf through the board above whenever the wrist is inside. During the turn the
+grasp point's height is kept, from the bottle's live pose in the hand, between the bottle's
+bottom clearing its board and the wrist clearing the board above (`_turn_height`). The way home
+first leaves the shelf, then rises and turns the hand upright.
 
 Holding the bottle while it is turned is the hard part: the pads close on the bottle's side
 off its axis (the fingertips must clear the board: 3-8 mm off for the small bottle), and while
@@ -42,12 +55,12 @@ quaternion slerp (orientation), and damped least squares on MJX Jacobians
 (`sims.kinematics.solve_ik`, warm-started from the previous step's solution, with the rails at
 their commanded values) turns the commanded pose into arm joint targets every control step.
 
-Human-like variation, all seeded: per-episode speed, grasp point along the bottle, grasp tilt,
-approach path (a curved path through a random via point), an aiming error on the approach that
-is corrected during the descent, pre-grasp distance, lift clearance, placement spot, final
-approach heading, rail usage, a small hand tremor, and random pauses between phases (drawn from
-the per-step rng at each phase change). No Python control flow on traced values: the phase
-machine is `jnp.where` over per-phase tables.
+Human-like variation, all seeded: per-episode speed, grasp point along the bottle, grasp and
+entry tilts, approach path (a curved path through a random via point), an aiming error on the
+approach that is corrected during the descent, pre-grasp distance, lift height and clearance,
+placement spot, final approach heading, rail usage, a small hand tremor, and random pauses
+between phases (drawn from the per-step rng at each phase change). No Python control flow on
+traced values: the phase machine is `jnp.where` over per-phase tables.
 """
 
 from __future__ import annotations
@@ -67,7 +80,8 @@ P = {name: i for i, name in enumerate(PHASES)}
 N_PHASES = len(PHASES)
 
 # Nominal phase durations (s) at speed 1; "done" is the final hold before the episode ends.
-NOMINAL_S = np.array([0.3, 1.6, 0.9, 0.5, 0.7, 2.0, 0.7, 0.45, 0.7, 1.3, 0.4], np.float32)
+# While it waits the arm swings its elbow aside (ELBOW_ASIDE) with the hand held still.
+NOMINAL_S = np.array([0.9, 1.6, 0.9, 0.5, 0.7, 2.0, 0.7, 0.45, 0.7, 1.3, 0.4], np.float32)
 SPEED_RANGE = (0.8, 1.3)  # duration divisor per episode
 DURATION_JITTER = 0.15  # each phase's duration x U(1 - j, 1 + j)
 PAUSE_PROB = 0.3  # chance of a pause after a phase
@@ -85,8 +99,42 @@ GRIP_SQUEEZE = (0.024, 0.032)
 # Approach tilt from vertical towards the robot (deg). A tilted grasp sits further from the
 # bottle's axis (the grasp point stays above `tip_clearance`) and the turn to upright then
 # starts from further away: measured on the small bottle, it creeps 2-4x further along the
-# pads at 15-20 deg than near 0 deg.
-GRASP_TILT_DEG = (0.0, 12.0)
+# pads at 15-20 deg than near 0 deg. Below ~9 deg the wrist sits so deep in the shelf that a
+# forearm coming down from a raised elbow (as near the side walls, see ELBOW_REACH) cuts the
+# board above the bottle's level (sims.contacts: 1-3 cm at 0 deg).
+GRASP_TILT_DEG = (9.0, 13.0)
+# The shelf's gap (31 cm between boards) is shorter than the open hand standing upright over the
+# bottle (fingertips above the bottle's top, 6.5 cm, plus 27 cm of hand and wrist): the hand
+# comes in and leaves tilted this far towards the robot (deg), its wrist then out of the shelf,
+# rolls about the bottle's axis to the grasp tilt to close and back to this tilt to start the turn.
+ENTRY_TILT_DEG = (28.0, 34.0)
+# Pre-grasp: the grasp point this far from the bottle's axis along the entry approach (m): the
+# far finger then passes over the bottle while the hand stays under the board above.
+PRE_DISTANCE = (0.05, 0.06)
+# Link7's origin sits this far behind the grasp point along the approach axis (hand offset +
+# TCP_Z), its link6 capsule WRIST_RADIUS around it: the top of the arm when the hand is upright.
+WRIST_BEHIND_TCP = 0.107 + mjcf.TCP_Z
+WRIST_RADIUS = 0.045
+# Fraction of each phase by which some components of the motion are done: the approach descends
+# and tilts before it goes into the shelf, the way home leaves the shelf before it rises and
+# turns the hand upright (the upper board is in the way of either), and the turn raises the
+# bottle early (its bottom end swings down while the wrist swings back).
+APPROACH_LEAD = 0.7
+HOME_LEAD, HOME_LAG = 0.6, 0.35
+# Elbow posture (the IK's null-space task): this far to the wrist's side of the grasp point
+# (the side the wrist swings to when the bottle is turned) and this high above the bottle's
+# board. With the elbow up (the Panda's usual posture, ~50 cm above the board) the forearm
+# descends into the shelf through the board above whenever the wrist is inside the shelf.
+ELBOW_ASIDE, ELBOW_HEIGHT = 0.30, 0.25
+# ... but at most this far (m) along X from the cabinet's centre (in front of the shelf, the
+# wall's inner face is at 0.44): further out the forearm, from the elbow to the wrist inside
+# the shelf, and the wrist's link6 capsule, which points back along it, reach the wall's front
+# edge. Where that leaves the elbow less room aside it is raised instead (`step`).
+ELBOW_REACH = 0.42
+NULL_STEP = 0.015  # rad per IK iteration of that swivel (3 iterations per control step)
+# While the bottle is turned, its lowest point stays TURN_CLEARANCE above its board (from its
+# live pose in the hand) and the top of the wrist ARM_CLEARANCE under the board above.
+TURN_CLEARANCE, ARM_CLEARANCE = 0.01, 0.006
 
 GRIPPER_OPEN = mjcf.GRIPPER_OPEN
 # Grasp point at least this far above the board: the open fingertips reach FINGERTIP_REACH past
@@ -131,14 +179,16 @@ class Style(NamedTuple):
     speed: jax.Array  # durations are divided by this
     grasp_along: jax.Array  # grasp point along the bottle from its centre of mass (m)
     grasp_tilt: jax.Array  # approach tilted this far (rad) from vertical towards the robot
-    pre_distance: jax.Array  # pre-grasp distance back along the approach (m)
+    entry_tilt: jax.Array  # approach tilted this far (rad) while coming in and starting the turn
+    pre_distance: jax.Array  # pre-grasp: the grasp point this far from the bottle's axis (m)
     via: jax.Array  # (3,) bend of the approach path at its middle (m)
     aim_error: jax.Array  # (3,) pre-grasp aiming error, corrected while descending (m)
-    lift_clearance: jax.Array  # bottle bottom above the board while turning it (m)
+    lift_height: jax.Array  # grasp point raised this far (m) before the turn
+    lift_clearance: jax.Array  # bottle bottom above the board once upright (m)
     place_offset: jax.Array  # (2,) placement spot relative to the pick-up spot (m)
     approach_yaw: jax.Array  # final horizontal approach heading into the shelf (rad)
     rail_x_gain: jax.Array  # fraction of the carriage-to-bottle X offset the rail removes
-    rail_z_lift: jax.Array  # Z rail rise while the bottle is turned (m)
+    rail_z_drop: jax.Array  # Z rail lowered this far (m) from the approach to the back-off
     backoff: jax.Array  # back-off distance after release (m)
     squeeze: jax.Array  # closed-gripper target inside the bottle's surface (m)
     tremor_amp: jax.Array  # (3,) m
@@ -167,6 +217,7 @@ class ExpertState(NamedTuple):
     rail0: jax.Array  # (2,) rails at reset
     neck_sign: jax.Array  # +1 if the fallen bottle's neck points towards +X, else -1
     grasp_quat: jax.Array  # (4,)
+    entry_quat: jax.Array  # (4,) the grasp frame tilted by entry_tilt (approach, turn's start)
     upright_quat: jax.Array  # (4,)
     pick_pos: jax.Array  # (3,) the fallen bottle's centre at reset (or at the last regrasp)
     retries: jax.Array  # int32 regrasps so far
@@ -239,21 +290,25 @@ def _uniform(key, lo, hi, shape=()):
 
 
 def sample_style(rng: jax.Array) -> Style:
-    k = jax.random.split(rng, 17)
+    k = jax.random.split(rng, 19)
     rail_moves = jax.random.bernoulli(k[9], 0.35)
     return Style(
         speed=_uniform(k[0], *SPEED_RANGE),
         grasp_along=_uniform(k[1], *GRASP_ALONG),
         grasp_tilt=_uniform(k[2], *np.radians(GRASP_TILT_DEG)),
-        pre_distance=_uniform(k[3], 0.07, 0.11),
-        via=_uniform(k[4], jnp.array([-0.04, -0.03, -0.01]), jnp.array([0.04, 0.03, 0.025]), (3,)),
-        aim_error=_uniform(k[5], jnp.array([-0.015, -0.012, -0.005]), jnp.array([0.015, 0.012, 0.01]), (3,)),
+        entry_tilt=_uniform(k[17], *np.radians(ENTRY_TILT_DEG)),
+        pre_distance=_uniform(k[3], *PRE_DISTANCE),
+        # Inside the shelf the hand has ~1 cm to either side of its path (bottle, boards):
+        # the bend and the aiming error are small across the shelf and in height.
+        via=_uniform(k[4], jnp.array([-0.04, -0.02, -0.01]), jnp.array([0.04, 0.02, 0.01]), (3,)),
+        aim_error=_uniform(k[5], jnp.array([-0.015, -0.004, -0.003]), jnp.array([0.015, 0.004, 0.004]), (3,)),
+        lift_height=_uniform(k[18], 0.022, 0.028),
         lift_clearance=_uniform(k[6], 0.02, 0.035),
         place_offset=_uniform(k[7], jnp.array([-0.03, 0.0]), jnp.array([0.03, 0.05]), (2,)),
-        approach_yaw=_uniform(k[8], np.radians(5.0), np.radians(30.0)),
+        approach_yaw=_uniform(k[8], np.radians(25.0), np.radians(35.0)),
         rail_x_gain=jnp.where(rail_moves, _uniform(k[10], 0.3, 0.9), 0.0),
-        rail_z_lift=_uniform(k[11], 0.0, 0.05),
-        backoff=_uniform(k[12], 0.08, 0.11),
+        rail_z_drop=_uniform(k[11], 0.03, 0.05),
+        backoff=_uniform(k[12], 0.08, 0.09),
         squeeze=_uniform(k[16], *GRIP_SQUEEZE),
         tremor_amp=_uniform(k[13], 0.0, 0.0015, (3,)),
         tremor_freq=_uniform(k[14], 0.3, 1.2, (3,)),
@@ -296,8 +351,8 @@ class Expert:
         return duration.astype(jnp.int32), pause.astype(jnp.int32), pause_left - pause
 
     def _frames(self, style: Style, axis: jax.Array):
-        """Neck side (+1: towards +X), grasp and upright hand orientations for a bottle lying
-        along `axis` (unit, towards the neck)."""
+        """Neck side (+1: towards +X), grasp, upright and entry hand orientations for a bottle
+        lying along `axis` (unit, towards the neck)."""
         neck = axis.at[2].set(0.0)
         neck = neck / jnp.maximum(jnp.linalg.norm(neck), 1e-6)
         sx = jnp.where(neck[0] >= 0, 1.0, -1.0)
@@ -306,12 +361,16 @@ class Expert:
         x_g = -sx * neck
         side = jnp.cross(jnp.array([0.0, 0.0, 1.0]), x_g)
         side = side * jnp.where(side[1] >= 0, 1.0, -1.0)  # horizontal, into the shelf
-        z_g = -jnp.cos(style.grasp_tilt) * jnp.array([0.0, 0.0, 1.0]) + jnp.sin(style.grasp_tilt) * side
+
+        def tilted(tilt):
+            z = -jnp.cos(tilt) * jnp.array([0.0, 0.0, 1.0]) + jnp.sin(tilt) * side
+            return mat_to_quat(frame(x_g, z))
+
         # Upright: the hand's x (and with it the bottle's axis, neck up) vertical, approach
         # horizontal along the neck's old heading, turned into the shelf.
         h = jnp.array([sx * jnp.cos(style.approach_yaw), jnp.sin(style.approach_yaw), 0.0])
         upright = frame(jnp.array([0.0, 0.0, 1.0]) * (-sx), h)
-        return sx, mat_to_quat(frame(x_g, z_g)), mat_to_quat(upright)
+        return sx, tilted(style.grasp_tilt), mat_to_quat(upright), tilted(style.entry_tilt)
 
     def holds_bottle(self, env_state) -> jax.Array:
         """The bottle's axis passes between the pads (privileged check used for regrasps)."""
@@ -327,7 +386,7 @@ class Expert:
         k_style, k_time = jax.random.split(rng)
         style = sample_style(k_style)
         centre, axis = self._bottle(env_state)
-        sx, grasp_quat, upright_quat = self._frames(style, axis)
+        sx, grasp_quat, upright_quat, entry_quat = self._frames(style, axis)
         pos, mat = self._tcp(env_state)
         quat = mat_to_quat(mat)
         rail = env_state.data.qpos[facts.rail_qpos]
@@ -339,7 +398,7 @@ class Expert:
             cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=jnp.float32(GRIPPER_OPEN),
             q_arm=env_state.data.qpos[facts.arm_qpos],
             home_pos=pos, home_quat=quat, rail0=rail, neck_sign=sx,
-            grasp_quat=grasp_quat, upright_quat=upright_quat,
+            grasp_quat=grasp_quat, entry_quat=entry_quat, upright_quat=upright_quat,
             pick_pos=centre, retries=jnp.int32(0), style=style,
         )
 
@@ -363,7 +422,7 @@ class Expert:
         k_init, k_time = jax.random.split(rng)
         es = self.init(start_state, k_init)
         centre, axis = self._bottle(env_state)
-        sx, grasp_quat, upright_quat = self._frames(es.style, axis)
+        sx, grasp_quat, upright_quat, entry_quat = self._frames(es.style, axis)
         pos, mat = self._tcp(env_state)
         quat = mat_to_quat(mat)
         rail = env_state.data.qpos[facts.rail_qpos]
@@ -374,9 +433,12 @@ class Expert:
         phase = jnp.where(~held, P["approach"],
                           jnp.where(upright, jnp.where(closed, P["place"], P["backoff"]),
                                     jnp.where(closed, P["lift"], P["close"])))
-        # The same world-frame turn the expert applies to its designed grasp, applied to this one.
-        turn = quat_mul(upright_quat, grasp_quat * jnp.array([1.0, -1.0, -1.0, -1.0]))
-        live_upright = quat_mul(turn, quat)
+        # The same world-frame turns the expert applies to its designed grasp (the roll to the
+        # entry tilt while the bottle still lies, then the turn), applied to this one.
+        inv_grasp = grasp_quat * jnp.array([1.0, -1.0, -1.0, -1.0])
+        live_upright = quat_mul(quat_mul(upright_quat, inv_grasp), quat)
+        lying = ~scoring.is_upright(axis) & (jnp.abs(axis[2]) < 0.3)
+        live_entry = jnp.where(lying, quat_mul(quat_mul(entry_quat, inv_grasp), quat), quat)
         duration, pause, left = self._draw_timing(k_time, phase, es.style.speed,
                                                   MAX_PAUSES_S / self.dt)
         es = es._replace(
@@ -386,6 +448,7 @@ class Expert:
             cmd_pos=pos, cmd_quat=quat, cmd_rail=rail, cmd_grip=grip,
             q_arm=env_state.data.qpos[facts.arm_qpos], neck_sign=sx,
             grasp_quat=jnp.where(held, quat, grasp_quat),
+            entry_quat=jnp.where(held, live_entry, entry_quat),
             upright_quat=jnp.where(held & upright, quat,
                                    jnp.where(held, live_upright, upright_quat)),
             pick_pos=centre)
@@ -399,24 +462,30 @@ class Expert:
         top = layouts.board_top(lay.environment, lay.level)
         half_h = layouts.bottle_half_height(lay.bottle_type)
         radius = layouts.bottle_radius(lay.bottle_type)
-        grasp_mat = quat_to_mat(es.grasp_quat)
-        z_g = grasp_mat[:, 2]
         # The grasp point on the live bottle (it may have rolled a little since reset).
         # Near the centre of mass (the grip must hold the bottle's weight while it is turned),
         # on the straight part of its side.
         span_c, span_h = _grasp_span_table()
         along = jnp.clip(st.grasp_along, span_c[lay.bottle_type] - span_h[lay.bottle_type],
                          span_c[lay.bottle_type] + span_h[lay.bottle_type])
-        grasp = centre + along * axis  # the body's z axis points at the neck
-        grasp = grasp.at[2].set(jnp.maximum(grasp[2], top + tip_clearance(st.grasp_tilt)))
-        pre = grasp - st.pre_distance * z_g
-        # Turning height: the bottle's bottom (half_h + along below the grasp point once upright)
-        # clears the board by lift_clearance; the sweep of the turn needs a little more.
-        turn_z = top + half_h + along + st.lift_clearance + 0.012
-        lifted = es.start_pos.at[2].set(jnp.maximum(turn_z, es.start_pos[2] + 0.03))
-        # Placement: near the pick-up spot, kept clear of the cabinet wall on the wrist's side.
+        on_axis = centre + along * axis  # the body's z axis points at the neck
+        grasp = on_axis.at[2].set(jnp.maximum(on_axis[2], top + tip_clearance(st.grasp_tilt)))
+        # Pre-grasp on the entry approach's line through the bottle's axis: the open fingers
+        # then straddle it while the hand rolls in to the grasp tilt.
+        pre = on_axis - st.pre_distance * quat_to_mat(es.entry_quat)[:, 2]
+        # Lifted just clear of the board (the rubric's lift), rolled back to the entry tilt: a
+        # lying bottle held higher would put the wrist into the board above. The roll turns the
+        # hand about the bottle's axis (the grasp point sits `delta` off it, along the
+        # approach): about the grasp point the pads would drag the bottle along.
+        delta = jnp.maximum(tip_clearance(st.grasp_tilt) - radius, 0.0)
+        a_g, a_e = quat_to_mat(es.grasp_quat)[:, 2], quat_to_mat(es.entry_quat)[:, 2]
+        lifted = es.start_pos + delta * (a_g - a_e) + jnp.array([0.0, 0.0, 1.0]) * st.lift_height
+        # Placement: near the pick-up spot, kept clear of the cabinet wall on the wrist's side:
+        # once upright the wrist reaches WRIST_BEHIND_TCP behind the grasp point along the final
+        # approach, and the back-off takes it closer to the wall.
         x_c = layouts.cabinet_x(lay.environment, lay.cabinet)
-        margin = world.CABINET_WIDTH / 2 - 0.19
+        inner = world.CABINET_WIDTH / 2 - world.WALL_THICKNESS / 2 - 0.01
+        margin = inner - (st.backoff + WRIST_BEHIND_TCP) * jnp.cos(st.approach_yaw) - WRIST_RADIUS
         place_x = es.pick_pos[0] + st.place_offset[0]
         place_x = jnp.where(es.neck_sign > 0, jnp.maximum(place_x, x_c - margin),
                             jnp.minimum(place_x, x_c + margin))
@@ -437,8 +506,9 @@ class Expert:
         h = quat_to_mat(es.upright_quat)[:, 2]
         backoff = es.start_pos - st.backoff * h + jnp.array([0.0, 0.0, 0.01])
         rail_x = es.rail0[0] + st.rail_x_gain * (es.pick_pos[0] - es.rail0[0])
-        rail_up = jnp.stack([rail_x, es.rail0[1] + st.rail_z_lift])
-        rail_grasp = jnp.stack([rail_x, es.rail0[1]])
+        # The shoulder a few cm lower while the hand works in the shelf: the forearm, coming
+        # down from the elbow to the wrist, then clears the board above by more.
+        low = jnp.stack([rail_x, es.rail0[1] - st.rail_z_drop])
 
         # The bottle may turn a little in the grasp while it is brought upright: aim the hand
         # so that the bottle's *measured* axis (in the hand frame) ends vertical.
@@ -453,11 +523,10 @@ class Expert:
         o, c = GRIPPER_OPEN, jnp.maximum(radius - st.squeeze, 0.0)
         pos = jnp.stack([hold_pos, pre + st.aim_error, grasp, hold_pos, lifted, hover, place, hold_pos,
                          backoff, es.home_pos, hold_pos])
-        quat = jnp.stack([hold_quat, es.grasp_quat, es.grasp_quat, hold_quat, es.grasp_quat,
+        quat = jnp.stack([hold_quat, es.entry_quat, es.grasp_quat, hold_quat, es.entry_quat,
                           upright_quat, upright_quat, hold_quat, hold_quat, es.home_quat,
                           hold_quat])
-        rail = jnp.stack([es.rail0, rail_grasp, rail_grasp, rail_grasp, rail_up, rail_up, rail_up,
-                          rail_up, rail_up, es.rail0, es.rail0])
+        rail = jnp.stack([es.rail0, low, low, low, low, low, low, low, low, es.rail0, es.rail0])
         grip = jnp.stack([o, o, o, c, c, c, c, o, o, o, o])
         return pos, quat, rail, grip
 
@@ -474,10 +543,11 @@ class Expert:
                    & ~self.holds_bottle(env_state) & (es.retries < MAX_RETRIES))
         nxt = jnp.where(regrasp, P["approach"], nxt)
         centre, axis = self._bottle(env_state)
-        sx, gq, uq = self._frames(es.style, axis)
+        sx, gq, uq, eq = self._frames(es.style, axis)
         es = es._replace(
             neck_sign=jnp.where(regrasp, sx, es.neck_sign),
             grasp_quat=jnp.where(regrasp, gq, es.grasp_quat),
+            entry_quat=jnp.where(regrasp, eq, es.entry_quat),
             upright_quat=jnp.where(regrasp, uq, es.upright_quat),
             pick_pos=jnp.where(regrasp, centre, es.pick_pos),
             retries=es.retries + regrasp.astype(jnp.int32),
@@ -498,26 +568,67 @@ class Expert:
         k = es.phase
         tau = (es.t_phase + 1).astype(jnp.float32) / es.duration.astype(jnp.float32)
         f = min_jerk(tau)
+        # Per component (across, along the shelf depth, height) and for the hand's orientation:
+        # see APPROACH_LEAD / HOME_LEAD.
+        lead = min_jerk(tau / APPROACH_LEAD)
+        out, up = min_jerk(tau / HOME_LEAD), min_jerk((tau - HOME_LAG) / (1 - HOME_LAG))
+        f_xy = jnp.where(k == P["home"], out, f)
+        f_z = jnp.select([k == P["approach"], k == P["upright"], k == P["home"]],
+                         [lead, f * (2 - f), up], f)
+        f_q = jnp.select([k == P["approach"], k == P["home"]], [lead, up], f)
         bend = jnp.where(k == P["approach"], 4.0 * f * (1 - f), 0.0) * es.style.via
-        pos = es.start_pos + f * (pos_t[k] - es.start_pos) + bend
+        pos = es.start_pos + jnp.stack([f_xy, f_xy, f_z]) * (pos_t[k] - es.start_pos) + bend
         # Tremor only where precision does not matter; it fades in and out with the motion.
         calm = (k == P["approach"]) | (k == P["upright"]) | (k == P["home"]) | (k == P["lift"])
         wave = jnp.sin(2 * np.pi * es.style.tremor_freq * es.t.astype(jnp.float32) * self.dt
                        + es.style.tremor_phase)
         pos = pos + jnp.where(calm, 4.0 * f * (1 - f), 0.0) * es.style.tremor_amp * wave
-        quat = slerp(es.start_quat, quat_t[k], f)
+        quat = slerp(es.start_quat, quat_t[k], f_q)
+        pos = pos.at[2].set(jnp.where(k == P["upright"], self._turn_height(env_state, pos, quat),
+                                      pos[2]))
         rail = es.start_rail + f * (rail_t[k] - es.start_rail)
         grip = es.start_grip + f * (grip_t[k] - es.start_grip)
 
         model = self.world_model(env_state.layout)
         q = env_state.data.qpos.at[facts.rail_qpos].set(rail).at[facts.arm_qpos].set(es.q_arm)
-        q = kinematics.solve_ik(facts, model, q, pos, quat_to_mat(quat), iters=self.ik_iters)
+        lay = env_state.layout
+        x_c = layouts.cabinet_x(lay.environment, lay.cabinet)
+        elbow_x = jnp.clip(pos[0] - es.neck_sign * ELBOW_ASIDE, x_c - ELBOW_REACH,
+                           x_c + ELBOW_REACH)
+        # Where the wall leaves the elbow less room aside, it stays higher instead (towards the
+        # usual elbow-up posture): pulled low as well, it would turn the wrist's link6 capsule
+        # into the wall.
+        short = ELBOW_ASIDE - jnp.abs(elbow_x - pos[0])
+        elbow = jnp.stack([elbow_x, pos[1],
+                           layouts.board_top(lay.environment, lay.level) + ELBOW_HEIGHT + short])
+        q = kinematics.solve_ik(facts, model, q, pos, quat_to_mat(quat), iters=self.ik_iters,
+                                elbow=(elbow, jnp.array([1.0, 0.0, 1.0])), null_step=NULL_STEP)
         q_arm = q[facts.arm_qpos]
         # GHOST order is rails, arm, gripper (sims.facts.joint_groups checks it).
         action = jnp.concatenate([rail, q_arm, grip[None]]).astype(jnp.float32)
         es = es._replace(t_phase=es.t_phase + 1, t=es.t + 1, cmd_pos=pos, cmd_quat=quat,
                          cmd_rail=rail, cmd_grip=grip, q_arm=q_arm)
         return action, es
+
+    def _turn_height(self, env_state, pos, quat):
+        """The grasp point's height while the bottle is turned: `pos`'s, raised until the
+        bottle (as it now sits in the hand, turned with the commanded orientation `quat`)
+        clears its board, else lowered until the wrist clears the board above."""
+        lay = env_state.layout
+        top = layouts.board_top(lay.environment, lay.level)
+        half_h = layouts.bottle_half_height(lay.bottle_type)
+        radius = layouts.bottle_radius(lay.bottle_type)
+        centre, axis = self._bottle(env_state)
+        tcp, hand = self._tcp(env_state)
+        cmd = quat_to_mat(quat) @ hand.T  # live hand frame -> commanded
+        rel, b = cmd @ (centre - tcp), cmd @ axis
+        horiz = jnp.sqrt(jnp.maximum(1.0 - b[2] ** 2, 0.0))
+        lowest = rel[2] - half_h * jnp.abs(b[2]) - radius * horiz  # below the grasp point
+        z_min = top + TURN_CLEARANCE - lowest
+        wrist_up = jnp.maximum(-quat_to_mat(quat)[2, 2], 0.0)  # the wrist is behind, along -z
+        ceiling = top + world.LEVEL_PITCH - world.BOARD_THICKNESS
+        z_max = ceiling - ARM_CLEARANCE - WRIST_RADIUS - WRIST_BEHIND_TCP * wrist_up
+        return jnp.maximum(jnp.minimum(pos[2], z_max), z_min)
 
     def done(self, es: ExpertState) -> jax.Array:
         """True once the expert has finished its final hold."""

@@ -70,6 +70,7 @@ class TaskFacts:
     joint_range: np.ndarray  # (10, 2) float64: each joint's (lower, upper) limit in the model
     tcp_site_id: int  # the grasp point between the pads
     hand_body_id: int
+    elbow_body_id: int  # link4, whose origin is the elbow (the IK's secondary task steers it)
     bottle_body_id: int
     bottle_dof_id: int  # first of the bottle's 6 free-joint dofs
     pad_geom_ids: tuple[int, int]  # left, right finger pad

@@ -9,6 +9,7 @@ from sims import kinematics as kin
 pos, mat = kin.tcp_pose(env.facts, model, qpos)
 q = kin.solve_ik(env.facts, model, qpos, target_pos, target_mat)   # full qpos, new arm joints
 R = kin.grasp_frame(down=(0, 0, -1), fingers=(0, 1, 0))         # hand orientation helper
+q = kin.solve_ik(env.facts, model, qpos, pos, R, elbow=(target, weight))  # + elbow posture
 ```
 """
 
@@ -56,13 +57,22 @@ def rotation_error(mat: jax.Array, target: jax.Array) -> jax.Array:
 
 def solve_ik(facts: TaskFacts, model: mjx.Model, qpos: jax.Array, target_pos: jax.Array,
              target_mat: jax.Array | None = None, iters: int = 40, damping: float = 0.05,
-             rot_weight: float = 0.3, max_step: float = 0.2, use_rails: bool = False) -> jax.Array:
+             rot_weight: float = 0.3, max_step: float = 0.2, use_rails: bool = False,
+             elbow: tuple[jax.Array, jax.Array] | None = None, null_step: float = 0.01,
+             limit_gain: float = 0.1) -> jax.Array:
     """Damped least squares on the MJX Jacobian of the grasp point.
 
     Returns the full qpos with the arm joints (and the rails if `use_rails`) moved so the grasp
     point reaches `target_pos` (and orientation `target_mat`, if given). Joint limits are
     respected by clipping after every iteration; `max_step` bounds each iteration's joint change
     (rad or m) so far targets are approached along a well-conditioned path.
+
+    `elbow` = (target (3,), weight (3,)): a secondary task in the arm's null space (its one
+    redundant degree of freedom, the elbow's swivel about the shoulder-wrist line) pulls the
+    elbow (`facts.elbow_body_id`'s origin) towards `target`, per axis by `weight` (0: free);
+    at most `null_step` rad per iteration, so the posture drifts over control steps while the
+    grasp point tracks its target; with it, `limit_gain` pushes the joints away from their
+    limits (cubic in the distance from mid-range).
     """
     joints = list(JOINTS.rails_and_arm if use_rails else JOINTS.arm)
     dofs, qids = facts.dof_ids[joints], facts.qpos_ids[joints]
@@ -81,6 +91,17 @@ def solve_ik(facts: TaskFacts, model: mjx.Model, qpos: jax.Array, target_pos: ja
         jjt = jac @ jac.T + damping**2 * jnp.eye(jac.shape[0])
         dq = jac.T @ jnp.linalg.solve(jjt, err)
         dq = dq * jnp.minimum(1.0, max_step / (jnp.max(jnp.abs(dq)) + 1e-9))
+        if elbow is not None:
+            e_target, e_weight = elbow
+            e_pos = d.xpos[facts.elbow_body_id]
+            e_jac = mjx.jac(model, d, e_pos, facts.elbow_body_id)[0][dofs].T
+            grad = e_jac.T @ (e_weight * (e_target - e_pos))
+            # Away from the joint limits (weak in mid-range): a clipped joint stalls the grasp
+            # point, and the swivel can carry the wrist joints towards their limits.
+            mid, half = (hi + lo) / 2, (hi - lo) / 2
+            grad = grad - limit_gain * ((q[qids] - mid) / half) ** 3
+            null = grad - jac.T @ jnp.linalg.solve(jjt, jac @ grad)
+            dq = dq + null * jnp.minimum(1.0, null_step / (jnp.max(jnp.abs(null)) + 1e-9))
         return q.at[qids].set(jnp.clip(q[qids] + dq, lo, hi))
 
     return jax.lax.fori_loop(0, iters, body_fn, qpos)

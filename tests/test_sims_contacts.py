@@ -193,11 +193,10 @@ def test_expert_frames_agree_with_mujoco(env, at_qpos, expert_run):
     _check_against_mujoco(np.asarray(d), _mujoco_depths(env, lay_i, q), _rows_exact(env))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "the expert's forearm and wrist (links 4-7) pass through the board above the bottle's level "
-    "from the approach to the way home (elbow above that board; overlap up to 7.4 cm; 4 of 4 "
-    "episodes), which the physics allows because the links are visual only"))
 def test_successful_expert_episodes_keep_the_arm_out_of_the_shelf(env, at_qpos, expert_run):
+    """The links are visual only in the physics, so nothing but the expert's plan keeps them out
+    of the boards and walls (sims.expert: the hand comes in and leaves tilted, the elbow swung
+    aside and low, the turn kept between the two boards)."""
     traj, lay, ok, lengths = expert_run
     n, steps = traj.qpos.shape[:2]
     c, _ = at_qpos(jnp.asarray(traj.qpos.reshape(n * steps, -1)),
