@@ -37,6 +37,7 @@ import orbax.checkpoint as ocp
 
 from jaxact import encodings
 from jaxact._files import atomic_write
+from jaxact.numpy_policy import bfloat16_bits_to_float32
 
 
 # The checkpoint metadata's schema. 1 (unversioned): the first format. 2: the data meta carries
@@ -252,18 +253,25 @@ _WEIGHTS_META_KEY = "__meta__"
 _PARAM_PREFIX = "params/"
 
 
-def _flat_params(params) -> dict[str, np.ndarray]:
-    out = {}
+def flatten_params(params) -> dict[str, np.ndarray]:
+    """A Flax param tree -> {"backbone/conv0/kernel": float32 array, ...} (the weights file's
+    and the export's keys)."""
+    out: dict[str, np.ndarray] = {}
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
         names = [_path_name(e) for e in path]
-        if any("/" in n for n in names):  # "/" separates the levels in the file
-            raise ValueError(f"param path {names} cannot be stored in a weights file")
-        out["/".join(names)] = _host_array(leaf)
+        if any("/" in n for n in names):  # "/" separates the levels in the keys
+            raise ValueError(f"param path {names} cannot be stored under '/'-joined keys")
+        key = "/".join(names)
+        arr = _host_array(leaf)
+        if not np.issubdtype(arr.dtype, np.floating):
+            raise TypeError(f"param {key!r} has dtype {arr.dtype}; expected a float array")
+        out[key] = arr.astype(np.float32)
     return out
 
 
-def _to_bfloat16_bits(x: np.ndarray) -> np.ndarray:
-    """float32 -> the uint16 bit patterns of its nearest bfloat16 (round to nearest even)."""
+def bfloat16_bits(x) -> np.ndarray:
+    """float32 -> the uint16 bit patterns of its nearest bfloat16 (round to nearest even);
+    `numpy_policy.bfloat16_bits_to_float32` is the inverse."""
     import jax.numpy as jnp  # noqa: PLC0415
 
     return np.ascontiguousarray(np.asarray(jnp.asarray(x, jnp.float32).astype(jnp.bfloat16))
@@ -282,15 +290,14 @@ def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
     if not (run / "checkpoints").is_dir() and not (run.name == "checkpoints" and run.is_dir()):
         raise ValueError(f"{run_dir}: not a jaxact run (no checkpoints/ in it)")
     params, meta = load(run_dir, step)
-    arrays = {}
-    for name, a in _flat_params(params).items():
-        a = np.asarray(a)
-        if not np.issubdtype(a.dtype, np.floating):
-            raise ValueError(f"{run_dir}: param {name} is {a.dtype}, not a float")
-        a = a.astype(np.float32)
-        arrays[_PARAM_PREFIX + name] = _to_bfloat16_bits(a) if dtype == "bfloat16" else a
+    try:
+        flat = flatten_params(params)
+    except TypeError as e:
+        raise ValueError(f"{run_dir}: {e}") from None
+    arrays = {_PARAM_PREFIX + name: bfloat16_bits(a) if dtype == "bfloat16" else a
+              for name, a in flat.items()}
     record = {"format": WEIGHTS_FORMAT, "version": WEIGHTS_FORMAT_VERSION, "dtype": dtype,
-              "source": str(Path(run_dir).absolute()), "step": int(meta["step"]),
+              "source": str(run), "step": int(meta["step"]),
               "source_state_checksum": meta.get("state_checksum"),
               "params": len(arrays), "values": int(sum(a.size for a in arrays.values()))}
     meta = {**meta, "weights_file": record}
@@ -327,8 +334,8 @@ def load_weights(path: str | Path):
         if not key.startswith(_PARAM_PREFIX) or a.dtype != want:
             raise ValueError(f"{path}: entry {key!r} ({a.dtype}) is not a {rec.get('dtype')} "
                              "param of this weights file")
-        if want == np.uint16:  # exact: a bfloat16 is the top half of a float32
-            a = (a.astype(np.uint32) << 16).view(np.float32)
+        if want == np.uint16:
+            a = bfloat16_bits_to_float32(a)
         node = params
         *parents, leaf = key[len(_PARAM_PREFIX):].split("/")
         for name in parents:

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact._files import atomic_write
+from jaxact.checkpoint import bfloat16_bits, flatten_params
 from jaxact.models import ACT, ACTConfig, backbone_features
 from jaxact.models.backbones import interpolate_positions
 from jaxact.models.layers import sinusoidal_2d
@@ -48,18 +49,6 @@ PARITY_STEPS = 8
 
 
 # ------------------------------------------------------------------------------------ weights
-
-def flatten_params(params: Mapping[str, Any]) -> dict[str, np.ndarray]:
-    """A Flax param tree -> {"backbone/conv0/kernel": float32 array, ...}."""
-    out: dict[str, np.ndarray] = {}
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        key = "/".join(str(getattr(k, "key", k)) for k in path)
-        arr = np.asarray(jax.device_get(leaf))
-        if not np.issubdtype(arr.dtype, np.floating):
-            raise TypeError(f"param {key!r} has dtype {arr.dtype}; expected a float array")
-        out[key] = arr.astype(np.float32)
-    return out
-
 
 def feature_shape(cfg: ACTConfig, params, image_size: tuple[int, int]) -> tuple[int, int, int]:
     """(h, w, C) of the backbone's feature map for images of `image_size` (H, W)."""
@@ -274,7 +263,7 @@ def write_npz(path: Path, weights: Mapping[str, np.ndarray], meta: Mapping[str, 
     arrays = {k: np.ascontiguousarray(v, np.float32) for k, v in weights.items()}
     if meta.get("weights_dtype") == "bfloat16":  # the bit patterns (exact: already rounded)
         arrays = {k: v if k in _FLOAT32_TABLES
-                  else np.ascontiguousarray(jnp.asarray(v).astype(jnp.bfloat16)).view(np.uint16)
+                  else bfloat16_bits(v)
                   for k, v in arrays.items()}
     digest = content_hash(arrays, meta_text)
     atomic_write(path, lambda f: np.savez(f, **arrays, **{META_KEY: np.array(meta_text),
