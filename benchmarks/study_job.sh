@@ -43,7 +43,10 @@ elif [ ! -f data/study/CURRENT ]; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
-pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null; }
+# With STUDY_WEIGHTS_BACK the export stays out of study.tgz: the sim preset's is ~42 MB, over the
+# 16 MiB a returned file may be, and `python -m jaxact.export --checkpoint w.npz` remakes it here.
+pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' \
+  ${STUDY_WEIGHTS_BACK:+--exclude=policy_bf16.npz} -C "$STUDY_OUT" . 2>/dev/null; }
 trap pack EXIT TERM
 # STUDY_CALL_S=N: the whole job must end N s after it began (the device call's limit): the
 # stage's --deadline-s becomes what is left of it after the install and the collection (a

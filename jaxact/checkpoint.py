@@ -309,6 +309,22 @@ def save_weights(run_dir: str | Path, out: str | Path, step: int | None = None,
     return {**record, "bytes": out.stat().st_size}
 
 
+def is_weights_file(path: str | Path) -> bool:
+    """Whether `path` is a file (a `save_weights` file, or something else to be refused by
+    `load_weights`) rather than a run directory."""
+    return Path(path).is_file()
+
+
+def read_weights_meta(path: str | Path) -> dict[str, Any] | None:
+    """The metadata of a `save_weights` file without its params (None where unreadable:
+    `load_weights` says why)."""
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            return json.loads(str(z[_WEIGHTS_META_KEY])) if _WEIGHTS_META_KEY in z.files else None
+    except Exception:  # noqa: BLE001 — unreadable: load_weights reports it
+        return None
+
+
 def load_weights(path: str | Path):
     """(params as a nested dict of float32 arrays, meta) of a `save_weights` file; a ValueError
     naming the file and what was wrong when it is not one."""

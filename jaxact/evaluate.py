@@ -44,7 +44,8 @@ SPLITS = ("id", "ood")
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
-    checkpoint: str = _f("runs/quickstart", "run (or checkpoints/<step>) directory to evaluate")
+    checkpoint: str = _f("runs/quickstart", "run (or checkpoints/<step>) directory, or a weights "
+                         "file (python -m jaxact.checkpoint weights), to evaluate")
     step: int = _f(-1, "checkpoint step (-1: the newest intact one)")
     split: str = _f("all", "which layouts: in distribution, out of it, both, or the "
                     "checkpoint's own training demonstrations (their layouts and start poses: "
@@ -153,6 +154,8 @@ def _read_meta(run: Path, step: int | None) -> dict | None:
     """A run's checkpoint metadata (its newest step unless `step`), None where unreadable."""
     from jaxact import checkpoint
 
+    if checkpoint.is_weights_file(run):
+        return checkpoint.read_weights_meta(run)
     if not (run / "checkpoints").is_dir():
         return None
     ck = checkpoint.Checkpointer(run)
@@ -688,7 +691,9 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     shapes = {p.core.input_image_shape for p in policies}
     if len(shapes) > 1:
         raise ValueError(f"--compare: the policies need different camera image sizes {shapes}")
-    out = Path(cfg.out) if cfg.out else Path(policies[0].source) / "eval"
+    source = Path(policies[0].source)
+    out = Path(cfg.out) if cfg.out else (source.with_name(source.stem + "_eval") if source.is_file()
+                                         else source / "eval")
     parts = out / "parts"
     parts.mkdir(parents=True, exist_ok=True)
     saved = out / "config.json"

@@ -354,7 +354,8 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m jaxact.export",
                 description="Export a trained checkpoint as a numpy-only (npz) or ONNX policy.")
     p.add_argument("--checkpoint", required=True,
-                   help="run directory (or its checkpoints/ or checkpoints/<step>)")
+                   help="run directory (or its checkpoints/ or checkpoints/<step>), or a "
+                        "weights file (python -m jaxact.checkpoint weights)")
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: newest)")
     p.add_argument("--exec", default="ensemble", help="ensemble | chunk:K (default: ensemble)")
     p.add_argument("--out", required=True, help="output file, e.g. policy.npz or policy.onnx")

@@ -217,6 +217,8 @@ class Policy:
 def _resolve(path: Path, step: int | None) -> tuple[Path, int | None]:
     """(run directory, step) from a run dir, its checkpoints/ dir or a checkpoints/<step> dir."""
     path = path.absolute()
+    if path.is_file():  # a weights file: itself, its step in its metadata
+        return path, step
     if path.name.isdigit() and path.parent.name == "checkpoints":
         if step is not None and step != int(path.name):
             raise ValueError(f"{path} is step {path.name}, but step={step} was asked for")
@@ -306,12 +308,19 @@ def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble
 
 def load(run_or_checkpoint_dir: str | Path, step: int | None = None,
          exec: str = "ensemble") -> Policy:
-    """The policy of a training run's checkpoint (default: the newest intact step)."""
+    """The policy of a training run's checkpoint (default: the newest intact step), or of a
+    weights file (`python -m jaxact.checkpoint weights`: what a device job brings back)."""
     from jaxact import checkpoint
 
     path = Path(run_or_checkpoint_dir)
     if not path.exists():
         raise ValueError(f"{path}: no such run or checkpoint directory")
+    if checkpoint.is_weights_file(path):
+        params, meta = checkpoint.load_weights(path)
+        if step is not None and step != int(meta.get("step", -1)):
+            raise ValueError(f"{path}: a weights file of step {meta.get('step')}, but step={step} "
+                             "was asked for")
+        return from_checkpoint(params, meta, exec, int(meta.get("step", 0)), str(path.absolute()))
     run, step = _resolve(path, step)
     if not (run / "checkpoints").is_dir():
         raise ValueError(f"{path}: not a jaxact run (no checkpoints/ directory in {run})")

@@ -382,6 +382,43 @@ def test_policy_refuses_bad_observations_and_checkpoints(eps_policy, train_datas
         policy_lib.load(tmp_path / "nope")
 
 
+def test_a_weights_file_acts_as_its_checkpoint(eps_policy, tiny_checkpoint, train_dataset,
+                                                tmp_path):
+    """What a device job brings back (`python -m jaxact.checkpoint weights`) is a policy of its
+    own: a float32 file acts exactly as the run it came from, a bfloat16 one as the run's
+    weights rounded to bfloat16 do; the evaluator reads its metadata without the params."""
+    from jaxact import checkpoint, evaluate
+    from jaxact.numpy_policy import bfloat16_bits_to_float32
+
+    run = tiny_checkpoint("eps")
+    f32, bf16 = tmp_path / "w32.npz", tmp_path / "w16.npz"
+    checkpoint.save_weights(run, f32, dtype="float32")
+    checkpoint.save_weights(run, bf16, dtype="bfloat16")
+    observations = _episode_obs(jd.open_dataset(train_dataset), ep=2)
+    want = _rollout_targets(eps_policy, eps_policy.params, observations)
+    from_f32 = policy_lib.load(f32)
+    assert from_f32.step_number == eps_policy.step_number and from_f32.source == str(f32)
+    np.testing.assert_array_equal(_rollout_targets(from_f32, from_f32.params, observations), want)
+    rounded = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(bfloat16_bits_to_float32(checkpoint.bfloat16_bits(a))),
+        eps_policy.params)
+    from_bf16 = policy_lib.load(bf16, exec="chunk:4")
+    assert from_bf16.core.mode == execution.ExecMode.parse("chunk:4", from_bf16.core.act_cfg.chunk)
+    np.testing.assert_allclose(
+        _rollout_targets(from_bf16.with_exec("ensemble"), from_bf16.params, observations),
+        _rollout_targets(eps_policy, {**eps_policy.params, "model": rounded["model"]},
+                         observations), atol=1e-6)
+    meta = evaluate._read_meta(bf16, None)
+    assert meta["step"] == eps_policy.step_number and meta["weights_file"]["dtype"] == "bfloat16"
+    with pytest.raises(ValueError, match=r"w16.npz: a weights file of step 2, but step=7"):
+        policy_lib.load(bf16, step=7)
+    junk = tmp_path / "junk.npz"
+    np.savez(junk, a=np.zeros(3))
+    with pytest.raises(ValueError, match=r"junk.npz: not a jaxact weights file"):
+        policy_lib.load(junk)
+    assert evaluate._read_meta(junk, None) is None
+
+
 def test_policy_acts_on_the_simulator(eps_policy):
     """Done-when of the chain-and-policy issue: a checkpoint acts on env.observe(state)."""
     import sims

@@ -1,0 +1,135 @@
+"""Does the pilot's policy generalise around its own demonstrations, or replay them?
+
+The pilot (issue 17) succeeds on 75% of its own training layouts (`--split train`) and on 24% of
+fresh in-distribution layouts. This script rolls the policy of a weights file (`python -m
+jaxact.checkpoint weights`) on demonstrated layouts exactly as they were demonstrated, and again
+with one thing changed at a time, paired layout by layout:
+
+- `own`: the demonstration's layout and reset key (the fit probe);
+- `noise`: the same layout, a fresh reset key (another arm start pose within the reset noise);
+- `dx+C` / `dx-C`: the carriage starts C cm further along +X / -X (the rail offset the paper
+  is about; the demonstrations' own offsets span +-6 cm);
+- `yaw+D`: the fallen bottle turned D degrees about the vertical;
+- `shift+C`: the bottle and the carriage both C cm along +X (the same relative start; only
+  where the shelf's walls and standing bottles are, as seen from the arm, changes).
+
+The demonstrations' layouts are regenerated from the dataset's collection seed (sims.collect's
+layout and rollout streams); which attempts the expert kept (and hence which dataset episode an
+attempt is) comes from re-rolling the expert on them here, and only episodes of the checkpoint's
+training split are used.
+
+    python benchmarks/pilot_sensitivity.py --weights .carry/pilot_weights_20000.npz \\
+        --attempts 48 --conditions own,noise,dx+1,dx-1,yaw+5,shift+1 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxact import _xla  # noqa: E402
+
+_xla.configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from jaxact import checkpoint, evaluate, intervals  # noqa: E402
+from jaxact import policy as policy_lib  # noqa: E402
+from sims import collect  # noqa: E402
+import sims  # noqa: E402
+
+
+def demonstrated(meta: dict, seed: int, attempts: int, env, log):
+    """(layouts, reset keys, dataset ids) of the training-split demonstrations among the
+    collection's first `attempts` attempts: the expert is rolled again to learn which it kept."""
+    lay = collect.sample_layouts(seed, 0, attempts, ("A", "B"))
+    keys = collect.episode_keys_for(seed, 0, attempts)
+    t0 = time.perf_counter()
+    ok = np.asarray(evaluate._expert_fn(env)(lay, keys)["success"])
+    log(f"expert re-rolled on attempts 0-{attempts - 1}: {int(ok.sum())} kept "
+        f"({time.perf_counter() - t0:.0f} s)")
+    dataset_id = np.cumsum(ok) - 1  # the kept attempts are the dataset's episodes in order
+    train = set(int(i) for i in meta["data"]["dataset"]["episodes"])
+    pick = np.array([a for a in range(attempts) if ok[a] and int(dataset_id[a]) in train])
+    reset = jnp.stack([collect.episode_keys(keys[a])[0] for a in pick])
+    return jax.tree_util.tree_map(lambda x: x[pick], lay), reset, dataset_id[pick]
+
+
+def perturb(lay, keys, name: str):
+    """The layouts and reset keys of one condition (see the module doc)."""
+    if name == "own":
+        return lay, keys
+    if name == "noise":
+        return lay, jax.random.split(jax.random.PRNGKey(12345), keys.shape[0])
+    m = re.fullmatch(r"(dx|yaw|shift)([+-][0-9.]+)", name)
+    if m is None:
+        raise ValueError(f"unknown condition {name!r} (own, noise, dx+C, dx-C, yaw+D, shift+C)")
+    kind, v = m.group(1), float(m.group(2))
+    if kind == "dx":
+        return lay._replace(rail_start=lay.rail_start.at[:, 0].add(v / 100)), keys
+    if kind == "yaw":
+        return lay._replace(bottle_yaw=lay.bottle_yaw + np.deg2rad(v)), keys
+    if kind == "shift":
+        return lay._replace(rail_start=lay.rail_start.at[:, 0].add(v / 100),
+                            bottle_pos=lay.bottle_pos.at[:, 0].add(v / 100)), keys
+    raise AssertionError(kind)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", required=True)
+    ap.add_argument("--attempts", type=int, default=48)
+    ap.add_argument("--conditions", default="own,noise,dx+1,dx-1,yaw+5,shift+1")
+    ap.add_argument("--exec", default="chunk:50")
+    ap.add_argument("--json", required=True)
+    args = ap.parse_args(argv)
+    log = lambda m: print(f"[{time.strftime('%H:%M:%S')}] {m}", flush=True)  # noqa: E731
+
+    meta = checkpoint.read_weights_meta(args.weights)
+    if meta is None:
+        print(f"{args.weights}: not a weights file", file=sys.stderr)
+        return 2
+    seed = 0  # the pilot's collection seed (benchmarks/study_data.env)
+    env = sims.make("bottle_recovery", image_size=None)
+    pol = policy_lib.load(args.weights, exec=args.exec)
+    lay, keys, ids = demonstrated(meta, seed, args.attempts, env, log)
+    log(f"{len(ids)} training-split demonstrations: dataset episodes {ids.tolist()}")
+    cfg = evaluate.EvalConfig(checkpoint=args.weights, exec=args.exec)
+    fn = evaluate.policy_fn(pol, env, cfg, env.episode_length)
+    out = Path(args.json)
+    doc = {"weights": str(args.weights), "step": pol.step_number, "exec": args.exec,
+           "dataset_episodes": ids.tolist(), "device": str(jax.devices()[0]), "conditions": {}}
+    base = None
+    for name in args.conditions.split(","):
+        l2, k2 = perturb(lay, keys, name)
+        t0 = time.perf_counter()
+        res = {k: np.asarray(v) for k, v in fn(l2, k2).items()}  # one batch: one compilation
+        succ = res["success"].astype(float)
+        row = {"success": intervals.cluster_bootstrap(succ).to_dict(),
+               "score_mean": float(res["score"].mean()),
+               "histogram": [int(np.sum(res["score"] == s)) for s in range(5)],
+               "per_episode_score": res["score"].astype(int).tolist(),
+               "seconds": round(time.perf_counter() - t0, 1)}
+        if base is None:
+            base = res
+        else:
+            row["vs_own_mcnemar"] = intervals.mcnemar(base["success"], res["success"])
+        doc["conditions"][name] = row
+        e = row["success"]
+        log(f"{name:>8}: success {100 * e['value']:.1f}% [{100 * e['lo']:.1f}, {100 * e['hi']:.1f}] "
+            f"score {row['score_mean']:.2f} (n={len(ids)}) hist {row['histogram']} ({row['seconds']} s)")
+        out.write_text(json.dumps(doc, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
