@@ -6,7 +6,8 @@
 #       job began, install and collection counted; STUDY_EVAL_S=M also stops training M s
 #       before that deadline)
 #   bash benchmarks/study_job.sh ...   (no data/study here: collected on the device with
-#       benchmarks/study_data.env's flags, or STUDY_COLLECT="..." for others)
+#       benchmarks/study_data.env's flags, or STUDY_COLLECT="..." for others, into
+#       STUDY_DATASET=data/NAME where they differ)
 # Installs the carried wheels, registers the checkout's entry points (the dataset's renderer
 # is found by name, through `jaxact.renderers`) without pip-installing the repo, unpacks the
 # carried dataset, runs the stage, and packs everything but the checkpoints into
@@ -34,12 +35,15 @@ export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
 # benchmarks/study_data.env's), which leaves the carry's 64 MiB to wheels and a checkpoint.
 . benchmarks/study_data.env
 STUDY_COLLECT=${STUDY_COLLECT:-$STUDY_COLLECT_DEFAULT}
+# STUDY_DATASET: where the collected dataset goes (default data/study; another path for another
+# recipe, e.g. more episodes, so a warm machine keeps both; pass the same path as --dataset).
+ds=${STUDY_DATASET:-data/study}
 if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1
-elif [ ! -f data/study/CURRENT ]; then
-  t0=$(date +%s); rm -rf data/study
-  python3 -m sims.collect $STUDY_COLLECT --no-progress --out data/study 2>&1 | tee "$OUT/collect.log" | tail -n 3
-  [ -f data/study/CURRENT ] || { echo "study_job: collect failed (see $OUT/collect.log)"; exit 1; }
-  echo "study_job: collected data/study in $(( $(date +%s) - t0 )) s"
+elif [ ! -f "$ds/CURRENT" ]; then
+  t0=$(date +%s); rm -rf "$ds"
+  python3 -m sims.collect $STUDY_COLLECT --no-progress --out "$ds" 2>&1 | tee "$OUT/collect.log" | tail -n 3
+  [ -f "$ds/CURRENT" ] || { echo "study_job: collect failed (see $OUT/collect.log)"; exit 1; }
+  echo "study_job: collected $ds in $(( $(date +%s) - t0 )) s"
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"

@@ -22,3 +22,8 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """`atomic_write` of a UTF-8 text."""
+    atomic_write(path, lambda f: f.write(text.encode("utf-8")))

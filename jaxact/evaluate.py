@@ -36,6 +36,7 @@ import numpy as np
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
+from jaxact._files import atomic_write, atomic_write_text
 from jaxact.config import _f, add_dataclass_flags
 
 EVAL_SCHEMA = 1
@@ -212,15 +213,7 @@ def _pad(tree, n: int):
 # ------------------------------------------------------------------------------ running
 
 def _atomic_save(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 FIELDS = ("score", "success", "stage_step", "steps", "upright_at_end", "clamps", "clamp_steps",
@@ -702,7 +695,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
         # Results in parts/ belong to another configuration: start afresh.
         for f in parts.glob("*.npz"):
             f.unlink()
-    _atomic_text(saved, resolved)
+    atomic_write_text(saved, resolved)
 
     env = sims.make("bottle_recovery", image_size=None)
     steps = cfg.steps or env.episode_length
@@ -797,7 +790,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
                     for s, l in sets.items()},
         "tables": report["tables"],
     }
-    _atomic_text(out / "eval.json", json.dumps(doc, indent=1, sort_keys=True))
+    atomic_write_text(out / "eval.json", json.dumps(doc, indent=1, sort_keys=True))
     log("")
     log(report["tables"])
     log("")

@@ -72,6 +72,7 @@ import numpy as np
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
+from jaxact._files import atomic_write_text
 from jaxact.config import TrainConfig, _f, add_dataclass_flags
 
 STRATEGIES = ("expert", "uniform", "dagger")
@@ -548,12 +549,6 @@ def round_episodes(ds, run_id: str, round_: int) -> list[int]:
 
 # ------------------------------------------------------------------------------ bookkeeping
 
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _latest_step_dir(run_dir: Path) -> str:
     steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit()) \
         if (run_dir / "checkpoints").is_dir() else []
@@ -633,7 +628,7 @@ def _scalars(rec: dict) -> dict[str, float]:
 def write_logs(out: Path, records: list[dict]) -> None:
     """metrics.jsonl, tb/ and feedback.png from every finished round (rewritten each time, so
     a rerun after a crash leaves them whole)."""
-    _atomic_text(out / "metrics.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n"
+    atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n"
                                                 for r in records))
     from tensorboardX import SummaryWriter
 
@@ -706,7 +701,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     ds = jd.open_dataset(res["dataset"])
     _check_sim_dataset(ds)
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_text(out / "config.json", json.dumps({"given": {k: v for k, v in cfg.to_dict().items()
+    atomic_write_text(out / "config.json", json.dumps({"given": {k: v for k, v in cfg.to_dict().items()
                                                            if k not in CONTINUABLE},
                                                  "resolved": res}, indent=2, sort_keys=True))
     env = sims.make("bottle_recovery", image_size=None)
@@ -722,7 +717,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
         rec0 = {"round": 0, "policy": res["base_checkpoint"], "dataset_version": ds.version,
                 "dataset_episodes": ds.num_episodes,
                 **_monitor(res["base_checkpoint"], r0 / "monitor", cfg, log)}
-        _atomic_text(r0 / "round.json", json.dumps(rec0, indent=1, sort_keys=True))
+        atomic_write_text(r0 / "round.json", json.dumps(rec0, indent=1, sort_keys=True))
     records.append(rec0)
     write_logs(out, records)
     prev = res["base_checkpoint"]
@@ -866,7 +861,7 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
            "schedule": {"steps": steps, "warmup": tcfg.warmup, "lr": tcfg.lr,
                         "lr_end": tcfg.lr_end, "decay_steps": tcfg.decay_steps},
            **_monitor(policy, rdir / "monitor", cfg, log)}
-    _atomic_text(rdir / "round.json", json.dumps(rec, indent=1, sort_keys=True))
+    atomic_write_text(rdir / "round.json", json.dumps(rec, indent=1, sort_keys=True))
     return rec, 0
 
 
