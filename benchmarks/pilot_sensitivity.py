@@ -11,7 +11,11 @@ with one thing changed at a time, paired layout by layout:
   is about; the demonstrations' own offsets span +-6 cm);
 - `yaw+D`: the fallen bottle turned D degrees about the vertical;
 - `shift+C`: the bottle and the carriage both C cm along +X (the same relative start; only
-  where the shelf's walls and standing bottles are, as seen from the arm, changes).
+  where the shelf's walls and standing bottles are, as seen from the arm, changes);
+- `heldout`: as many fresh in-distribution layouts, `python -m jaxact.evaluate --split id
+  --seed 0`'s first ones with its reset keys (paired with that evaluation episode by episode).
+
+`--exec chunk:50,chunk:10,ensemble` runs every condition in each execution mode.
 
 The demonstrations' layouts are regenerated from the dataset's collection seed (sims.collect's
 layout and rollout streams); which attempts the expert kept (and hence which dataset episode an
@@ -42,7 +46,7 @@ _xla.configure()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxact import checkpoint, evaluate, intervals  # noqa: E402
+from jaxact import checkpoint, evaluate, intervals, rollout  # noqa: E402
 from jaxact import policy as policy_lib  # noqa: E402
 from sims import collect  # noqa: E402
 import sims  # noqa: E402
@@ -89,7 +93,8 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", required=True)
     ap.add_argument("--attempts", type=int, default=48)
     ap.add_argument("--conditions", default="own,noise,dx+1,dx-1,yaw+5,shift+1")
-    ap.add_argument("--exec", default="chunk:50")
+    ap.add_argument("--exec", default="chunk:50",
+                    help="execution mode(s), comma-separated: each runs every condition")
     ap.add_argument("--json", required=True)
     args = ap.parse_args(argv)
     log = lambda m: print(f"[{time.strftime('%H:%M:%S')}] {m}", flush=True)  # noqa: E731
@@ -100,34 +105,44 @@ def main(argv=None) -> int:
         return 2
     seed = 0  # the pilot's collection seed (benchmarks/study_data.env)
     env = sims.make("bottle_recovery", image_size=None)
-    pol = policy_lib.load(args.weights, exec=args.exec)
+    modes = args.exec.split(",")
+    pol = policy_lib.load(args.weights, exec=modes[0])
     lay, keys, ids = demonstrated(meta, seed, args.attempts, env, log)
     log(f"{len(ids)} training-split demonstrations: dataset episodes {ids.tolist()}")
-    cfg = evaluate.EvalConfig(checkpoint=args.weights, exec=args.exec)
-    fn = evaluate.policy_fn(pol, env, cfg, env.episode_length)
     out = Path(args.json)
     doc = {"weights": str(args.weights), "step": pol.step_number, "exec": args.exec,
            "dataset_episodes": ids.tolist(), "device": str(jax.devices()[0]), "conditions": {}}
-    base = None
-    for name in args.conditions.split(","):
-        l2, k2 = perturb(lay, keys, name)
-        t0 = time.perf_counter()
-        res = {k: np.asarray(v) for k, v in fn(l2, k2).items()}  # one batch: one compilation
-        succ = res["success"].astype(float)
-        row = {"success": intervals.cluster_bootstrap(succ).to_dict(),
-               "score_mean": float(res["score"].mean()),
-               "histogram": [int(np.sum(res["score"] == s)) for s in range(5)],
-               "per_episode_score": res["score"].astype(int).tolist(),
-               "seconds": round(time.perf_counter() - t0, 1)}
-        if base is None:
-            base = res
-        else:
-            row["vs_own_mcnemar"] = intervals.mcnemar(base["success"], res["success"])
-        doc["conditions"][name] = row
-        e = row["success"]
-        log(f"{name:>8}: success {100 * e['value']:.1f}% [{100 * e['lo']:.1f}, {100 * e['hi']:.1f}] "
-            f"score {row['score_mean']:.2f} (n={len(ids)}) hist {row['histogram']} ({row['seconds']} s)")
-        out.write_text(json.dumps(doc, indent=1))
+    for mode in modes:
+        cfg = evaluate.EvalConfig(checkpoint=args.weights, exec=mode)
+        fn = evaluate.policy_fn(pol.with_exec(mode), env, cfg, env.episode_length)
+        base = None  # McNemar against this mode's first condition, layout by layout
+        for name in args.conditions.split(","):
+            if name == "heldout":  # evaluate --split id --seed 0's first layouts and reset keys
+                n = len(ids)
+                l2 = env.eval_layouts(0, n, split="id", environment="B")
+                k2 = rollout.reset_keys(jax.random.fold_in(jax.random.PRNGKey(0), 0), n)
+            else:
+                l2, k2 = perturb(lay, keys, name)
+            t0 = time.perf_counter()
+            res = {k: np.asarray(v) for k, v in fn(l2, k2).items()}  # one batch: one compilation
+            succ = res["success"].astype(float)
+            row = {"exec": mode, "condition": name,
+                   "success": intervals.cluster_bootstrap(succ).to_dict(),
+                   "score_mean": float(res["score"].mean()),
+                   "histogram": [int(np.sum(res["score"] == s)) for s in range(5)],
+                   "per_episode_score": res["score"].astype(int).tolist(),
+                   "seconds": round(time.perf_counter() - t0, 1)}
+            if base is None:
+                base = res
+            else:
+                row["vs_first_mcnemar"] = intervals.mcnemar(base["success"], res["success"])
+            label = name if len(modes) == 1 else f"{mode} {name}"
+            doc["conditions"][label] = row
+            e = row["success"]
+            log(f"{label:>16}: success {100 * e['value']:.1f}% [{100 * e['lo']:.1f}, "
+                f"{100 * e['hi']:.1f}] score {row['score_mean']:.2f} (n={len(ids)}) hist "
+                f"{row['histogram']} ({row['seconds']} s)")
+            out.write_text(json.dumps(doc, indent=1))
     return 0
 
 
