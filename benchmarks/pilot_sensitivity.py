@@ -46,7 +46,7 @@ _xla.configure()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxact import checkpoint, evaluate, intervals, rollout  # noqa: E402
+from jaxact import evaluate, intervals  # noqa: E402
 from jaxact import policy as policy_lib  # noqa: E402
 from sims import collect  # noqa: E402
 import sims  # noqa: E402
@@ -58,7 +58,7 @@ def demonstrated(meta: dict, seed: int, attempts: int, env, log):
     lay = collect.sample_layouts(seed, 0, attempts, ("A", "B"))
     keys = collect.episode_keys_for(seed, 0, attempts)
     t0 = time.perf_counter()
-    ok = np.asarray(evaluate._expert_fn(env)(lay, keys)["success"])
+    ok = np.asarray(evaluate.expert_fn(env)(lay, keys)["success"])
     log(f"expert re-rolled on attempts 0-{attempts - 1}: {int(ok.sum())} kept "
         f"({time.perf_counter() - t0:.0f} s)")
     dataset_id = np.cumsum(ok) - 1  # the kept attempts are the dataset's episodes in order
@@ -99,15 +99,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     log = lambda m: print(f"[{time.strftime('%H:%M:%S')}] {m}", flush=True)  # noqa: E731
 
-    meta = checkpoint.read_weights_meta(args.weights)
-    if meta is None:
-        print(f"{args.weights}: not a weights file", file=sys.stderr)
+    modes = args.exec.split(",")
+    try:
+        pol = policy_lib.load(args.weights, exec=modes[0])
+    except ValueError as e:  # not a weights file / run, or a bad mode: one line, exit 2
+        print(f"pilot_sensitivity: {e}", file=sys.stderr)
         return 2
     seed = 0  # the pilot's collection seed (benchmarks/study_data.env)
     env = sims.make("bottle_recovery", image_size=None)
-    modes = args.exec.split(",")
-    pol = policy_lib.load(args.weights, exec=modes[0])
-    lay, keys, ids = demonstrated(meta, seed, args.attempts, env, log)
+    lay, keys, ids = demonstrated(pol.meta, seed, args.attempts, env, log)
     log(f"{len(ids)} training-split demonstrations: dataset episodes {ids.tolist()}")
     out = Path(args.json)
     doc = {"weights": str(args.weights), "step": pol.step_number, "exec": args.exec,
@@ -118,9 +118,10 @@ def main(argv=None) -> int:
         base = None  # McNemar against this mode's first condition, layout by layout
         for name in args.conditions.split(","):
             if name == "heldout":  # evaluate --split id --seed 0's first layouts and reset keys
-                n = len(ids)
-                l2 = env.eval_layouts(0, n, split="id", environment="B")
-                k2 = rollout.reset_keys(jax.random.fold_in(jax.random.PRNGKey(0), 0), n)
+                held = evaluate.EvalConfig(checkpoint=args.weights, split="id",
+                                           episodes=len(ids), seed=0)
+                sets = evaluate.layout_sets(env, held)
+                l2, k2 = sets["id"], evaluate.layout_reset_keys(sets, held.seed)["id"]
             else:
                 l2, k2 = perturb(lay, keys, name)
             t0 = time.perf_counter()

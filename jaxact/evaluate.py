@@ -187,6 +187,18 @@ def layout_sets(env, cfg: EvalConfig) -> dict[str, Any]:
     return out
 
 
+def layout_reset_keys(sets: dict[str, Any], seed: int) -> dict[str, Any]:
+    """{split: (N, 2) reset keys} of `layout_sets`' sets: set i's worlds reset with
+    `rollout.reset_keys(fold_in(PRNGKey(seed), i), N)` (recorded per episode in the manifest)."""
+    import jax
+
+    from jaxact import rollout
+
+    base = jax.random.PRNGKey(seed)
+    return {s: rollout.reset_keys(jax.random.fold_in(base, i), _count(l))
+            for i, (s, l) in enumerate(sets.items())}
+
+
 def _take(tree, lo, hi):
     import jax
 
@@ -404,6 +416,7 @@ def training_layouts(pol, n: int, log):
 # them: resumable atomic parts, the rollout's per-episode fields).
 run_batches = _run_batches
 policy_fn = _policy_fn
+expert_fn = _expert_fn
 
 
 # ------------------------------------------------------------------------------ summaries
@@ -675,10 +688,7 @@ def _label(pol, i: int) -> str:
 
 def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     """Run the evaluation of `cfg`; returns the eval.json content (also written to disk)."""
-    import jax
-
     import sims
-    from jaxact import rollout
 
     policies = _load_policies(cfg)
     shapes = {p.core.input_image_shape for p in policies}
@@ -700,9 +710,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     env = sims.make("bottle_recovery", image_size=None)
     steps = cfg.steps or env.episode_length
     sets = layout_sets(env, cfg)
-    base = jax.random.PRNGKey(cfg.seed)
-    keys = {s: rollout.reset_keys(jax.random.fold_in(base, i), _count(l))
-            for i, (s, l) in enumerate(sets.items())}
+    keys = layout_reset_keys(sets, cfg.seed)
     if cfg.split == "train":
         train = training_layouts(policies[0], cfg.episodes, log)
         sets, keys = {"train": train[0], **sets}, {"train": train[1], **keys}
