@@ -36,6 +36,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from jaxact._files import atomic_target, atomic_write_text  # noqa: E402  (jax-free)
 STAGE_SCHEMA = 1
 # jaxact.evaluate's row names of the references -> the keys a stage stores them under.
 REFERENCE_ROWS = {"scripted expert": "expert", "hold start pose (floor)": "hold",
@@ -64,9 +66,7 @@ def _env() -> dict[str, str]:
 
 
 def _atomic_json(path: Path, doc) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(doc, indent=1, sort_keys=True))
 
 
 def _done_steps(train_dir: Path) -> set[int]:
@@ -514,10 +514,9 @@ def bar_plot(path: Path, res: dict) -> None:
     ax.set_ylabel("score (0-4), mean +- SD")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def report(a) -> int:
@@ -528,9 +527,7 @@ def report(a) -> int:
     text = format_report(res)
     bar_plot(out / "scores.png", res)
     doc = "# Paper study report\n\n" + text + "\n\n![scores](scores.png)\n"
-    tmp = out / "report.md.tmp"
-    tmp.write_text(doc)
-    os.replace(tmp, out / "report.md")
+    atomic_write_text(out / "report.md", doc)
     print(text)
     print(f"\nwrote {out / 'report.md'} and {out / 'scores.png'}")
     return 0

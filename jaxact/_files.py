@@ -2,26 +2,35 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
-from typing import Callable, IO
+from typing import Callable, IO, Iterator
 
 
-def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:
-    """write(binary file object) into a temporary file beside `path`, flushed to disk, then
-    renamed into place: a reader (or a run killed midway) sees the old file or the new one,
-    never half of it."""
+@contextlib.contextmanager
+def atomic_target(path: str | Path) -> Iterator[Path]:
+    """A temporary path beside `path` with the same suffix (writers that pick the format from
+    the name -- matplotlib, imageio, numpy's open_memmap -- write there); renamed onto `path`
+    when the block ends normally, removed when it raises: a reader, or a run killed midway,
+    sees the old file or the new one, never half of it."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
-        with open(tmp, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None:
+    """write(binary file object) into a temporary file beside `path`, flushed to disk, then
+    renamed into place (`atomic_target`)."""
+    with atomic_target(path) as tmp, open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

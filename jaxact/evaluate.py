@@ -36,7 +36,7 @@ import numpy as np
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
-from jaxact._files import atomic_write, atomic_write_text
+from jaxact._files import atomic_target, atomic_write, atomic_write_text
 from jaxact.config import _f, add_dataclass_flags
 
 EVAL_SCHEMA = 1
@@ -574,7 +574,8 @@ def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="mean score (0-4); numbers: episodes")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 
@@ -599,7 +600,8 @@ def sweep_plot(path: Path, dxdz: np.ndarray, success: np.ndarray, title: str) ->
     ax.set_title(title)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
     return {f"{k[0]:+.3f},{k[1]:+.3f}": v.to_dict() for k, v in cells.items()}
 
@@ -621,7 +623,8 @@ def compare_plot(path: Path, rows: dict[str, dict], splits) -> None:
     ax.set_ylim(0, 4.2)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
 
 
@@ -661,9 +664,8 @@ def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int,
                 column = np.pad(column, ((0, 0), (0, side - column.shape[1]), (0, 0), (0, 0)))
                 frames.extend(np.concatenate([over, column], axis=2))  # overview | cameras
             path = directory / f"{tag}{rank}_episode{i}_score{int(res['score'][i])}.mp4"
-            tmp = path.with_name(path.stem + f".tmp{os.getpid()}.mp4")
-            imageio.mimwrite(tmp, frames, fps=25, macro_block_size=1)
-            os.replace(tmp, path)
+            with atomic_target(path) as tmp:
+                imageio.mimwrite(tmp, frames, fps=25, macro_block_size=1)
             if replay_score != int(res["score"][i]):
                 log(f"note: the replay of episode {i} scored {replay_score}, the evaluation "
                     f"{int(res['score'][i])} (a batch of one rounds differently)")

@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._files import atomic_target
 from jaxact.checkpoint import state_checksum
 from jaxact.models.act import ACTConfig, backbone_features
 
@@ -59,19 +59,18 @@ class FeatureCache:
         bb_params = params
         probe = fn(bb_params, _frames(ds, cams, rows[:1]))
         shape = (rows.size, *probe.shape[1:])
-        tmp = path.with_name(path.name + f".tmp{os.getpid()}.npy")
-        arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=store_dtype, shape=shape)
         log(f"feature cache: computing {shape} {np.dtype(store_dtype).name} features of "
             f"{rows.size} frames -> {path}")
-        for i in range(0, rows.size, batch):
-            r = rows[i: i + batch]
-            imgs = _frames(ds, cams, r)
-            if len(r) < batch:  # one compiled shape: pad the last block
-                imgs = np.concatenate([imgs, np.repeat(imgs[-1:], batch - len(r), 0)])
-            arr[i: i + len(r)] = np.asarray(fn(bb_params, imgs))[: len(r)].astype(store_dtype)
-        arr.flush()
-        del arr
-        os.replace(tmp, path)  # complete or absent, never half-written
+        with atomic_target(path) as tmp:  # complete or absent, never half-written
+            arr = np.lib.format.open_memmap(tmp, mode="w+", dtype=store_dtype, shape=shape)
+            for i in range(0, rows.size, batch):
+                r = rows[i: i + batch]
+                imgs = _frames(ds, cams, r)
+                if len(r) < batch:  # one compiled shape: pad the last block
+                    imgs = np.concatenate([imgs, np.repeat(imgs[-1:], batch - len(r), 0)])
+                arr[i: i + len(r)] = np.asarray(fn(bb_params, imgs))[: len(r)].astype(store_dtype)
+            arr.flush()
+            del arr
         return cls(path, ds, row_to_slot, np.load(path, mmap_mode="r"))
 
     def gather(self, batch) -> np.ndarray:

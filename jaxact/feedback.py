@@ -62,7 +62,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import shutil
 import sys
 from pathlib import Path
@@ -72,7 +71,7 @@ import numpy as np
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
-from jaxact._files import atomic_write_text
+from jaxact._files import atomic_target, atomic_write_text
 from jaxact.config import TrainConfig, _f, add_dataclass_flags
 
 STRATEGIES = ("expert", "uniform", "dagger")
@@ -675,10 +674,9 @@ def plot(path: Path, records: list[dict]) -> None:
     ax.set_xlabel("round")
     ax.set_ylabel("demonstrations added")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    fig.savefig(tmp, dpi=110)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------ the loop

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxact._files import atomic_target
+
 
 def _plt():
     import matplotlib
@@ -71,7 +73,8 @@ def plot_start_distribution(ds, path) -> Path:
     ax.grid(alpha=0.3)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return path
 
@@ -108,7 +111,8 @@ def plot_relative_trajectories(ds, path, n: int = 5, seed: int = 0) -> Path:
     axes[-1, 0].set_xlabel("time in episode (s)")
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp)
     plt.close(fig)
     return path
 

@@ -26,13 +26,14 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tempfile
 from typing import Sequence
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+
+from jaxact._files import atomic_target
 
 TYPES = ("plane", "sphere", "capsule", "ellipsoid", "cylinder", "box")
 _MJ_TYPE = {
@@ -624,12 +625,8 @@ def save_png(path, images) -> None:
     strip = tile_images(images)
     if strip.dtype != np.uint8:
         raise ValueError(f"save_png: expected uint8 images for {path}, got {strip.dtype}")
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
-    os.close(fd)
-    try:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with atomic_target(path) as tmp:
         try:
             from PIL import Image
 
@@ -638,8 +635,3 @@ def save_png(path, images) -> None:
             import matplotlib.image
 
             matplotlib.image.imsave(tmp, strip, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise

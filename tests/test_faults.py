@@ -408,3 +408,34 @@ def test_full_disk_during_checkpoint_save_keeps_the_previous_step(tmp_path):
     finally:
         ck.close()
     assert sorted(q.name for q in (run / "checkpoints").iterdir()) == ["1", "2"]
+
+
+def test_atomic_target_keeps_the_suffix_and_leaves_the_old_file_on_failure(tmp_path):
+    """Writers that choose the format from the name (matplotlib here) write through
+    `atomic_target`: the PNG lands whole and reads back; a writer that raises midway leaves the
+    previous file byte-identical and no temporary beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image
+    import matplotlib.pyplot as plt
+
+    from jaxact._files import atomic_target, atomic_write_text
+
+    path = tmp_path / "plot.png"
+    fig, ax = plt.subplots(figsize=(2, 1), dpi=50)
+    ax.plot([0, 1], [1, 0])
+    with atomic_target(path) as tmp:
+        assert tmp.suffix == ".png" and tmp.parent == path.parent and not path.exists()
+        fig.savefig(tmp)
+    plt.close(fig)
+    assert matplotlib.image.imread(path).shape[:2] == (50, 100)
+    before = path.read_bytes()
+    with pytest.raises(RuntimeError, match="midway"):
+        with atomic_target(path) as tmp:
+            tmp.write_bytes(b"\x89PNG half")
+            raise RuntimeError("killed midway")
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
+    atomic_write_text(tmp_path / "a.json", "{}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "plot.png"]

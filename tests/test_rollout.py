@@ -118,6 +118,28 @@ def test_cluster_bootstrap_and_mcnemar_against_independent_formulas():
     assert abs(m["p_value"] - 2 * (1 + 6) / 2 ** 6) < 1e-12  # exact two-sided binomial
 
 
+def test_evaluate_videos_replay_the_best_and_worst_episodes(setup, tmp_path):
+    """--videos 1: the best and the worst episode as mp4s that decode to one frame per two
+    control steps of the episode, the overview (256 px) beside the policy's cameras."""
+    import imageio.v2 as imageio
+
+    pol, *_ = setup
+    out = tmp_path / "eval"
+    assert evaluate.main(["--checkpoint", pol.source, "--episodes", str(N), "--batch", str(N),
+                          "--steps", str(STEPS), "--exec", EXEC, "--split", "id", "--no-expert",
+                          "--no-progress", "--videos", "1", "--video-size", "16",
+                          "--out", str(out)]) == 0
+    files = sorted((out / "videos").iterdir())
+    assert [f.name.split("_")[0] for f in files] == ["best0", "worst0"], files
+    scores = []
+    for f in files:
+        frames = imageio.mimread(f)
+        assert frames[0].shape == (256, 256 + 16, 3), frames[0].shape
+        assert 1 <= len(frames) <= (STEPS + 1) // 2
+        scores.append(int(f.stem.rsplit("score", 1)[1]))
+    assert 4 >= scores[0] >= scores[1] >= 0  # best, then worst
+
+
 def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     pol, *_ = setup
     out = tmp_path / "eval"
