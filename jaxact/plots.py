@@ -28,6 +28,15 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path) -> Path:
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_target(path) as tmp:  # whole or not at all
+        fig.savefig(tmp)
+    plt.close(fig)
+    return path
+
+
 def _rails(ds) -> tuple[int, int | None]:
     rails = ds.spec.rail_dims
     if not rails:
@@ -71,12 +80,7 @@ def plot_start_distribution(ds, path) -> Path:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, markerscale=1.2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def random_episodes(ds, n: int = 5, seed: int = 0) -> np.ndarray:
@@ -109,12 +113,7 @@ def plot_relative_trajectories(ds, path, n: int = 5, seed: int = 0) -> Path:
     axes[0, 0].set_title(f"{len(chosen)} random episodes, episode-wise relative rail values")
     axes[0, 0].legend(fontsize=7, loc="best")
     axes[-1, 0].set_xlabel("time in episode (s)")
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def dataset_figures(directory, out=None, n: int = 5, seed: int = 0) -> list[Path]:
