@@ -12,6 +12,10 @@ with one thing changed at a time, paired layout by layout:
 - `yaw+D`: the fallen bottle turned D degrees about the vertical;
 - `shift+C`: the bottle and the carriage both C cm along +X (the same relative start; only
   where the shelf's walls and standing bottles are, as seen from the arm, changes);
+- `img+P` / `img-P`: the demonstration's layout and reset key, but every camera image the policy
+  sees translated P pixels along its width (edges replicated), the scene itself unchanged:
+  does a pixel's shift alone (about what 1 cm of carriage does to the head cameras at 64x64)
+  break the policy, i.e. does it key on pixel positions rather than on the geometry?
 - `heldout`: as many fresh in-distribution layouts, `python -m jaxact.evaluate --split id
   --seed 0`'s first ones with its reset keys (paired with that evaluation episode by episode).
 
@@ -29,6 +33,7 @@ training split are used.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import sys
@@ -68,15 +73,36 @@ def demonstrated(meta: dict, seed: int, attempts: int, env, log):
     return jax.tree_util.tree_map(lambda x: x[pick], lay), reset, dataset_id[pick]
 
 
+@dataclasses.dataclass(frozen=True)
+class ShiftedCameras(policy_lib.PolicyCore):
+    """A policy core whose camera images are translated `pixels` along their width first."""
+
+    pixels: int = 0
+
+    def _images(self, obs):
+        imgs = super()._images(obs)  # (n_cam, H, W, 3) uint8
+        p = abs(self.pixels)
+        padded = jnp.pad(imgs, ((0, 0), (0, 0), (p, p), (0, 0)), mode="edge")
+        return padded[:, :, p - self.pixels: p - self.pixels + imgs.shape[2]]
+
+
+def image_shifted(pol, pixels: int):
+    """The same policy seeing every camera `pixels` to the side (positive: content moves right)."""
+    core = ShiftedCameras(**{f.name: getattr(pol.core, f.name)
+                             for f in dataclasses.fields(policy_lib.PolicyCore)}, pixels=pixels)
+    return policy_lib.Policy(core, pol.params, pol.meta, pol.step_number, pol.source)
+
+
 def perturb(lay, keys, name: str):
     """The layouts and reset keys of one condition (see the module doc)."""
-    if name == "own":
+    if name == "own" or re.fullmatch(r"img[+-][0-9]+", name):
         return lay, keys
     if name == "noise":
         return lay, jax.random.split(jax.random.PRNGKey(12345), keys.shape[0])
     m = re.fullmatch(r"(dx|yaw|shift)([+-][0-9.]+)", name)
     if m is None:
-        raise ValueError(f"unknown condition {name!r} (own, noise, dx+C, dx-C, yaw+D, shift+C)")
+        raise ValueError(f"unknown condition {name!r} (own, noise, dx+C, dx-C, yaw+D, shift+C, "
+                         "img+P, img-P, heldout)")
     kind, v = m.group(1), float(m.group(2))
     if kind == "dx":
         return lay._replace(rail_start=lay.rail_start.at[:, 0].add(v / 100)), keys
@@ -124,8 +150,12 @@ def main(argv=None) -> int:
                 l2, k2 = sets["id"], evaluate.layout_reset_keys(sets, held.seed)["id"]
             else:
                 l2, k2 = perturb(lay, keys, name)
+            run = fn
+            if name.startswith("img"):  # the policy itself changes: its own compilation
+                run = evaluate.policy_fn(image_shifted(pol.with_exec(mode), int(name[3:])), env,
+                                         cfg, env.episode_length)
             t0 = time.perf_counter()
-            res = {k: np.asarray(v) for k, v in fn(l2, k2).items()}  # one batch: one compilation
+            res = {k: np.asarray(v) for k, v in run(l2, k2).items()}  # one batch: one compilation
             succ = res["success"].astype(float)
             row = {"exec": mode, "condition": name,
                    "success": intervals.cluster_bootstrap(succ).to_dict(),
