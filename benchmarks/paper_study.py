@@ -163,19 +163,34 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
     return row
 
 
-def _export_bf16(train_dir: Path, step: int, exec_mode: str, out: Path) -> dict:
-    """`python -m jaxact.export --weights-dtype bfloat16` of the final checkpoint: the stage's
-    policy as a numpy-only file half the float32 size (what a job without limits keeps)."""
-    cmd = [sys.executable, "-m", "jaxact.export", "--checkpoint", str(train_dir), "--step",
-           str(step), "--exec", exec_mode, "--weights-dtype", "bfloat16", "--out", str(out)]
+def _write_file(what: str, cmd: list[str], out: Path) -> dict:
+    """Run a jaxact CLI that writes `out`; its row for stage.json (rc, seconds, size, last lines)."""
     t0 = time.time()
     done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True)
-    row = {"path": out.name, "rc": done.returncode, "wall_s": round(time.time() - t0, 1),
+    row = {"path": out.name, "rc": done.returncode,
+           "wall_s": round(time.time() - t0, 1),
            "printed": (done.stdout + done.stderr).strip().splitlines()[-4:]}
     if done.returncode == 0 and out.exists():
         row["bytes"] = out.stat().st_size
-    _log(f"export: rc {done.returncode}, {row.get('bytes', 0) / 1e6:.1f} MB ({row['wall_s']:.0f} s)")
+    _log(f"{what}: rc {done.returncode}, {row.get('bytes', 0) / 1e6:.1f} MB ({row['wall_s']:.0f} s)")
     return row
+
+
+def _export_bf16(train_dir: Path, step: int, exec_mode: str, out: Path) -> dict:
+    """`python -m jaxact.export --weights-dtype bfloat16` of the final checkpoint: the stage's
+    policy as a numpy-only file half the float32 size (what a job without limits keeps)."""
+    return _write_file("export", [
+        sys.executable, "-m", "jaxact.export", "--checkpoint", str(train_dir), "--step",
+        str(step), "--exec", exec_mode, "--weights-dtype", "bfloat16", "--out", str(out)], out)
+
+
+def _weights_bf16(train_dir: Path, step: int, out: Path) -> dict:
+    """`python -m jaxact.checkpoint weights` of the last step, written as soon as training ends
+    (before any evaluation): the run's result survives a job killed during its evaluations, and
+    `--train-arg=--init-from` or `jaxact.evaluate --checkpoint FILE` take it elsewhere."""
+    return _write_file("weights", [
+        sys.executable, "-m", "jaxact.checkpoint", "weights", str(train_dir), "--step", str(step),
+        "--dtype", "bfloat16", "--out", str(out)], out)
 
 
 def _train_summary(train_dir: Path) -> dict:
@@ -285,6 +300,10 @@ def stage(a) -> int:
         raise ValueError(lines[-1] if lines else "jaxact.train refused the configuration")
     have = _done_steps(train_dir)
     final = a.steps if a.steps in have else (max(have) if cut.is_set() and have else None)
+    weights = None
+    if final is not None and a.weights_out:
+        wpath = Path(a.weights_out)  # relative: inside the stage's directory (one per stage)
+        weights = _weights_bf16(train_dir, final, wpath if wpath.is_absolute() else sdir / wpath)
     if final is not None and not a.final_exec:
         _log(f"no final evaluation of step {final} (--final-exec with no modes)")
     if final is not None and a.final_exec:
@@ -305,7 +324,7 @@ def stage(a) -> int:
                                    references=a.references and i == 0,
                                    seconds=_time_left(deadline)))
     exported = None
-    if final is not None:  # the stage's small result: the policy, bfloat16 weights (numpy-only)
+    if final is not None and a.export:  # the stage's small result: the numpy-only policy
         if deadline and time.time() > deadline - a.final_reserve_s / 2:
             _log("skip the bfloat16 export: the deadline is near")
         else:
@@ -323,7 +342,7 @@ def stage(a) -> int:
         "precision": a.precision, "train_rc": rc, "train_wall_s": round(train_wall, 1),
         "cut_short_at": final if cut.is_set() else None,
         "train": _train_summary(train_dir), "checkpoint": ckmeta, "evals": evals,
-        "export": exported,
+        "export": exported, "weights": weights,
         "wall_s": round(time.time() - t0, 1), "args": {k: v for k, v in vars(a).items()
                                                         if k != "func"},
     }
@@ -615,6 +634,12 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
                    help="extra argument for jaxact.train (repeatable, e.g. --train-arg=--lr=3e-4)")
     p.add_argument("--eval-arg", action="append", default=[],
                    help="extra argument for jaxact.evaluate (repeatable)")
+    p.add_argument("--weights-out", default="",
+                   help="also write the last step's bfloat16 weights (jaxact.checkpoint weights) "
+                        "to this file (a relative path: inside the stage's directory) as soon as "
+                        "training ends, before any evaluation")
+    p.add_argument("--export", action=argparse.BooleanOptionalAction, default=True,
+                   help="the bfloat16 numpy-only export of the final step (policy_bf16.npz)")
     p.add_argument("--force", action="store_true", help="redo a finished stage")
 
 

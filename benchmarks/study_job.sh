@@ -47,10 +47,21 @@ elif [ ! -f "$ds/CURRENT" ]; then
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
-# With STUDY_WEIGHTS_BACK the export stays out of study.tgz: the sim preset's is ~42 MB, over the
-# 16 MiB a returned file may be, and `python -m jaxact.export --checkpoint w.npz` remakes it here.
-pack() { tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' \
-  ${STUDY_WEIGHTS_BACK:+--exclude=policy_bf16.npz} -C "$STUDY_OUT" . 2>/dev/null; }
+# STUDY_WEIGHTS_BACK=1: the stage writes the last step's weights (bfloat16, optimizer state left
+# out) to $WEIGHTS as soon as training ends, before its evaluations, and skips its ~42 MB export
+# (over the 16 MiB a returned file may be; `python -m jaxact.export --checkpoint w.npz` remakes
+# it here); they come back in $OUT as 15 MB parts even when the call's timeout stops the job
+# mid-evaluation (the exit trap splits them): `cat weights.npz.part* > w.npz` here, then carry
+# it and `--train-arg=--init-from=w.npz` continues on a fresh machine.
+WEIGHTS=/tmp/weights.npz
+weights_flags=()
+if [ -n "${STUDY_WEIGHTS_BACK:-}" ]; then rm -f "$WEIGHTS"; weights_flags=(--weights-out "$WEIGHTS" --no-export); fi
+pack() {
+  tar -czf "$OUT/study.tgz" --exclude='checkpoints' --exclude='parts' -C "$STUDY_OUT" . 2>/dev/null
+  if [ -f "$WEIGHTS" ] && ! ls "$OUT"/weights.npz.part* >/dev/null 2>&1; then
+    split -b 15M -d "$WEIGHTS" "$OUT/weights.npz.part" && sha256sum "$WEIGHTS" | tee -a "$OUT/stage.log"
+  fi
+}
 trap pack EXIT TERM
 # STUDY_CALL_S=N: the whole job must end N s after it began (the device call's limit): the
 # stage's --deadline-s becomes what is left of it after the install and the collection (a
@@ -67,18 +78,8 @@ if [ -n "${STUDY_CALL_S:-}" ]; then
     deadline+=(--train-budget-s "$(( left - STUDY_EVAL_S ))")
   fi
 fi
-python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" "${deadline[@]}" 2>&1 | tee "$OUT/stage.log"
+python3 benchmarks/paper_study.py stage --out "$STUDY_OUT" "$@" "${deadline[@]}" "${weights_flags[@]}" 2>&1 | tee "$OUT/stage.log"
 # How big this machine's compiled programs are (could a later call carry them instead of
 # compiling again? The cache only hits on the same GPU model, jax and flags).
 { echo "study_job: compilation cache $(du -sh "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | cut -f1), largest:"
   ls -lS "$JAX_COMPILATION_CACHE_DIR" 2>/dev/null | sed -n 2,8p; } | tee -a "$OUT/stage.log"
-# STUDY_WEIGHTS_BACK=1: the run's last weights (bfloat16, optimizer state left out) come back in
-# $OUT as 15 MB parts (the device returns files of 16 MiB at most): `cat weights.npz.part* >
-# w.npz` here, then carry it and `--train-arg=--init-from=w.npz` continues on a fresh machine.
-if [ -n "${STUDY_WEIGHTS_BACK:-}" ]; then
-  run=$(ls -td "$STUDY_OUT"/*/train 2>/dev/null | head -n 1)
-  if [ -n "$run" ] && python3 -m jaxact.checkpoint weights "$run" --out /tmp/weights.npz; then
-    split -b 15M -d /tmp/weights.npz "$OUT/weights.npz.part"
-    sha256sum /tmp/weights.npz | tee -a "$OUT/stage.log"
-  fi
-fi
