@@ -238,8 +238,13 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
     (parts/<name>_<i>.npz) and reused on a rerun."""
     from tqdm import tqdm
 
+    import sims
+
     n = _count(layouts)
-    batch = min(batch, n)
+    if sims.max_worlds(batch) < min(batch, n):
+        log(f"{bar_desc}: {sims.max_worlds(batch)} worlds per batch, not {batch} (CPU: "
+            "sims.CPU_MAX_WORLDS)")
+    batch = min(sims.max_worlds(batch), n)
     chunks = []
     starts = list(range(0, n, batch))
     bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)

@@ -30,3 +30,18 @@ def make(name: str = "bottle_recovery", **kwargs):
     from sims.env import make as _make
 
     return _make(name, **kwargs)
+
+
+# On the CPU backend, jaxlib's batched LAPACK Cholesky (MJX's Newton solver, one factorization per
+# world) can deadlock XLA's thread pool: measured on the 2-core CI machine (jax 0.10.2),
+# `sims.collect --batch 176` hung for good at its first batch, every worker parked inside the
+# Cholesky kernel's ParallelBatchMap (gdb), with and without --xla_cpu_multi_thread_eigen=false;
+# batches of 72, 128 and 129 ran. So CPU rollouts step at most this many worlds per call.
+CPU_MAX_WORLDS = 128
+
+
+def max_worlds(batch: int) -> int:
+    """The number of worlds one jitted MJX rollout may step on this backend (see above)."""
+    import jax
+
+    return min(int(batch), CPU_MAX_WORLDS) if jax.default_backend() == "cpu" else int(batch)

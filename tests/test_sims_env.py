@@ -366,3 +366,16 @@ def test_bottle_pushed_off_the_shelf_lands_on_the_floor(env, fns, four_layouts):
     r = np.asarray(layouts.bottle_radius(lay.bottle_type))
     np.testing.assert_allclose(np.asarray(s.data.xpos[:, env.bottle_body_id, 2]), r, atol=0.01)
     assert not np.asarray(s.diverged).any()
+
+
+def test_cpu_rollouts_step_at_most_cpu_max_worlds():
+    """The CPU guard against jaxlib's batched-Cholesky deadlock (sims.CPU_MAX_WORLDS): batches
+    above it are split, smaller ones pass unchanged; sims.collect then keeps the same episodes
+    (checked by hand: --batch 176 -> 128 wrote the --batch 128 dataset's states exactly)."""
+    import jax
+
+    import sims
+
+    assert jax.default_backend() == "cpu"
+    assert sims.max_worlds(1024) == sims.CPU_MAX_WORLDS == 128
+    assert sims.max_worlds(129) == 128 and sims.max_worlds(64) == 64
