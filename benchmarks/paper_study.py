@@ -167,8 +167,7 @@ def _write_file(what: str, cmd: list[str], out: Path) -> dict:
     """Run a jaxact CLI that writes `out`; its row for stage.json (rc, seconds, size, last lines)."""
     t0 = time.time()
     done = subprocess.run(cmd, cwd=ROOT, env=_env(), capture_output=True, text=True)
-    row = {"path": out.name, "rc": done.returncode,
-           "wall_s": round(time.time() - t0, 1),
+    row = {"path": out.name, "rc": done.returncode, "wall_s": round(time.time() - t0, 1),
            "printed": (done.stdout + done.stderr).strip().splitlines()[-4:]}
     if done.returncode == 0 and out.exists():
         row["bytes"] = out.stat().st_size

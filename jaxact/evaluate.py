@@ -241,10 +241,10 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
     import sims
 
     n = _count(layouts)
-    if sims.max_worlds(batch) < min(batch, n):
-        log(f"{bar_desc}: {sims.max_worlds(batch)} worlds per batch, not {batch} (CPU: "
-            "sims.CPU_MAX_WORLDS)")
-    batch = min(sims.max_worlds(batch), n)
+    per_call = sims.max_worlds(batch)
+    if per_call < min(batch, n):
+        log(f"{bar_desc}: {per_call} worlds per batch, not {batch} (CPU: sims.CPU_MAX_WORLDS)")
+    batch = min(per_call, n)
     chunks = []
     starts = list(range(0, n, batch))
     bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)

@@ -258,10 +258,11 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
         raise ValueError(f"episodes and batch must be >= 1, got {episodes}, {batch}")
     envs = _check_environments(environments)
     max_attempts = max_attempts or max(2 * episodes, episodes + 2 * batch)
-    if sims.max_worlds(batch) < batch:  # the same episodes: layouts and keys are per attempt
-        print(f"sims.collect: rolling {sims.max_worlds(batch)} episodes at a time, not {batch} "
+    per_call = sims.max_worlds(batch)
+    if per_call < batch:  # the same episodes: layouts and keys are drawn per attempt
+        print(f"sims.collect: rolling {per_call} episodes at a time, not {batch} "
               f"(CPU: sims.CPU_MAX_WORLDS)", file=sys.stderr)
-        batch = sims.max_worlds(batch)
+        batch = per_call
     env = sims.make("bottle_recovery", image_size=None)
     bot = expert_for(env)
     steps = bot.max_steps + TAIL_STEPS
