@@ -93,13 +93,23 @@ def image_shifted(pol, pixels: int):
     return policy_lib.Policy(core, pol.params, pol.meta, pol.step_number, pol.source)
 
 
+NUMBER = r"[+-][0-9]+(?:\.[0-9]+)?"
+CHANGE = re.compile(rf"(dx|yaw|shift)({NUMBER})")  # a layout change of C cm or D degrees
+IMAGE_SHIFT = re.compile(r"img[+-][0-9]+")  # camera images translated P pixels
+
+
+def known_condition(name: str) -> bool:
+    return (name in ("own", "noise", "heldout") or IMAGE_SHIFT.fullmatch(name) is not None
+            or CHANGE.fullmatch(name) is not None)
+
+
 def perturb(lay, keys, name: str):
     """The layouts and reset keys of one condition (see the module doc)."""
-    if name == "own" or re.fullmatch(r"img[+-][0-9]+", name):
+    if name == "own" or IMAGE_SHIFT.fullmatch(name):
         return lay, keys
     if name == "noise":
         return lay, jax.random.split(jax.random.PRNGKey(12345), keys.shape[0])
-    m = re.fullmatch(r"(dx|yaw|shift)([+-][0-9.]+)", name)
+    m = CHANGE.fullmatch(name)
     if m is None:
         raise ValueError(f"unknown condition {name!r} (own, noise, dx+C, dx-C, yaw+D, shift+C, "
                          "img+P, img-P, heldout)")
@@ -126,6 +136,11 @@ def main(argv=None) -> int:
     log = lambda m: print(f"[{time.strftime('%H:%M:%S')}] {m}", flush=True)  # noqa: E731
 
     modes = args.exec.split(",")
+    bad = [c for c in args.conditions.split(",") if not known_condition(c)]
+    if bad:  # said before minutes of loading and re-rolling the expert
+        print(f"pilot_sensitivity: unknown condition(s) {bad} (own, noise, dx+C, dx-C, yaw+D, "
+              "shift+C, img+P, img-P, heldout)", file=sys.stderr)
+        return 2
     try:
         pol = policy_lib.load(args.weights, exec=modes[0])
     except ValueError as e:  # not a weights file / run, or a bad mode: one line, exit 2
