@@ -40,6 +40,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from jaxact import encodings, execution
 from jaxact.policy import Policy, PolicyCore
 from jaxact.spec import GHOST
+import sims
 
 STAGES = 4
 
@@ -296,8 +297,19 @@ def _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, k
                        _shard(reset_keys(rng, n), n), placed)
         return run_compiled
     keys = reset_keys(rng, n) if keys is None else keys
-    keys, layouts = _shard((keys, layouts), n)
-    return fn(policy.params if params is None else params, keys, layouts)
+    params = policy.params if params is None else params
+    if sims.max_worlds(n) >= n:
+        return fn(params, *_shard((keys, layouts), n))
+    # CPU above sims.CPU_MAX_WORLDS: slices of worlds (sims.in_world_slices), every output with
+    # the world axis first -- the recorded qpos are not, so recording needs one call.
+    if record:
+        raise ValueError(f"rollout: recording worlds {list(record)} of a {n}-world rollout on the "
+                         f"CPU, above sims.CPU_MAX_WORLDS={sims.CPU_MAX_WORLDS} worlds a call: "
+                         f"record them in a rollout of at most that many worlds")
+    worlds_first = (lambda out: out) if snapshots is None else (
+        lambda out: (out[0], jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out[1])))
+    out = sims.in_world_slices(lambda k, lay: worlds_first(fn(params, k, lay)), n, keys, layouts)
+    return worlds_first(out)
 
 
 @functools.lru_cache(maxsize=8)

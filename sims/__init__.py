@@ -45,3 +45,30 @@ def max_worlds(batch: int) -> int:
     import jax
 
     return min(int(batch), CPU_MAX_WORLDS) if jax.default_backend() == "cpu" else int(batch)
+
+
+def in_world_slices(fn, n: int, *batched):
+    """`fn(*batched)` for n worlds (every leaf of `batched` and of fn's result has the world axis
+    first), called on at most `max_worlds(n)` worlds at a time where the backend needs it. Every
+    slice is padded to the same size (repeats of its last world), so one compiled program serves
+    them all; the results are trimmed and concatenated, equal to one call's up to float rounding
+    (each world's episode depends on its own key and layout only)."""
+    import jax
+    import jax.numpy as jnp
+
+    per = max_worlds(n)
+    if per >= n:
+        return fn(*batched)
+
+    def rows(lo: int, hi: int):
+        def take(x):
+            x = x[lo:hi]
+            return x if hi - lo == per else jnp.concatenate(
+                [x, jnp.repeat(x[-1:], per - (hi - lo), axis=0)])
+        return jax.tree.map(take, batched)
+
+    parts = []
+    for lo in range(0, n, per):
+        hi = min(lo + per, n)
+        parts.append(jax.tree.map(lambda y, m=hi - lo: y[:m], fn(*rows(lo, hi))))
+    return jax.tree.map(lambda *ys: jnp.concatenate(ys), *parts)

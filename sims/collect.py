@@ -47,6 +47,7 @@ from jaxact.spec import GHOST  # noqa: E402
 from sims import expert as expert_lib  # noqa: E402
 from sims import layouts as layouts_lib  # noqa: E402
 from sims import world  # noqa: E402
+import sims  # noqa: E402
 
 SOURCE = "sims.collect"
 LAYOUT_FIELDS = ("environment", "cabinet", "level", "bottle_type", "bottle_pos", "bottle_yaw",
@@ -117,12 +118,13 @@ def expert_for(env) -> expert_lib.Expert:
 
 def run_episodes(env, bot, keys: jax.Array, layout, steps: int) -> Trajectory:
     """Roll `len(keys)` expert episodes (one per layout) for `steps` control steps, vmapped in
-    one jitted scan (compiled once per env, expert and shapes)."""
+    one jitted scan (compiled once per env, expert and shapes; on the CPU at most
+    `sims.CPU_MAX_WORLDS` worlds a call, see `sims.in_world_slices`)."""
     fn = _ROLLOUTS.get((id(env), id(bot), steps))
     if fn is None:
         fn = jax.jit(jax.vmap(lambda k, lay: _episode(env, bot, k, lay, steps)))
         _ROLLOUTS[(id(env), id(bot), steps)] = fn
-    rec, diverged, final = fn(keys, layout)
+    rec, diverged, final = sims.in_world_slices(fn, int(keys.shape[0]), keys, layout)
     state, ft, action, qpos, phase, stage, done = rec
     return Trajectory(state, ft, action, qpos, phase, stage, done, diverged, final)
 
@@ -145,7 +147,8 @@ def run_branches(env, bot, keys: jax.Array, states, start_states, steps: int,
     if fn is None:
         fn = jax.jit(jax.vmap(lambda k, s, s0: _branch(env, bot, k, s, s0, steps)))
         _ROLLOUTS[("branch", id(env), id(bot), steps)] = fn
-    rec, diverged, final, able, end = fn(keys, states, start_states)
+    rec, diverged, final, able, end = sims.in_world_slices(fn, int(keys.shape[0]), keys, states,
+                                                           start_states)
     state, ft, action, qpos, phase, stage, done = rec
     traj = Trajectory(state, ft, action, qpos, phase, stage, done, diverged, final)
     return (traj, able, end) if final_state else (traj, able)
@@ -163,8 +166,6 @@ def render_fn(image_size: int | tuple[int, int], cameras: Sequence[str] = GHOST.
     """`render(sim_batch) -> (B, n_cam, H, W, 3) uint8` from a batch of stored `qpos` and
     `layout_*` arrays: the frame the cameras saw, rebuilt by MJX kinematics and `sims.render`.
     Pure JAX (usable inside jit, e.g. as `BatchPipeline(render_fn=...)`)."""
-    import sims
-
     size = (image_size, image_size) if isinstance(image_size, int) else tuple(image_size)
     env = sims.make("bottle_recovery", image_size=None)
     cameras = tuple(cameras)
@@ -251,7 +252,6 @@ def collect_episodes(episodes: int, environments: Sequence[str] = ("A", "B"), se
     Returns (episodes as write_dataset dicts, summary with attempts / failures / stages).
     `image_size` 0 stores no images (only `sim/qpos` + `sim_episode/layout_*`).
     """
-    import sims
     from tqdm import tqdm
 
     if episodes < 1 or batch < 1:

@@ -102,6 +102,18 @@ def test_record_arguments_are_checked(setup):
         rollout.run(pol, env, layouts, jax.random.PRNGKey(0), steps=STEPS, latency_steps=8)
 
 
+def test_recording_above_the_cpu_world_cap_is_refused(setup, monkeypatch):
+    """Above sims.CPU_MAX_WORLDS the CPU rollout goes in slices of worlds (sims.in_world_slices,
+    tested in test_sims_env); recorded trajectories do not have the world axis first, so
+    recording there is refused by name rather than sliced wrongly."""
+    import sims
+
+    pol, env, layouts, _ = setup
+    monkeypatch.setattr(sims, "CPU_MAX_WORLDS", 2)
+    with pytest.raises(ValueError, match="recording worlds \\[1\\] of a 4-world rollout on the CPU"):
+        rollout.run(pol, env, layouts, jax.random.PRNGKey(0), steps=STEPS, record=(1,))
+
+
 def test_cluster_bootstrap_and_mcnemar_against_independent_formulas():
     rng = np.random.default_rng(0)
     x = rng.binomial(1, 0.3, 400).astype(float)

@@ -379,3 +379,34 @@ def test_cpu_rollouts_step_at_most_cpu_max_worlds():
     assert jax.default_backend() == "cpu"
     assert sims.max_worlds(1024) == sims.CPU_MAX_WORLDS == 128
     assert sims.max_worlds(129) == 128 and sims.max_worlds(64) == 64
+
+
+def test_in_world_slices_pads_to_one_program_and_equals_one_call(monkeypatch):
+    """Above the cap, worlds go through in slices padded to one size: one trace (one compiled
+    program) for 7 worlds in slices of 3 (3, 3, 1 padded to 3), results trimmed and equal to the
+    uncapped call's; pytrees with the world axis first pass through whole."""
+    import jax
+    import jax.numpy as jnp
+
+    import sims
+
+    traces = []
+
+    @jax.jit
+    def fn(keys, tree):
+        traces.append(keys.shape[0])
+        noise = jax.vmap(lambda k: jax.random.normal(k, (2,)))(keys)
+        return {"a": noise + tree["x"][:, None], "b": (tree["y"] * 2, tree["x"].astype(jnp.int32))}
+
+    keys = jax.random.split(jax.random.PRNGKey(3), 7)
+    tree = {"x": jnp.arange(7.0), "y": jnp.arange(14.0).reshape(7, 2)}
+    whole = jax.device_get(fn(keys, tree))
+    monkeypatch.setattr(sims, "CPU_MAX_WORLDS", 3)
+    traces.clear()
+    sliced = jax.device_get(sims.in_world_slices(fn, 7, keys, tree))
+    assert traces == [3]
+    np.testing.assert_array_equal(sliced["a"], whole["a"])
+    np.testing.assert_array_equal(sliced["b"][0], whole["b"][0])
+    np.testing.assert_array_equal(sliced["b"][1], np.arange(7))
+    monkeypatch.setattr(sims, "CPU_MAX_WORLDS", 128)
+    assert sims.in_world_slices(fn, 7, keys, tree)["a"].shape == (7, 2)
