@@ -407,8 +407,7 @@ def training_layouts(pol, n: int, log):
         # sims.collect's episodes: episode `episode_key` of `seed` (jaxact.feedback draws its
         # demonstrations' keys another way and marks them "feedback").
         if "seed" in m and "episode_key" in m and "feedback" not in m:
-            key = collect.episode_keys_for(int(m["seed"]), int(m["episode_key"]), 1)[0]
-            keys.append(collect.episode_keys(key)[0])
+            keys.append(collect.reset_key(int(m["seed"]), int(m["episode_key"])))
         else:  # recorded elsewhere: the layout is known, the start pose's noise is not
             unknown += 1
             keys.append(jax.random.fold_in(jax.random.PRNGKey(0), int(i)))

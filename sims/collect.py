@@ -232,6 +232,12 @@ def episode_keys_for(seed: int, first: int, count: int) -> jax.Array:
     return jax.vmap(lambda i: _episode_key(seed, i, ROLLOUT_STREAM))(idx)
 
 
+def reset_key(seed: int, i: int) -> jax.Array:
+    """The key `env.reset` got in episode (attempt) i of a collection with `seed`: what replays
+    that demonstration's start pose."""
+    return episode_keys(episode_keys_for(seed, i, 1)[0])[0]
+
+
 def _check_environments(environments) -> list[str]:
     envs = [e.strip() for e in (environments.split(",") if isinstance(environments, str)
                                 else environments) if e.strip()]
