@@ -14,12 +14,10 @@ Reports compile time and steady-state time per batched mjx.step; writes JSON (--
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -28,6 +26,7 @@ import sims  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 R, H = 0.0325, 0.205
 
@@ -116,11 +115,10 @@ def main(argv=None) -> None:
         print(f"{k:>13} {r['first_call_s']:>12} {r['us_per_batched_step']:>9.0f} "
               f"{r['physics_steps_per_s']:>10.4g} {r['ncon']:>5}", flush=True)
     path = args.json or os.path.join(os.path.dirname(__file__), f"bottle_shapes_{jax.default_backend()}.json")
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump({"benchmark": "bottle_shapes", "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
-                   "machine": platform.platform(), "backend": jax.default_backend(), "rows": rows}, f, indent=2)
-    os.replace(tmp, path)
+    atomic_write_json(path, {"benchmark": "bottle_shapes",
+                             "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+                             "machine": platform.platform(), "backend": jax.default_backend(),
+                             "rows": rows}, indent=2)
     print(f"wrote {path}")
 
 

@@ -26,6 +26,7 @@ from mujoco import mjx  # noqa: E402
 
 from sims import collect, contacts  # noqa: E402
 from sims import expert as ex  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -101,8 +102,7 @@ def main(argv=None) -> int:
     if args.save:
         np.savez_compressed(args.save, **{k: np.concatenate([b[k] for b in saved]) for k in saved[0]})
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"summary": summary, "episodes": rows}, f, indent=1)
+        atomic_write_json(args.json, {"summary": summary, "episodes": rows})
     return 0
 
 

@@ -15,7 +15,6 @@ dataset (2500 successful episodes) would take at that rate. Writes JSON with `--
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -28,6 +27,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sims import collect  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 PAPER_EPISODES = 2500
 
@@ -100,8 +100,8 @@ def main(argv=None) -> int:
     if a.success:
         res = success(a.success, a.batch[0], a.seed)
         if a.json:
-            with open(a.json, "w") as f:
-                json.dump({"device": str(jax.devices()[0]), "jax": jax.__version__, "success": res}, f, indent=1)
+            atomic_write_json(a.json, {"device": str(jax.devices()[0]), "jax": jax.__version__,
+                                       "success": res})
         return 0
     if a.quick:
         a.batch, a.repeats = [4], 1
@@ -116,8 +116,8 @@ def main(argv=None) -> int:
               f"{r['episodes_per_s']:.3f} | {r['control_steps_per_s']:.0f} | {r['score4_share']:.0%} | "
               f"{r['paper_dataset_min']:.1f} |", flush=True)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"device": str(jax.devices()[0]), "jax": jax.__version__, "rows": rows}, f, indent=1)
+        atomic_write_json(a.json, {"device": str(jax.devices()[0]), "jax": jax.__version__,
+                                   "rows": rows})
     return 0
 
 

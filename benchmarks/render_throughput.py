@@ -34,6 +34,7 @@ import numpy as np
 from mujoco import mjx
 
 from sims import render
+from jaxact._files import atomic_write_json
 
 CAMERAS = ("head_left", "head_right", "wrist")
 
@@ -292,9 +293,8 @@ def main(argv=None):
     else:
         rows = bench_synthetic(worlds, sizes, repeats, a.png)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump(dict(device=str(dev.device_kind), unroll=render._SCAN_UNROLL, rows=rows), f,
-                      indent=1)
+        atomic_write_json(a.json, dict(device=str(dev.device_kind), unroll=render._SCAN_UNROLL,
+                                       rows=rows))
 
 
 if __name__ == "__main__":

@@ -28,8 +28,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 IMAGE = 64
 
@@ -185,8 +185,7 @@ def main(argv=None) -> int:
         r.update(device=str(jax.devices()[0]), jax=jax.__version__)
         print(json.dumps(r), flush=True)
         if a.json:
-            with open(a.json, "w") as f:
-                json.dump(r, f, indent=1)
+            atomic_write_json(a.json, r)
         return 0
     rows = []
     info = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
@@ -210,8 +209,7 @@ def main(argv=None) -> int:
             print(json.dumps(r), flush=True)
             rows.append(r)
     if a.json:
-        with open(a.json, "w") as f:
-            json.dump({"info": info, "rows": rows}, f, indent=1)
+        atomic_write_json(a.json, {"info": info, "rows": rows})
     return 0
 
 

@@ -15,11 +15,9 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib
-import json
 import os
 import platform
 import sys
-import tempfile
 import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
@@ -27,6 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import sims  # noqa: E402  (sets XLA flags before jax)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 
 def _timed(fn, *args, repeats: int):
@@ -130,10 +129,7 @@ def main(argv=None) -> None:
         "rows": rows,
     }
     path = args.json or os.path.join(os.path.dirname(__file__), f"sim_throughput_{backend}.json")
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(out, f, indent=2)
-    os.replace(tmp, path)
+    atomic_write_json(path, out, indent=2)
     print(f"wrote {path}")
 
 

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._files import atomic_write_json
 from jaxact.models.layers import PackedDropout, attend
 
 # (name, B, T, S, heads, head_dim, padded keys?)
@@ -114,8 +115,7 @@ def main(argv=None) -> int:
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
            "attention": attention_rows(args.quick), "dropout": dropout_rows(args.quick)}
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
+        atomic_write_json(args.json, out)
     print("\nattention fwd+bwd ms: xla | cudnn | speedup | cudnn grad rel err (vs fp32 XLA)")
     for r in out["attention"]:
         print(f"  {r['shape']}: {r.get('xla_fwd_bwd_ms', float('nan')):.2f} | "

@@ -50,6 +50,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._files import atomic_write_json
 from jaxact.config import TrainConfig, preset
 from jaxact.models import layers
 from jaxact.models.act import backbone_features, init_params
@@ -463,8 +464,7 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(json.dumps({k: v for k, v in row.items() if k != "losses"}), flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        atomic_write_json(args.json, rows)
     if args.flops_only or args.compile_only:
         return 0
     print("\nvariant | prec | paths | batch | step ms | samples/s | GFLOP/step | TFLOP/s | MFU | "

@@ -36,3 +36,11 @@ def atomic_write(path: str | Path, write: Callable[[IO[bytes]], object]) -> None
 def atomic_write_text(path: str | Path, text: str) -> None:
     """`atomic_write` of a UTF-8 text."""
     atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def atomic_write_json(path: str | Path, obj, indent: int = 1) -> None:
+    """`obj` as JSON at `path`, written whole or not at all (a benchmark stopped by a device
+    call's limit leaves no half file)."""
+    import json
+
+    atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
