@@ -439,3 +439,22 @@ def test_atomic_target_keeps_the_suffix_and_leaves_the_old_file_on_failure(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["plot.png"]
     atomic_write_text(tmp_path / "a.json", "{}")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.json", "plot.png"]
+
+
+def test_atomic_write_json_round_trips_and_leaves_nothing_when_the_object_cannot_be_written(
+        tmp_path):
+    """The benchmarks' --json writer: what it writes reads back equal; an object JSON cannot hold
+    fails before anything lands, so an earlier result stays byte-identical, no temporary left."""
+    import json
+
+    from jaxact._files import atomic_write_json
+
+    path = tmp_path / "rows.json"
+    doc = {"rows": [{"worlds": 4096, "steps_per_s": 1.5e5}], "device": "H100"}
+    atomic_write_json(path, doc)
+    assert json.loads(path.read_text()) == doc
+    before = path.read_bytes()
+    with pytest.raises(TypeError):
+        atomic_write_json(path, {"rows": [object()]})
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["rows.json"]
