@@ -69,7 +69,7 @@ def demonstrated(meta: dict, seed: int, attempts: int, env, log):
     dataset_id = np.cumsum(ok) - 1  # the kept attempts are the dataset's episodes in order
     train = set(int(i) for i in meta["data"]["dataset"]["episodes"])
     pick = np.array([a for a in range(attempts) if ok[a] and int(dataset_id[a]) in train])
-    reset = jnp.stack([collect.reset_key(seed, int(a)) for a in pick])
+    reset = jnp.stack([collect.episode_keys(keys[a])[0] for a in pick])
     return jax.tree_util.tree_map(lambda x: x[pick], lay), reset, dataset_id[pick]
 
 
