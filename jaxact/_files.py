@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 from pathlib import Path
 from typing import Callable, IO, Iterator
@@ -41,6 +42,4 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 def atomic_write_json(path: str | Path, obj, indent: int = 1) -> None:
     """`obj` as JSON at `path`, written whole or not at all (a benchmark stopped by a device
     call's limit leaves no half file)."""
-    import json
-
     atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")

@@ -308,7 +308,11 @@ def _launch(policy, env, layouts, rng, steps, record, latency_steps, contacts, k
                          f"record them in a rollout of at most that many worlds")
     worlds_first = (lambda out: out) if snapshots is None else (
         lambda out: (out[0], jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), out[1])))
-    out = sims.in_world_slices(lambda k, lay: worlds_first(fn(params, k, lay)), n, keys, layouts)
+
+    def one_slice(k, lay):  # each slice split over local devices, as one call would be
+        return worlds_first(fn(params, *_shard((k, lay), int(k.shape[0]))))
+
+    out = sims.in_world_slices(one_slice, n, keys, layouts)
     return worlds_first(out)
 
 
