@@ -116,7 +116,7 @@ item() {  # one benchmark entry; D is its output folder
             else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study; fi ;;
   # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2
   # cameras through the training path, arm-shelf contacts on); env-only and render-only beside.
-  rollout_sim)   run rollout_sim 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --baselines --json "$D/rollout_sim.json" ;;
+  rollout_sim)   run rollout_sim 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 sim:chunk:10@bf16 --steps ${ROLLOUT_STEPS:-100} --baselines --json "$D/rollout_sim.json" ;;
   rollout_ens)   run rollout_ens 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:ensemble --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_ens.json" ;;
   rollout_more)  run rollout_more 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs quickstart:chunk:10 sim:chunk:50 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_more.json" ;;
   rollout_scale) run rollout_scale 300 python3 benchmarks/rollout_throughput.py --worlds 1024 16384 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_scale.json" ;;

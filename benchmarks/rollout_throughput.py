@@ -9,8 +9,10 @@ policy of that preset's architecture and random weights (throughput does not dep
 the weights learned; statistics and envelope come from a synthetic dataset's pipeline).
 Episodes never end early (untrained), so every world runs every step. Beside them, the same
 run times the env alone (no policy, no cameras) and the renderer alone at the same world
-count. The inference precision is the preset's (`--precision` overrides). A rollout compiles
-once per (config, world count); its compile time is reported separately.
+count. The inference precision is the preset's (`--precision` overrides; PRESET:EXEC@PRECISION
+sets one config's, e.g. `sim:chunk:10 sim:chunk:10@bf16` times both in one run, the way the
+study's bf16-trained policies act). A rollout compiles once per (config, world count); its
+compile time is reported separately.
 """
 
 from __future__ import annotations
@@ -160,7 +162,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", type=int, nargs="+", default=[4096])
     p.add_argument("--configs", nargs="+", default=["sim:chunk:10", "sim:ensemble"],
-                   help="PRESET:EXEC entries, e.g. sim:chunk:10 quickstart:ensemble")
+                   help="PRESET:EXEC[@PRECISION] entries, e.g. sim:chunk:10 sim:chunk:10@bf16 "
+                        "quickstart:ensemble")
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout")
     p.add_argument("--precision", default=None, help="override the presets' precision")
     p.add_argument("--no-contacts", action="store_true", help="skip the arm-shelf contact checks")
@@ -202,8 +205,9 @@ def main(argv=None) -> int:
             print(json.dumps(r), flush=True)
             rows.append(r)
         for c in a.configs:
-            preset, exec_mode = c.split(":", 1)
-            pol = make_policy(preset, exec_mode, a.precision)
+            spec, _, own_precision = c.partition("@")
+            preset, exec_mode = spec.split(":", 1)
+            pol = make_policy(preset, exec_mode, own_precision or a.precision)
             r = {"config": c, "worlds": n, "precision": pol.meta["config"]["precision"],
                  **time_rollout(pol, env, n, a.steps, not a.no_contacts)}
             print(json.dumps(r), flush=True)

@@ -84,6 +84,47 @@ def test_padded_keys_as_lengths_match_the_mask_and_numpy():
                                       path="xla_seqlen"), by_lengths, rtol=1e-6, atol=1e-6)
 
 
+def test_odd_lengths_reach_the_fused_kernel_even_and_compute_the_same(monkeypatch):
+    # jax's cuDNN check refuses odd lengths in training (the ResNet18 step's 149 tokens fell
+    # back on the H100): the cuDNN branch pads one query and one masked key. Same values and
+    # gradients as the boolean-mask path; the kernel call sees only even lengths.
+    seen = []
+    real = jax.nn.dot_product_attention
+
+    def spy(q, k, v, **kw):
+        seen.append((q.shape[1], k.shape[1]))
+        return real(q, k, v, **kw)
+
+    monkeypatch.setattr(layers.jax.nn, "dot_product_attention", spy)
+    r = np.random.default_rng(3)
+    q, k, v = (jnp.asarray(r.standard_normal(s), jnp.float32)
+               for s in ((2, 149, 2, 8), (2, 149, 2, 8), (2, 149, 2, 8)))
+    g = jnp.asarray(r.standard_normal((2, 149, 2, 8)), jnp.float32)
+
+    def loss(path, lengths, q, k, v):
+        mask = (None if lengths is None or path != "xla" else
+                (jnp.arange(149)[None, :] < lengths[:, None])[:, None, None, :])
+        out = attend(q, k, v, mask=mask, kv_lengths=None if path == "xla" else lengths,
+                     path=path)
+        return jnp.sum(out * g), out
+
+    for lengths in (None, jnp.asarray([149, 60], jnp.int32)):
+        seen.clear()
+        (l_pad, out_pad), g_pad = jax.value_and_grad(
+            lambda *a: loss("xla_seqlen", lengths, *a), argnums=(0, 1, 2), has_aux=True)(q, k, v)
+        assert seen and all(t % 2 == 0 and s % 2 == 0 for t, s in seen), seen
+        (l_ref, out_ref), g_ref = jax.value_and_grad(
+            lambda *a: loss("xla", lengths, *a), argnums=(0, 1, 2), has_aux=True)(q, k, v)
+        assert out_pad.shape == q.shape
+        np.testing.assert_allclose(out_pad, out_ref, rtol=1e-5, atol=1e-5)
+        for a, b in zip(g_pad, g_ref):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    # Even lengths are passed through as they are.
+    seen.clear()
+    attend(q[:, :148], k[:, :100], v[:, :100], path="xla_seqlen")
+    assert seen == [(148, 100)]
+
+
 def test_attention_path_selection_and_overrides(monkeypatch):
     bf16, f32 = jnp.bfloat16, jnp.float32
     hopper = (9, 0)

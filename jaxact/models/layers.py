@@ -7,10 +7,11 @@ Speed paths (issue 15). How attention and dropout run is chosen at trace time; w
 computes (parameters, layer order, norms, epsilons) is the same on every path:
 
 - attention: "cudnn" (cuDNN's fused flash attention; padded keys through
-  `key_value_seq_lengths`) where it can run -- a CUDA GPU, bf16/fp16 inputs, a head dim that is
-  a multiple of 8 and at most 128 -- else "xla" (boolean masks, XLA's unfused softmax: CPU,
-  fp32, export). "xla_seqlen" is the cuDNN branch's masking through XLA (a CPU stand-in for
-  tests). `JAXACT_ATTENTION=auto|xla|cudnn|xla_seqlen` or `speed_paths(attention=...)`.
+  `key_value_seq_lengths`, odd sequence lengths padded to even) where it can run -- a CUDA
+  GPU, bf16/fp16 inputs, a head dim that is a multiple of 8 and at most 128 -- else "xla"
+  (boolean masks, XLA's unfused softmax: CPU, fp32, export). "xla_seqlen" is the cuDNN
+  branch's masking and padding through XLA (a CPU stand-in for tests).
+  `JAXACT_ATTENTION=auto|xla|cudnn|xla_seqlen` or `speed_paths(attention=...)`.
 - dropout: "packed" (default) draws the keep mask from the caller's threefry key with one
   threefry hash per FOUR activations (the two 32-bit words of a hash split into four 16-bit
   lanes, each compared with round(rate * 2**16)); "flax" is flax's `nn.Dropout`, one hash per
@@ -115,9 +116,25 @@ def attend(q, k, v, mask=None, kv_lengths=None, path: str = "xla"):
         raise ValueError(f"attention path {path!r}: expected one of {ATTENTION_CHOICES[1:]}")
     if mask is not None and kv_lengths is None:
         raise ValueError(f"attention path {path!r} takes padding as kv_lengths, not a mask")
-    return jax.nn.dot_product_attention(
-        q, k, v, key_value_seq_lengths=kv_lengths,
+    # jax (0.10.2 and 0.11.2) hands cuDNN's flash-attention check a placeholder bias when
+    # training, so its "lengths must be even with a bias" rule refuses every odd length:
+    # the paper's ResNet18 step (149 memory tokens) fell back to XLA on the H100
+    # (benchmarks/RESULTS.md, 2026-12-22). One padded key (masked through kv_lengths) and one
+    # padded query (sliced off) make both lengths even; the result is the same.
+    t, s = q.shape[-3], k.shape[-3]
+    if s % 2:
+        if kv_lengths is None:
+            kv_lengths = jnp.full(k.shape[:-3], s, jnp.int32)
+        k, v = _pad_one(k), _pad_one(v)
+    out = jax.nn.dot_product_attention(
+        _pad_one(q) if t % 2 else q, k, v, key_value_seq_lengths=kv_lengths,
         implementation="cudnn" if path == "cudnn" else "xla")
+    return out[..., :t, :, :]
+
+
+def _pad_one(x):
+    """One zero row appended along the sequence axis of a (..., T, N, H) array."""
+    return jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(0, 1), (0, 0), (0, 0)])
 
 
 _CUDNN_FALLBACKS: set[str] = set()
