@@ -462,3 +462,40 @@ def test_weights_file_bad_input(grown, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"--init-from .*other.npz: not a jaxact weights file"):
         run(dataclasses.replace(cfg, out=str(tmp_path / "x"), steps=1, init_from=str(other)))
     assert not (tmp_path / "x").exists()
+
+
+def test_render_size_draws_a_state_dataset_at_another_size(train_dataset, tmp_path):
+    """--render-size: a dataset that keeps simulator state is drawn at N x N (the frames the
+    cameras would have seen at that size, not a resampling of the recorded size), and the
+    pipeline's metadata, which the checkpoint and the rollouts' cameras take, says N."""
+    from sims import collect
+
+    from jaxact.train import open_data
+
+    # The shapes of tests/test_collect.py / test_rollout.py: their compiled expert is reused.
+    kept, _ = collect.collect_episodes(1, ("A", "B"), seed=5, batch=4, image_size=0,
+                                       progress=False)
+    path = tmp_path / "state16"
+    jd.write_dataset(path, kept, GHOST, source=collect.SOURCE, render_shape=(16, 16),
+                     extra_meta={"renderer": collect.RENDERER_NAME})
+    cfg = dict(dataset=str(path), out=str(tmp_path / "unused"), batch_size=4, chunk=8,
+               val_fraction=0.0, progress=False)
+    quiet = lambda *a, **k: None  # noqa: E731
+    ds, pipe16, _, _ = open_data(preset("quickstart", **cfg), None, quiet)
+    _, pipe24, _, _ = open_data(preset("quickstart", render_size=24, **cfg), None, quiet)
+    assert pipe16.image_shape == (16, 16) and pipe16.meta()["image_shape"] == [16, 16]
+    assert pipe24.image_shape == (24, 24) and pipe24.meta()["image_shape"] == [24, 24]
+    b = jax.device_get(pipe24.batch(0))
+    ep = ds.episode(int(b["episode_index"][0]))
+    t = int(b["frame_index"][0])
+    sim = {"qpos": ep["sim"]["qpos"][t:t + 1],
+           **{k: v[None] for k, v in ep["sim_episode"].items() if k.startswith("layout_")}}
+    want = np.asarray(collect.render_fn(24, GHOST.cameras)(sim))[0].astype(int)
+    # One frame alone against one of a batch of 4 on device: XLA may round a shading term
+    # differently (seen: a few channels off by 1), never more.
+    diff = np.abs(b["images"][0].astype(int) - want)
+    assert diff.max() <= 1 and np.mean(diff > 0) < 0.01, (diff.max(), np.mean(diff > 0))
+    # A dataset of stored images has no state to draw: refused by name, before anything runs.
+    with pytest.raises(ValueError, match=r"ds: --render-size 24 is for datasets that keep"):
+        open_data(preset("quickstart", **{**cfg, "dataset": str(train_dataset)},
+                         render_size=24), None, quiet)

@@ -350,7 +350,7 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
     all_ids = np.arange(ds.num_episodes)
     val_ids = np.setdiff1d(all_ids, train_ids)
     augment = {"shift": cfg.augment_shift} if cfg.augment_shift else None
-    render = _render_fn(ds, path)
+    render = _render_fn(ds, path, cfg.render_size)
     if render is not None and cfg.cache_backbone_features:
         raise ValueError(f"{path}: --cache-backbone-features needs stored images; this dataset "
                          "re-renders its frames on device")
@@ -382,16 +382,25 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
     return ds, pipe, val, record
 
 
-def _render_fn(ds, path):
+def _render_fn(ds, path, render_size: int = 0):
     """For datasets that keep only the simulator state: the renderer their metadata names,
-    found through the `jaxact.renderers` entry points (training never imports a simulator)."""
-    if ds.stores_images or not (ds.sim_keys or ds.sim_episode_keys):
+    found through the `jaxact.renderers` entry points (training never imports a simulator),
+    drawing at the dataset's recorded size or at `render_size` x `render_size` (--render-size:
+    one state dataset serves every image size; the checkpoint records the size drawn, which
+    is what the cameras of a rollout then deliver)."""
+    renders = not ds.stores_images and bool(ds.sim_keys or ds.sim_episode_keys)
+    if render_size and not renders:
+        raise ValueError(f"{path}: --render-size {render_size} is for datasets that keep "
+                         "simulator state and re-render it; this one stores its camera images "
+                         "(resize them with --image-size)")
+    if not renders:
         return None
-    if ds.image_shape is None:
+    if ds.image_shape is None and not render_size:
         raise ValueError(f"{path}: stores neither images nor a render size for its sim state")
     from jaxact.datasets.renderers import load_renderer
 
-    return load_renderer(ds)(tuple(ds.image_shape), ds.spec.cameras)
+    shape = (render_size, render_size) if render_size else tuple(ds.image_shape)
+    return load_renderer(ds)(shape, ds.spec.cameras)
 
 
 def model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
