@@ -110,10 +110,11 @@ item() {  # one benchmark entry; D is its output folder
   # on this still-warm machine finds it in data/study).
   collect_study) study_data ;;
   # Issue 15 item 2: the whole jaxact.train loop (sim preset, the carried pilot dataset
-  # re-rendered at 64^2 on the device) against its step alone and the data alone.
+  # re-rendered at 64^2 on the device) against its step alone and the data alone, at the
+  # study's batch and precision (TRAIN_LOOP_ARGS overrides).
   train_loop_sim) study_data
-            if [ "$PHASE" = warm ]; then run train_loop_sim 200 python3 -m jaxact.train --preset sim --dataset data/study --steps 2 --no-progress --out /tmp/warm_loop_$$
-            else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study; fi ;;
+            if [ "$PHASE" = warm ]; then run train_loop_sim 200 python3 -m jaxact.train --preset sim --dataset data/study ${TRAIN_LOOP_ARGS:---batch-size 512 --precision bf16} --steps 2 --no-progress --out /tmp/warm_loop_$$
+            else run train_loop_sim 240 python3 benchmarks/train_loop.py --steps 200 --log-every 20 --step-reps 50 --json "$D/train_loop_sim.json" -- --preset sim --dataset data/study ${TRAIN_LOOP_ARGS:---batch-size 512 --precision bf16}; fi ;;
   # Issue 13: policy-in-the-loop rollouts (random weights of the preset's architecture, 64^2
   # cameras through the training path, arm-shelf contacts on); env-only and render-only beside.
   rollout_sim)   run rollout_sim 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10 sim:chunk:10@bf16 --steps ${ROLLOUT_STEPS:-100} --baselines --json "$D/rollout_sim.json" ;;
