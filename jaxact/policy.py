@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxact import execution, transforms
-from jaxact.checkpoint import check_schema
+from jaxact.checkpoint import check_schema, is_weights_file
 from jaxact.models.act import ACT, ACTConfig
 from jaxact.spec import RobotSpec
 
@@ -217,7 +217,7 @@ class Policy:
 def _resolve(path: Path, step: int | None) -> tuple[Path, int | None]:
     """(run directory, step) from a run dir, its checkpoints/ dir or a checkpoints/<step> dir."""
     path = path.absolute()
-    if path.is_file():  # a weights file: itself, its step in its metadata
+    if is_weights_file(path):  # itself, its step in its metadata
         return path, step
     if path.name.isdigit() and path.parent.name == "checkpoints":
         if step is not None and step != int(path.name):
