@@ -584,46 +584,66 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     compile_t0 = time.perf_counter()
     status, exit_code = "done", 0
     window_t, window_n = time.perf_counter(), 0
-    step = start
+    nonfinite_at = None
+    # A step's metrics are read one step late: reading them waits for the step to finish, and
+    # doing that before the next step is dispatched would leave the device idle while the host
+    # prepares it. Steps whose state may be saved (checkpoints, the end, SIGTERM) and the
+    # first (its time is the compilation's) are read at once, as are validation steps (the
+    # validation sees that step's state), so a saved state always follows steps read finite.
+    unread = None
     try:
         for step, batch in pipe.iterate(start, cfg.steps):
             batch = {k: batch[k] for k in MODEL_KEYS if k in batch} | (
                 {"features": cache.gather(batch)} if cache is not None else {})
             lr = np.float32(schedule(step))
             state, metrics = step_fn(state, feed(batch), base_rng, lr)
-            m = jax.device_get(metrics)
-            if bar is None:
-                log(f"jaxact.train: compiled and ran the first step in "
-                    f"{time.perf_counter() - compile_t0:.1f} s")
-                bar = tqdm(total=cfg.steps, initial=step + 1, desc="train", unit="step",
-                           disable=not (cfg.progress and primary), dynamic_ncols=True)
-                window_t = time.perf_counter()  # throughput excludes the compilation
-            else:
-                bar.update(1)
-                window_n += 1
-            if not bool(m["finite"]):
-                status, exit_code = "nonfinite", EXIT_NONFINITE
-                where = (f"step {last_ckpt} in {ckpt.step_dir(last_ckpt)}" if last_ckpt
-                         else "none (no checkpoint was written yet)")
-                log(f"\njaxact.train: non-finite loss at step {step} (loss={float(m['loss'])}, "
-                    f"grad_norm={float(m['grad_norm'])}); training stopped. "
-                    f"The last good checkpoint is {where}.")
-                break
             done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
-                dt = time.perf_counter() - window_t
-                scalars = {k: float(m[k]) for k in ("loss", "l1", "kl", "grad_norm", "lr")}
-                scalars["samples_per_s"] = window_n * cfg.batch_size / max(dt, 1e-9)
-                if val_fn is not None and done % cfg.val_every == 0:
-                    scalars["val/l1"] = _validate(val_fn, val_pipe, state, feed, done)
-                writer.write(done, scalars)  # steps completed, as the checkpoint numbers them
-                bar.set_postfix(loss=f"{scalars['loss']:.4f}")
-                window_t, window_n = time.perf_counter(), 0
-            if done % cfg.ckpt_every == 0 or done == cfg.steps or stop["sigterm"]:
+            sigterm = stop["sigterm"]  # read once: the handler may set it at any time
+            saves = done % cfg.ckpt_every == 0 or done == cfg.steps or sigterm
+            validates = val_fn is not None and done % cfg.val_every == 0
+            to_read = [unread] if unread is not None else []
+            unread = (step, metrics)
+            if saves or validates or bar is None:
+                to_read.append(unread)
+                unread = None
+            for read_step, read_metrics in to_read:
+                m = jax.device_get(read_metrics)
+                if bar is None:
+                    log(f"jaxact.train: compiled and ran the first step in "
+                        f"{time.perf_counter() - compile_t0:.1f} s")
+                    bar = tqdm(total=cfg.steps, initial=read_step + 1, desc="train",
+                               unit="step", disable=not (cfg.progress and primary),
+                               dynamic_ncols=True)
+                    window_t = time.perf_counter()  # throughput excludes the compilation
+                else:
+                    bar.update(1)
+                    window_n += 1
+                if not bool(m["finite"]):
+                    nonfinite_at = read_step
+                    where = (f"step {last_ckpt} in {ckpt.step_dir(last_ckpt)}" if last_ckpt
+                             else "none (no checkpoint was written yet)")
+                    log(f"\njaxact.train: non-finite loss at step {read_step} "
+                        f"(loss={float(m['loss'])}, grad_norm={float(m['grad_norm'])}); training "
+                        f"stopped. The last good checkpoint is {where}.")
+                    break
+                read_done = read_step + 1
+                if read_done % cfg.log_every == 0 or read_done == cfg.steps:
+                    dt = time.perf_counter() - window_t
+                    scalars = {k: float(m[k]) for k in ("loss", "l1", "kl", "grad_norm", "lr")}
+                    scalars["samples_per_s"] = window_n * cfg.batch_size / max(dt, 1e-9)
+                    if val_fn is not None and read_done % cfg.val_every == 0:
+                        scalars["val/l1"] = _validate(val_fn, val_pipe, state, feed, read_done)
+                    writer.write(read_done, scalars)  # steps completed, as checkpoints count
+                    bar.set_postfix(loss=f"{scalars['loss']:.4f}")
+                    window_t, window_n = time.perf_counter(), 0
+            if nonfinite_at is not None:
+                status, exit_code = "nonfinite", EXIT_NONFINITE
+                break
+            if saves:
                 ckpt.save(done, state, meta)
                 last_ckpt = done
                 window_t = time.perf_counter()  # throughput excludes checkpoint writes
-            if stop["sigterm"]:
+            if sigterm:
                 status, exit_code = "sigterm", EXIT_SIGTERM
                 log(f"\njaxact.train: SIGTERM — saved {ckpt.step_dir(done)}; continue with "
                     f"--resume --out {out}")
@@ -635,7 +655,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         ckpt.close()
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
-    end = int(jax.device_get(state["step"]))
+    # (after a non-finite step the next one may have run: the run ends at the bad step)
+    end = nonfinite_at + 1 if nonfinite_at is not None else int(jax.device_get(state["step"]))
     if status == "done":
         log(f"jaxact.train: trained steps {start}..{end} -> {out}\n"
             f"  checkpoints: {ckpt.directory} (latest step {last_ckpt})\n"
