@@ -86,9 +86,11 @@ item() {  # one benchmark entry; D is its output folder
   # command buffers off so every kernel names its HLO op (a different compile: its timing is
   # not the figure). t15_micro: attention and dropout paths alone.
   # The study's step at 64^2 against its global batch (the pilot's samples/s lever).
-  t15_batch_sim) local a=(--config sim --precision bf16 --image 64 --batch-sizes ${T15_BATCHES:-128 256 512} --steps 20 --warmup 3 --no-cache $PEAKS --json "$D/t15_batch_sim.json")
+  t15_batch_sim|t15_batch_s16)  # the sim preset's ResNet18, or its stride-16 variant
+            local v=sim-resnet18; [ "$w" = t15_batch_s16 ] && v=sim-s16
+            local a=(--config sim --variant $v --precision bf16 --image 64 --batch-sizes ${T15_BATCHES:-128 256 512} --steps 20 --warmup 3 --no-cache $PEAKS --json "$D/$w.json")
             [ "$PHASE" = warm ] && a+=(--compile-only)
-            run t15_batch_sim 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
+            run $w 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
   t15_micro) [ "$PHASE" = warm ] || run t15_micro 90 python3 benchmarks/speed_paths_micro.py --json "$D/t15_micro.json" ;;
   t15_*)    local spec=${w#t15_} prof= xla=
             [ "${spec#prof_}" != "$spec" ] && { prof=1; spec=${spec#prof_}; xla=--xla_gpu_enable_command_buffer=; }

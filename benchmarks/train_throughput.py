@@ -83,6 +83,9 @@ def variants(quick: bool, which: str):
         ]
     if which in ("all", "sim"):
         out.append(("sim-resnet18", preset("sim", batch_size=128), 3, (96, 96)))
+        # the max-pool-free ResNet18 (output stride 16): what its finer grid costs per step
+        out.append(("sim-s16-resnet18", preset("sim", batch_size=128, backbone="resnet18_s16"),
+                    3, (96, 96)))
     return out
 
 

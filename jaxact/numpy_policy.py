@@ -569,10 +569,14 @@ def _basic_block(w: Weights, prefix: str, x: np.ndarray, stride: int) -> np.ndar
     return relu(h, out=h)
 
 
-def resnet18(w: Weights, x: np.ndarray, prefix: str = "backbone") -> np.ndarray:
+def resnet18(w: Weights, x: np.ndarray, prefix: str = "backbone",
+             max_pool: bool = True) -> np.ndarray:
+    """`max_pool=False` is `resnet18_s16` (output stride 16): the same weights."""
     x = conv2d(w, f"{prefix}/stem", x, stride=2, padding=3, bias=False)
     x = group_norm(w, f"{prefix}/stem_norm", x, RESNET_GROUPS)
-    x = max_pool_same(relu(x, out=x), 3, 2, w, f"{prefix}/max_pool")
+    relu(x, out=x)
+    if max_pool:
+        x = max_pool_same(x, 3, 2, w, f"{prefix}/max_pool")
     for stage in range(len(RESNET_STAGES)):
         for block in range(2):
             stride = 2 if stage > 0 and block == 0 else 1
@@ -622,12 +626,13 @@ def backbone_features(w: Weights, backbone: str, images_uint8: np.ndarray) -> np
     x = transforms.imagenet_normalize(images_uint8.reshape(b * n, *images_uint8.shape[2:]), np)
     if backbone == "small_cnn":
         f = small_cnn(w, x)
-    elif backbone == "resnet18":
-        f = resnet18(w, x)
+    elif backbone in ("resnet18", "resnet18_s16"):
+        f = resnet18(w, x, max_pool=backbone == "resnet18")
     elif backbone == "vit_s14":
         f = dinov2(w, x, positions=w.get(VIT_POSITIONS_KEY))
     else:
-        raise ValueError(f"unknown backbone {backbone!r}: expected small_cnn, resnet18 or vit_s14")
+        raise ValueError(f"unknown backbone {backbone!r}: expected small_cnn, resnet18, "
+                         f"resnet18_s16 or vit_s14")
     return f.reshape(b, n, *f.shape[1:])
 
 

@@ -19,6 +19,20 @@ def _shape(module, hw, n=2):
 def test_resnet18_and_small_cnn_shapes(hw):
     assert _shape(B.ResNet18(), hw) == (2, hw // 32, hw // 32, 512)
     assert _shape(B.SmallCNN(), hw) == (2, hw // 8, hw // 8, 128)
+    assert _shape(B.make_backbone("resnet18_s16"), hw) == (2, hw // 16, hw // 16, 512)
+
+
+def test_resnet18_s16_takes_resnet18_weights_and_keeps_twice_the_grid():
+    """The same parameter tree (a resnet18 checkpoint's weights fit it); at 64x64 a 4x4 grid
+    where ResNet18 gives 2x2. Its numerics are pinned by the numpy policy's parity test."""
+    rng = jax.random.key(0, impl="rbg")
+    x = jnp.zeros((1, 64, 64, 3))
+    full, s16 = B.make_backbone("resnet18"), B.make_backbone("resnet18_s16")
+    variables = jax.eval_shape(full.init, rng, x)
+    shapes = lambda tree: jax.tree_util.tree_map(lambda v: v.shape, tree)  # noqa: E731
+    assert shapes(jax.eval_shape(s16.init, rng, x)) == shapes(variables)
+    assert jax.eval_shape(s16.apply, variables, x).shape == (1, 4, 4, 512)
+    assert jax.eval_shape(full.apply, variables, x).shape == (1, 2, 2, 512)
 
 
 @pytest.mark.parametrize("hw", [28, 224])

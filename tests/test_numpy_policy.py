@@ -25,6 +25,9 @@ CONFIGS = {
                             latent=4, chunk=5, backbone="small_cnn", dropout=0.0), (30, 34)),
     "resnet18": (ACTConfig(hidden=64, ff=128, heads=4, enc_layers=1, dec_layers=2, cvae_layers=1,
                            latent=8, chunk=6, backbone="resnet18", dropout=0.0), (36, 44)),
+    "resnet18_s16": (ACTConfig(hidden=32, ff=64, heads=4, enc_layers=1, dec_layers=1,
+                               cvae_layers=1, latent=4, chunk=3, backbone="resnet18_s16",
+                               dropout=0.0), (34, 30)),
     "vit_s14": (ACTConfig(hidden=32, ff=64, heads=4, enc_layers=1, dec_layers=2, cvae_layers=1,
                           latent=8, chunk=4, backbone="vit_s14", dropout=0.0), (42, 28)),
 }

@@ -5,6 +5,10 @@
   BatchNorm: it has no batch statistics, so a data-parallel step is independent of how the batch
   is split over devices (the 8-device run matches the 1-device one) and there is no mutable
   state to carry through training, checkpoints and export.
+- `ResNet18` without the stem's max-pool (`resnet18_s16`): the same weights, output stride 16
+  instead of 32. At 64x64 a camera gives 4x4 feature cells instead of 2x2 (each cell ~16 px
+  instead of ~32, ~18 cm of the shelf at 0.6 m): finer tokens for the transformer to read where
+  things are, at ~4x the backbone's FLOPs after the stem.
 - `DinoV2`: ViT-S/14 with the DINOv2-small architecture (patch 14, dim 384, 12 layers, 6 heads,
   LayerScale, no registers). Parameter names mirror the HF `facebook/dinov2-small` layout so
   `load_dinov2_safetensors` is a table lookup; positions are interpolated to the image's patch
@@ -26,7 +30,7 @@ import numpy as np
 from jaxact.models.layers import Attention
 
 from jaxact.transforms import IMAGENET_MEAN, IMAGENET_STD, imagenet_normalize  # noqa: E402,F401
-BACKBONES = ("small_cnn", "resnet18", "vit_s14")
+BACKBONES = ("small_cnn", "resnet18", "resnet18_s16", "vit_s14")
 
 
 class SmallCNN(nn.Module):
@@ -64,12 +68,14 @@ class BasicBlock(nn.Module):
 
 class ResNet18(nn.Module):
     dtype: Any = jnp.float32
+    max_pool: bool = True  # False: output stride 16 (`resnet18_s16`)
 
     @nn.compact
     def __call__(self, x):
         x = nn.Conv(64, (7, 7), (2, 2), padding=3, use_bias=False, dtype=self.dtype, name="stem")(x)
         x = nn.relu(nn.GroupNorm(num_groups=32, dtype=self.dtype, name="stem_norm")(x))
-        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="SAME")
+        if self.max_pool:
+            x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="SAME")
         for stage, width in enumerate((64, 128, 256, 512)):
             for block in range(2):
                 stride = 2 if stage > 0 and block == 0 else 1
@@ -195,6 +201,8 @@ def make_backbone(name: str, dtype=jnp.float32) -> nn.Module:
         return SmallCNN(dtype=dtype)
     if name == "resnet18":
         return ResNet18(dtype=dtype)
+    if name == "resnet18_s16":
+        return ResNet18(dtype=dtype, max_pool=False)
     if name == "vit_s14":
         return DinoV2(dtype=dtype)
     raise ValueError(f"unknown backbone {name!r}: expected one of {list(BACKBONES)}")
