@@ -468,13 +468,28 @@ def test_render_size_draws_a_state_dataset_at_another_size(train_dataset, tmp_pa
     """--render-size: a dataset that keeps simulator state is drawn at N x N (the frames the
     cameras would have seen at that size, not a resampling of the recorded size), and the
     pipeline's metadata, which the checkpoint and the rollouts' cameras take, says N."""
-    from sims import collect
+    import sims
+    from sims import collect, layouts
 
     from jaxact.train import open_data
 
-    # The shapes of tests/test_collect.py / test_rollout.py: their compiled expert is reused.
-    kept, _ = collect.collect_episodes(1, ("A", "B"), seed=5, batch=4, image_size=0,
-                                       progress=False)
+    # Two short episodes of real scenes, posed in numpy (no expert rollout to compile): the
+    # home pose with the carriage sliding 5 cm and the bottle where its layout puts it.
+    env = sims.make("bottle_recovery", image_size=None)
+    rng = np.random.default_rng(5)
+    kept = []
+    for i, environment in enumerate(("A", "B")):
+        lay = jax.device_get(layouts.sample(jax.random.key(i), "id", environment))
+        T = 12
+        qpos = np.tile(env._home, (T, 1))
+        qpos[:, env.facts.rail_qpos] = np.asarray(lay.rail_start) + np.linspace(0, 0.05, T)[:, None]
+        qpos[:, env.bottle_qpos_id:env.bottle_qpos_id + 3] = lay.bottle_pos
+        joints = qpos[:, env.qpos_ids]
+        kept.append({"state": joints, "action": np.roll(joints, -1, 0),
+                     "ft": rng.standard_normal((T, 6)).astype(np.float32),
+                     "sim": {"qpos": qpos},
+                     "sim_episode": {"layout_" + f: np.asarray(getattr(lay, f))
+                                     for f in collect.LAYOUT_FIELDS}})
     path = tmp_path / "state16"
     jd.write_dataset(path, kept, GHOST, source=collect.SOURCE, render_shape=(16, 16),
                      extra_meta={"renderer": collect.RENDERER_NAME})
@@ -491,6 +506,7 @@ def test_render_size_draws_a_state_dataset_at_another_size(train_dataset, tmp_pa
     sim = {"qpos": ep["sim"]["qpos"][t:t + 1],
            **{k: v[None] for k, v in ep["sim_episode"].items() if k.startswith("layout_")}}
     want = np.asarray(collect.render_fn(24, GHOST.cameras)(sim))[0].astype(int)
+    assert want.std() > 10  # a drawn scene, not an empty frame
     # One frame alone against one of a batch of 4 on device: XLA may round a shading term
     # differently (seen: a few channels off by 1), never more.
     diff = np.abs(b["images"][0].astype(int) - want)
