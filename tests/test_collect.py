@@ -69,6 +69,42 @@ def test_same_seed_gives_identical_bytes(two_runs):
     assert da == db
 
 
+@pytest.mark.slow
+def test_sigkill_during_sims_collect_keeps_the_previous_dataset_and_a_rerun_completes(
+        two_runs, tmp_path):
+    """`python -m sims.collect --overwrite` over an existing dataset, killed once it is
+    compiling (after 4 s of CPU: imports done): the old dataset is untouched and valid, nothing
+    is left beside it; a rerun (in this process, whose expert rollout `two_runs` compiled)
+    writes over it the same bytes as an undisturbed collection."""
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    from test_faults import cpu_seconds, episodes_for
+
+    out = tmp_path / "sim"
+    jd.write_dataset(out, episodes_for(0), GHOST)
+    before = digest(out)
+    p = subprocess.Popen([sys.executable, "-m", "sims.collect", "--out", str(out), "--overwrite",
+                          "--episodes", "1", "--batch", "1", "--image-size", "0", "--seed", "5",
+                          "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         cwd=Path(__file__).resolve().parents[1])
+    try:
+        deadline = time.time() + 120
+        while cpu_seconds(p.pid) < 4.0 and p.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+        assert p.poll() is None, p.stderr.read()
+    finally:
+        p.kill()
+        p.wait()
+    assert digest(out) == before and sorted(q.name for q in tmp_path.iterdir()) == ["sim"]
+    jd.validate_dataset(out)
+    collect.collect(out, overwrite=True, **KW)
+    assert digest(out) == digest(two_runs[0])
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["sim"]
+
+
 def test_stored_images_match_a_fresh_render_of_the_stored_state(two_runs):
     ds = jd.open_dataset(two_runs[0])
     ep = ds.episode(0)

@@ -235,38 +235,8 @@ def test_sigkill_during_an_overwrite_leaves_the_old_or_the_new_dataset(tmp_path,
 # ====================================================================== SIGKILL: sims.collect
 
 
-@pytest.mark.slow
-def test_sigkill_during_sims_collect_keeps_the_previous_dataset_and_a_rerun_completes(tmp_path):
-    """`python -m sims.collect --overwrite` over an existing dataset, killed once it is
-    compiling (after 4 s of CPU: imports done): the old dataset is untouched and valid, nothing
-    is left beside it; a rerun writes the new one."""
-    out = tmp_path / "sim"
-    jd.write_dataset(out, episodes_for(0), GHOST)
-    before = digest(out)
-    p = subprocess.Popen([sys.executable, "-m", "sims.collect", "--out", str(out), "--overwrite",
-                          "--episodes", "1", "--batch", "1", "--image-size", "0", "--seed", "5",
-                          "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         cwd=ROOT)
-    try:
-        deadline = time.time() + 120
-        while cpu_seconds(p.pid) < 4.0 and p.poll() is None and time.time() < deadline:
-            time.sleep(0.1)
-        assert p.poll() is None, p.stderr.read()
-    finally:
-        p.kill()
-        p.wait()
-    assert digest(out) == before and sorted(q.name for q in tmp_path.iterdir()) == ["sim"]
-    jd.validate_dataset(out)
-    # The rerun (in-process: the compiled rollout of tests/test_collect.py's runs is reused when
-    # the suite runs together) completes the dataset over the old one.
-    from sims import collect
-
-    from test_collect import KW
-
-    collect.collect(out, overwrite=True, **KW)
-    ds = jd.validate_dataset(out)
-    assert ds.num_episodes == KW["episodes"] and ds.meta["source"] == "sims.collect"
-    assert sorted(q.name for q in tmp_path.iterdir()) == ["sim"]
+# test_collect.py holds the SIGKILL of `python -m sims.collect` (its rerun reuses that file's
+# compiled expert rollout).
 
 
 # ================================================================================= full disk
