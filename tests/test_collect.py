@@ -1,6 +1,10 @@
 """sims.collect on real MJX (CPU): a tiny dataset the jaxact.datasets validator accepts,
 byte-identical for the same seed, with the recorded arrays matching the simulator's own."""
 
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -76,11 +80,6 @@ def test_sigkill_during_sims_collect_keeps_the_previous_dataset_and_a_rerun_comp
     compiling (after 4 s of CPU: imports done): the old dataset is untouched and valid, nothing
     is left beside it; a rerun (in this process, whose expert rollout `two_runs` compiled)
     writes over it the same bytes as an undisturbed collection."""
-    import subprocess
-    import sys
-    import time
-    from pathlib import Path
-
     from test_faults import cpu_seconds, episodes_for
 
     out = tmp_path / "sim"

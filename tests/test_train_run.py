@@ -18,6 +18,7 @@ from pathlib import Path
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -473,17 +474,19 @@ def test_render_size_draws_a_state_dataset_at_another_size(train_dataset, tmp_pa
 
     from jaxact.train import open_data
 
-    # Two short episodes of real scenes, posed in numpy (no expert rollout to compile): the
-    # home pose with the carriage sliding 5 cm and the bottle where its layout puts it.
+    # Two short episodes of real scenes without an expert rollout to compile: the env's own
+    # reset pose of each layout, then the carriage sliding 5 cm along X.
     env = sims.make("bottle_recovery", image_size=None)
     rng = np.random.default_rng(5)
+    lays = [layouts.sample(jax.random.key(i), "id", e) for i, e in enumerate(("A", "B"))]
+    batched = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *lays)
+    starts = jax.device_get(jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(9), 2),
+                                                         batched).data.qpos)
+    T = 12
     kept = []
-    for i, environment in enumerate(("A", "B")):
-        lay = jax.device_get(layouts.sample(jax.random.key(i), "id", environment))
-        T = 12
-        qpos = np.tile(env._home, (T, 1))
-        qpos[:, env.facts.rail_qpos] = np.asarray(lay.rail_start) + np.linspace(0, 0.05, T)[:, None]
-        qpos[:, env.bottle_qpos_id:env.bottle_qpos_id + 3] = lay.bottle_pos
+    for lay, start in zip(jax.device_get(lays), starts):
+        qpos = np.tile(start, (T, 1))
+        qpos[:, env.facts.rail_qpos[0]] += np.linspace(0, 0.05, T, dtype=np.float32)
         joints = qpos[:, env.qpos_ids]
         kept.append({"state": joints, "action": np.roll(joints, -1, 0),
                      "ft": rng.standard_normal((T, 6)).astype(np.float32),
