@@ -32,6 +32,8 @@ import jaxact  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from jaxact.config import PRECISIONS, PRESETS, preset as make_preset  # noqa: E402
+from jaxact.execution import ExecMode  # noqa: E402
 
 IMAGE = 64
 
@@ -42,7 +44,6 @@ def make_policy(preset: str, exec_mode: str, precision: str | None = None,
     import jaxact.datasets as jd
     from jaxact import policy as policy_lib
     from jaxact.checkpoint import CHECKPOINT_SCHEMA
-    from jaxact.config import preset as make_preset
     from jaxact.datasets.synthetic import make_episodes
     from jaxact.models.act import init_params
     from jaxact.spec import GHOST
@@ -179,6 +180,18 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
+    for c in a.configs:  # PRESET:EXEC[@PRECISION], checked before anything compiles
+        spec, at, own_precision = c.partition("@")
+        preset, colon, _ = spec.partition(":")
+        if not colon or preset not in PRESETS or (at and own_precision not in PRECISIONS):
+            p.error(f"--configs {c}: expected PRESET:EXEC[@PRECISION] with PRESET one of "
+                    f"{list(PRESETS)} and PRECISION one of {list(PRECISIONS)}")
+        try:
+            ExecMode.parse(spec.split(":", 1)[1], make_preset(preset).chunk)
+        except ValueError as e:
+            p.error(f"--configs {c}: {e}")
+    if a.precision is not None and a.precision not in PRECISIONS:
+        p.error(f"--precision {a.precision}: expected one of {list(PRECISIONS)}")
     if a.quick:
         a.worlds, a.steps, a.configs, a.baselines = [8], 10, ["quickstart:chunk:5"], True
     env = sims.make("bottle_recovery", image_size=None)
