@@ -2,7 +2,7 @@
 the same layouts, Tables I/II with intervals, from self-contained stages.
 
     python benchmarks/paper_study.py stage --encoding eps --seed 0 --dataset data/study \
-        --out runs/paper_study --steps 16000 --eval-at 4000 8000 12000      # one GPU job
+        --out runs/paper_study --steps 20000 --eval-at 5000 10000 15000     # one GPU job
     python benchmarks/paper_study.py run --encodings abs,eps,chunk,statefree --seeds 3 \
         --episodes 2000 --out runs/paper_study                               # the whole study
     python benchmarks/paper_study.py report --out runs/paper_study
@@ -27,12 +27,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,11 +53,20 @@ DEADLINE_MARGIN_S = 15.0
 
 
 def _log(msg: str) -> None:
-    print(f"[paper_study {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+    tag = getattr(_WORKER, "tag", "")  # which stage speaks, when several run at once
+    print(f"[paper_study {time.strftime('%H:%M:%S')}{tag}] {msg}", flush=True)
+
+
+# The accelerator a `run --devices` worker thread's stage runs on (its subprocesses inherit it
+# as CUDA_VISIBLE_DEVICES); unset: the process's own.
+_WORKER = threading.local()
 
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
+    device = getattr(_WORKER, "device", None)
+    if device is not None:
+        env["CUDA_VISIBLE_DEVICES"] = device
     env.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".jax_cache"))
     env.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
     # Trainer and evaluator share one accelerator: allocate on demand, not 75% each.
@@ -92,7 +103,11 @@ def _train_cmd(a, train_dir: Path) -> list[str]:
         cmd += ["--warmup", str(warm), "--decay-steps", str(max(1, a.steps - warm))]
     if a.batch_size:
         cmd += ["--batch-size", str(a.batch_size)]
-    cmd += a.train_arg
+    if a.lr:
+        cmd += [f"--lr={a.lr:g}"]
+    if a.lr_end:
+        cmd += [f"--lr-end={a.lr_end:g}"]
+    cmd += a.train_arg  # last: a --train-arg overrides any flag above
     if _done_steps(train_dir):
         cmd.append("--resume")  # a stage cut short goes on from its last checkpoint
     return cmd
@@ -575,38 +590,85 @@ def run_all(a) -> int:
     _log(f"{len(jobs)} stages ({len(encodings)} encodings x {a.seeds} seeds"
          + (f" + eps with s0 noise {a.s0_noise_ablation} m x {a.seeds} seeds"
             if a.s0_noise_ablation else "") + "), one GPU job each")
-    failed = []
-    for enc, seed, variant, extra in jobs:
-        sa = argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed, "variant": variant,
-                                   "train_arg": [*a.train_arg, *extra]})
-        if stage(sa) != 0:
-            failed.append(f"{arm_name(enc, variant)}_s{seed}")
+    stages = [(f"{arm_name(enc, variant)}_s{seed}",
+               argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed, "variant": variant,
+                                     "train_arg": [*a.train_arg, *extra]}))
+              for enc, seed, variant, extra in jobs]
+    devices = _parse_devices(a.devices)
+    failed = run_stages(stages, devices) if devices else [
+        name for name, sa in stages if stage(sa) != 0]
     if failed:
         _log(f"unfinished stages: {failed}; rerun the same command to resume them")
     report(argparse.Namespace(out=a.out, exec=None))
     return 1 if failed else 0
 
 
+def _parse_devices(text: str) -> list[str]:
+    devices = [d.strip() for d in (text or "").split(",") if d.strip()]
+    bad = [d for d in devices if not d.isdigit()]
+    if bad:
+        raise ValueError(f"--devices {text!r}: expected accelerator indices like 0,1,2,3 "
+                         f"(repeat one, 0,0, to run two stages on it at once), got {bad}")
+    return devices
+
+
+def run_stages(stages: list[tuple[str, argparse.Namespace]], devices: list[str],
+               run_stage=None) -> list[str]:
+    """Run `stages` (name, stage args) at once, one per entry of `devices` (an accelerator
+    index, each stage's subprocesses seeing only it), starting the next stage on whichever
+    slot frees first, in the order given. The names of the stages that did not finish."""
+    run_stage = run_stage or stage
+    free: queue.Queue[str] = queue.Queue()
+    for d in devices:
+        free.put(d)
+    failed, lock = [], threading.Lock()
+
+    def one(name: str, sa: argparse.Namespace) -> None:
+        device = free.get()
+        _WORKER.device, _WORKER.tag = device, f" {name}@{device}"
+        try:
+            ok = run_stage(sa) == 0
+        except Exception as e:  # noqa: BLE001  (one stage's error must not stop the others)
+            _log(f"stage failed: {e}")
+            ok = False
+        finally:
+            _WORKER.device, _WORKER.tag = None, ""
+            free.put(device)
+        if not ok:
+            with lock:
+                failed.append(name)
+
+    with ThreadPoolExecutor(max_workers=len(devices)) as pool:
+        for f in [pool.submit(one, name, sa) for name, sa in stages]:
+            f.result()
+    return [name for name, _ in stages if name in failed]
+
+
 def _add_stage_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", default="data/study", help="the native dataset to train on")
     p.add_argument("--out", default="runs/paper_study")
     p.add_argument("--preset", default="sim")
-    p.add_argument("--steps", type=int, default=16000)
+    # The pilot's recipe (benchmarks/RESULTS.md, issue 17): batch 512, cosine 2e-4 -> 2e-5 after
+    # a 1000-step warm-up, bf16, whole chunks (chunk:50 beat chunk:10 on its own layouts).
+    p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--ckpt-every", type=int, default=4000)
     p.add_argument("--log-every", type=int, default=200)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--precision", default="bf16")
-    p.add_argument("--batch-size", type=int, default=0, help="0: the preset's")
+    p.add_argument("--batch-size", type=int, default=512, help="0: the preset's")
+    p.add_argument("--lr", type=float, default=2e-4, help="peak learning rate (0: the preset's)")
+    p.add_argument("--lr-end", type=float, default=2e-5,
+                   help="learning rate at the end of the cosine decay (0: the preset's)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--decay-to-end", action=argparse.BooleanOptionalAction, default=True,
                    help="cosine decay over this job's steps (default on)")
     p.add_argument("--eval-at", type=int, nargs="*", default=[],
                    help="probe these checkpoint steps on ID layouts while training runs")
     p.add_argument("--probe-episodes", type=int, default=256)
-    p.add_argument("--probe-exec", default="chunk:10")
+    p.add_argument("--probe-exec", default="chunk:50")
     p.add_argument("--episodes", type=int, default=2000, help="final evaluation, per split")
     p.add_argument("--final-split", default="all", choices=("id", "ood", "all"))
-    p.add_argument("--final-exec", nargs="*", default=["chunk:10"],
+    p.add_argument("--final-exec", nargs="*", default=["chunk:50"],
                    help="execution modes of the final evaluation, the first one also for the fit "
                         "probe and the export (none: train only, e.g. a call whose weights "
                         "continue elsewhere)")
@@ -662,6 +724,10 @@ def main(argv=None) -> int:
     pa.add_argument("--s0-noise-ablation", type=float, nargs="*", default=[],
                     help="also train eps with this s0 noise (m; jaxact.train --s0-noise) for "
                          "every seed: the ablation arm(s) eps+s0noiseV")
+    pa.add_argument("--devices", default="",
+                    help="run stages at once, one per listed accelerator (CUDA_VISIBLE_DEVICES "
+                         "of its subprocesses): 0,1,...,7 on an 8-GPU host; a repeated index "
+                         "shares that accelerator (default: one stage after another)")
     _add_stage_flags(pa)
     pa.set_defaults(func=run_all)
     pr = sub.add_parser("report", help="Tables I/II, plots and report.md from finished stages")

@@ -1,8 +1,13 @@
 """benchmarks/paper_study.py's report on synthetic stage results: pooling over seeds against
 a direct computation, the ablation arm beside the encodings, the paper's figures beside ours."""
 
+import argparse
 import json
+import os
+import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -94,3 +99,47 @@ def test_an_evaluation_past_the_deadline_is_stopped_and_its_code_kept_otherwise(
     pid = int((tmp_path / "cut.log").read_text().split()[0])
     with pytest.raises(ProcessLookupError):  # killed and reaped: no such process any more
         os.kill(pid, 0)
+
+
+def test_run_stages_spreads_stages_over_devices_and_keeps_going_past_a_failure():
+    """`run --devices 0,1`: two stages at a time, each stage's subprocesses see only its own
+    accelerator, a failing or raising stage is reported and does not stop the others."""
+    running, peak, seen, lock = set(), [0], {}, threading.Lock()
+
+    def fake_stage(sa):  # the scheduler's contract with a stage: args in, 0 when it finished
+        with lock:
+            running.add(sa.name)
+            peak[0] = max(peak[0], len(running))
+        out = subprocess.run([sys.executable, "-c",
+                              "import os; print(os.environ['CUDA_VISIBLE_DEVICES'])"],
+                             env=ps._env(), capture_output=True, text=True, check=True)
+        time.sleep(0.3)
+        with lock:
+            running.discard(sa.name)
+            seen[sa.name] = out.stdout.strip()
+        if sa.name == "raises":
+            raise RuntimeError("boom")
+        return 1 if sa.name == "fails" else 0
+
+    names = ["a", "fails", "b", "raises", "c"]
+    stages = [(n, argparse.Namespace(name=n)) for n in names]
+    failed = ps.run_stages(stages, ["0", "1"], run_stage=fake_stage)
+    assert failed == ["fails", "raises"]  # in the order given
+    assert sorted(seen) == sorted(names) and set(seen.values()) == {"0", "1"}
+    assert peak[0] == 2
+    # the calling thread's own subprocesses are left as they were
+    assert ps._env().get("CUDA_VISIBLE_DEVICES") == os.environ.get("CUDA_VISIBLE_DEVICES")
+
+
+def test_devices_flag_is_checked_and_the_pilot_recipe_reaches_the_trainer(tmp_path):
+    with pytest.raises(ValueError, match="--devices"):
+        ps._parse_devices("0,gpu1")
+    assert ps._parse_devices("0, 0,3") == ["0", "0", "3"]
+    p = argparse.ArgumentParser()
+    ps._add_stage_flags(p)
+    a = p.parse_args(["--train-arg=--lr=1e-4"])
+    a.encoding, a.seed = "eps", 0
+    cmd = ps._train_cmd(a, tmp_path / "train")
+    assert cmd[cmd.index("--batch-size") + 1] == "512" and "--lr-end=2e-05" in cmd
+    assert cmd.index("--lr=0.0002") < cmd.index("--lr=1e-4")  # --train-arg comes last: it wins
+    assert a.final_exec == ["chunk:50"] and a.steps == 20000
