@@ -330,6 +330,16 @@ def load_weights(path: str | Path):
     naming the file and what was wrong when it is not one."""
     path = Path(path)
     try:
+        with open(path, "rb") as f:
+            magic = f.read(4)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as e:  # a directory, no permission, ...
+        raise ValueError(f"{path}: cannot read a weights file from it ({e.strerror})") from None
+    if magic != b"PK\x03\x04":  # np.load would call any other file pickled data
+        raise ValueError(f"{path}: not a jaxact weights file (not an npz archive: it begins "
+                         f"{magic!r}, a zip's b'PK\\x03\\x04' expected)")
+    try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001 — any failure to read means "not a weights file"

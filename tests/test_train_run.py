@@ -460,6 +460,13 @@ def test_weights_file_bad_input(grown, tmp_path, capsys):
     np.savez(other, x=np.zeros(3))
     with pytest.raises(ValueError, match=r"other.npz: not a jaxact weights file"):
         load_weights(other)
+    text = tmp_path / "notes.npz"  # not a zip: numpy alone would call it pickled data
+    text.write_text("step 20000 weights")
+    with pytest.raises(ValueError, match=r"notes.npz: not a jaxact weights file \(not an npz "
+                                         r"archive: it begins b'step'"):
+        load_weights(text)
+    with pytest.raises(ValueError, match=r"gone.npz: no such file"):
+        load_weights(tmp_path / "gone.npz")
     with pytest.raises(ValueError, match=r"--init-from .*other.npz: not a jaxact weights file"):
         run(dataclasses.replace(cfg, out=str(tmp_path / "x"), steps=1, init_from=str(other)))
     assert not (tmp_path / "x").exists()
