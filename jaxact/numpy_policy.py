@@ -624,16 +624,22 @@ def backbone_features(w: Weights, backbone: str, images_uint8: np.ndarray) -> np
     in one batched pass. `w` as `prepare` returns it (the ViT reads its fused layouts)."""
     b, n = images_uint8.shape[:2]
     x = transforms.imagenet_normalize(images_uint8.reshape(b * n, *images_uint8.shape[2:]), np)
-    if backbone == "small_cnn":
-        f = small_cnn(w, x)
-    elif backbone in ("resnet18", "resnet18_s16"):
-        f = resnet18(w, x, max_pool=backbone == "resnet18")
-    elif backbone == "vit_s14":
-        f = dinov2(w, x, positions=w.get(VIT_POSITIONS_KEY))
-    else:
-        raise ValueError(f"unknown backbone {backbone!r}: expected small_cnn, resnet18, "
-                         f"resnet18_s16 or vit_s14")
+    forward = BACKBONE_FORWARD.get(backbone)
+    if forward is None:
+        raise ValueError(f"unknown backbone {backbone!r}: expected one of "
+                         f"{list(BACKBONE_FORWARD)}")
+    f = forward(w, x)
     return f.reshape(b, n, *f.shape[1:])
+
+
+# Every backbone of jaxact.models.BACKBONES, written in numpy (a test keeps the two lists equal;
+# this module cannot import the Flax one).
+BACKBONE_FORWARD: dict[str, Callable[[Weights, np.ndarray], np.ndarray]] = {
+    "small_cnn": small_cnn,
+    "resnet18": functools.partial(resnet18, max_pool=True),
+    "resnet18_s16": functools.partial(resnet18, max_pool=False),
+    "vit_s14": lambda w, x: dinov2(w, x, positions=w.get(VIT_POSITIONS_KEY)),
+}
 
 
 # ---------------------------------------------------------------------------------------- ACT

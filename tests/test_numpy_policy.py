@@ -33,6 +33,15 @@ CONFIGS = {
 }
 
 
+def test_every_flax_backbone_has_a_numpy_forward_and_a_parity_config():
+    """The numpy policy's backbone table and the parity configs above name exactly the Flax
+    model's backbones: a new one cannot be trained and then fail to export."""
+    assert list(npp.BACKBONE_FORWARD) == list(bb.BACKBONES) == list(CONFIGS)
+    with pytest.raises(ValueError, match=r"unknown backbone 'resnet50': expected one of "
+                                         r"\['small_cnn', 'resnet18', 'resnet18_s16', 'vit_s14'\]"):
+        npp.backbone_features({}, "resnet50", np.zeros((1, 1, 4, 4, 3), np.uint8))
+
+
 def randomized(params, seed):
     """Every leaf moved off its initial value (zero-init norm scales and heads would otherwise
     hide whole branches from the comparison)."""
