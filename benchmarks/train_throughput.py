@@ -89,6 +89,26 @@ def variants(quick: bool, which: str):
     return out
 
 
+# Variants timed only when --variant asks for them (a plain `--config sim` run, e.g.
+# device_run.sh's t15_*_sim entries, keeps timing the preset itself).
+OPT_IN = ("sim-s16-resnet18",)
+
+
+def select_variants(rows: list, wanted: str | None) -> list:
+    """The variant named `wanted` exactly, else those whose name contains it, OPT_IN's only
+    where nothing else does (`resnet18` picks paper-resnet18 and sim-resnet18, not
+    sim-s16-resnet18; `s16` picks that one); none named: every variant but OPT_IN's. A `wanted`
+    that matches nothing is a ValueError listing the names."""
+    if not wanted:
+        return [r for r in rows if r[0] not in OPT_IN]
+    exact = [r for r in rows if r[0] == wanted]
+    sub = [r for r in rows if wanted in r[0]]
+    picked = exact or [r for r in sub if r[0] not in OPT_IN] or sub
+    if not picked:
+        raise ValueError(f"--variant {wanted!r} matches none of {[r[0] for r in rows]}")
+    return picked
+
+
 def random_batch(cfg: TrainConfig, n_cam: int, hw, seed=0):
     r = np.random.default_rng(seed)
     b = cfg.batch_size
@@ -434,7 +454,8 @@ def main(argv=None) -> int:
     p.add_argument("--breakdown", action="store_true",
                    help="also time backbone fwd, backbone fwd+bwd and model fwd+bwd on their own")
     p.add_argument("--variant", default=None,
-                   help="only the variants whose name contains this (e.g. resnet18)")
+                   help="only the variant of this name, else those whose name contains it "
+                        "(e.g. resnet18; the opt-in sim-s16-resnet18 only when named, e.g. s16)")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=None,
                    help="one row per global batch size instead of each variant's own (how "
                         "samples/s grows with the batch: a latency-bound step is nearly flat)")
@@ -442,6 +463,11 @@ def main(argv=None) -> int:
                    help="camera images of this size (square) for every variant, e.g. 64 for "
                         "the study's sim runs (the sim variant's own is 96)")
     args = p.parse_args(argv)
+    try:  # a --variant that names nothing is refused before anything compiles
+        chosen = select_variants(variants(args.quick, args.config), args.variant)
+    except ValueError as e:
+        print(f"train_throughput: error: {e}", file=sys.stderr)
+        return 2
     if args.baseline:
         os.environ.update(BASELINE_ENV)  # read when the step is traced, i.e. below
     on_cpu = jax.devices()[0].platform == "cpu"
@@ -455,9 +481,7 @@ def main(argv=None) -> int:
         args.peak_bf16 = args.peak_bf16 or 989.0
     precisions = ("tf32", "bf16") if args.precision == "all" else (args.precision,)
     rows = []
-    for name, cfg, n_cam, hw in variants(args.quick, args.config):
-        if args.variant and args.variant not in name:
-            continue
+    for name, cfg, n_cam, hw in chosen:
         if args.image:
             hw = (args.image, args.image)
         for batch in args.batch_sizes or (cfg.batch_size,):

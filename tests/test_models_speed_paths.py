@@ -29,7 +29,7 @@ from jaxact.models.layers import (PackedDropout, attend, attention_path, dropout
 from jaxact.train import make_loss_fn, make_train_step
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from train_throughput import _dce, jaxpr_flops  # noqa: E402
+from train_throughput import _dce, jaxpr_flops, select_variants, variants  # noqa: E402
 
 CFG = ACTConfig(hidden=32, ff=64, heads=4, enc_layers=1, dec_layers=2, cvae_layers=1, latent=8,
                 chunk=8, n_cameras=3, backbone="small_cnn", freeze_backbone=False, dropout=0.0)
@@ -323,3 +323,17 @@ def test_flop_count_against_formulas():
     xla = jax.jit(g).lower(xs, ks).cost_analysis()
     xla = xla[0] if isinstance(xla, (list, tuple)) else xla
     assert jaxpr_flops(_dce(jax.make_jaxpr(g)(xs, ks))) == pytest.approx(xla["flops"], rel=1e-3)
+
+
+def test_train_throughput_variant_selection():
+    """`--variant`: an exact name wins, a substring leaves the opt-in stride-16 variant out
+    unless only it matches, a plain run times the presets only, a miss is refused."""
+    names = lambda rows: [r[0] for r in rows]  # noqa: E731
+    rows = variants(False, "all")
+    assert names(select_variants(rows, None)) == ["paper-vit_s14-frozen", "paper-resnet18",
+                                                  "sim-resnet18"]
+    assert names(select_variants(rows, "resnet18")) == ["paper-resnet18", "sim-resnet18"]
+    assert names(select_variants(rows, "sim-resnet18")) == ["sim-resnet18"]
+    assert names(select_variants(rows, "s16")) == ["sim-s16-resnet18"]
+    with pytest.raises(ValueError, match=r"--variant 'resnet50' matches none of \['paper-vit"):
+        select_variants(rows, "resnet50")
