@@ -1,4 +1,5 @@
-"""Files written whole or not at all (facts layer: numpy-free, jax-free)."""
+"""Files written whole or not at all, and told apart by their first bytes (facts layer:
+numpy-free, jax-free)."""
 
 from __future__ import annotations
 
@@ -43,3 +44,19 @@ def atomic_write_json(path: str | Path, obj, indent: int = 1) -> None:
     """`obj` as JSON at `path`, written whole or not at all (a benchmark stopped by a device
     call's limit leaves no half file)."""
     atomic_write_text(path, json.dumps(obj, indent=indent) + "\n")
+
+
+ZIP_MAGIC = b"PK\x03\x04"  # an npz archive is a zip
+
+
+def first_bytes(path: str | Path, what: str, n: int = 4) -> bytes:
+    """The first `n` bytes of the file at `path`; a ValueError naming it where there is none
+    to read (missing: "no such file"; a directory, no permission: "cannot read a `what` from
+    it (the OS's reason)")."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(n)
+    except FileNotFoundError:
+        raise ValueError(f"{path}: no such file") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read {what} from it ({e.strerror})") from None

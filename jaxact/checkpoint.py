@@ -36,7 +36,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from jaxact import encodings
-from jaxact._files import atomic_write
+from jaxact._files import ZIP_MAGIC, atomic_write, first_bytes
 from jaxact.numpy_policy import bfloat16_bits_to_float32
 
 
@@ -329,16 +329,10 @@ def load_weights(path: str | Path):
     """(params as a nested dict of float32 arrays, meta) of a `save_weights` file; a ValueError
     naming the file and what was wrong when it is not one."""
     path = Path(path)
-    try:
-        with open(path, "rb") as f:
-            magic = f.read(4)
-    except FileNotFoundError:
-        raise ValueError(f"{path}: no such file") from None
-    except OSError as e:  # a directory, no permission, ...
-        raise ValueError(f"{path}: cannot read a weights file from it ({e.strerror})") from None
-    if magic != b"PK\x03\x04":  # np.load would call any other file pickled data
+    magic = first_bytes(path, "a weights file")
+    if magic != ZIP_MAGIC:  # np.load would call any other file pickled data
         raise ValueError(f"{path}: not a jaxact weights file (not an npz archive: it begins "
-                         f"{magic!r}, a zip's b'PK\\x03\\x04' expected)")
+                         f"{magic!r}, a zip's {ZIP_MAGIC!r} expected)")
     try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}

@@ -59,6 +59,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from jaxact import encodings, execution, normalize, transforms
+from jaxact._files import ZIP_MAGIC, first_bytes
 from jaxact.spec import RobotSpec
 
 # Architecture constants of the JAX modules that the weights' shapes do not reveal (tests check
@@ -874,14 +875,7 @@ class NumpyPolicy:
     def load(cls, path: str | Path) -> "NumpyPolicy":
         """An export written by `python -m jaxact.export` (.npz, or .onnx with onnxruntime)."""
         path = Path(path)
-        try:
-            with open(path, "rb") as f:
-                magic = f.read(4)
-        except FileNotFoundError:
-            raise ValueError(f"{path}: no such file") from None
-        except OSError as e:  # a directory, no permission, ...
-            raise ValueError(f"{path}: cannot read a policy export from it ({e.strerror})") from None
-        if magic == b"PK\x03\x04":  # a zip: the npz format
+        if first_bytes(path, "a policy export") == ZIP_MAGIC:  # the npz format
             weights, meta = read_npz(path)
             return cls.from_weights(weights, meta, str(path))
         if path.suffix == ".onnx":
