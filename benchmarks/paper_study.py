@@ -568,6 +568,12 @@ def report(a) -> int:
 
 def run_all(a) -> int:
     """Collect (or reuse) the dataset, run every (encoding, seed) stage not done yet, report."""
+    # Flags first: a refused run collects nothing.
+    encodings = [e.strip() for e in a.encodings.split(",") if e.strip()]
+    bad = sorted(set(encodings) - set(ENCODINGS))
+    if bad:
+        raise ValueError(f"--encodings: unknown {bad}; expected some of {list(ENCODINGS)}")
+    devices = _parse_devices(a.devices)
     ds = ROOT / a.dataset if not Path(a.dataset).is_absolute() else Path(a.dataset)
     if not (ds / "CURRENT").exists():
         cmd = [sys.executable, "-m", "sims.collect", "--episodes", str(a.demos),
@@ -579,10 +585,6 @@ def run_all(a) -> int:
         if rc != 0:
             _log(f"collect failed (rc {rc})")
             return rc
-    encodings = [e.strip() for e in a.encodings.split(",") if e.strip()]
-    bad = sorted(set(encodings) - set(ENCODINGS))
-    if bad:
-        raise ValueError(f"--encodings: unknown {bad}; expected some of {list(ENCODINGS)}")
     jobs = [(e, s, "", []) for s in range(a.seeds) for e in encodings]
     # The ablation: eps trained with noise on s0 (the same data, seeds and budget).
     jobs += [("eps", s, f"s0noise{v:g}", [f"--s0-noise={v:g}"])
@@ -594,7 +596,6 @@ def run_all(a) -> int:
                argparse.Namespace(**{**vars(a), "encoding": enc, "seed": seed, "variant": variant,
                                      "train_arg": [*a.train_arg, *extra]}))
               for enc, seed, variant, extra in jobs]
-    devices = _parse_devices(a.devices)
     failed = run_stages(stages, devices) if devices else [
         name for name, sa in stages if stage(sa) != 0]
     if failed:

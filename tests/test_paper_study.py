@@ -4,6 +4,7 @@ a direct computation, the ablation arm beside the encodings, the paper's figures
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -143,3 +144,15 @@ def test_devices_flag_is_checked_and_the_pilot_recipe_reaches_the_trainer(tmp_pa
     assert cmd[cmd.index("--batch-size") + 1] == "512" and "--lr-end=2e-05" in cmd
     assert cmd.index("--lr=0.0002") < cmd.index("--lr=1e-4")  # --train-arg comes last: it wins
     assert a.final_exec == ["chunk:50"] and a.steps == 20000
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--devices", "0,gpu1"], "--devices '0,gpu1': expected accelerator indices"),
+    (["--encodings", "eps,absx"], r"--encodings: unknown \['absx'\]"),
+])
+def test_a_refused_run_collects_nothing(tmp_path, capsys, flags, match):
+    data, out = tmp_path / "data", tmp_path / "out"
+    assert ps.main(["run", *flags, "--dataset", str(data), "--out", str(out), "--demos", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and re.search(match, err)
+    assert not data.exists() and not out.exists()
