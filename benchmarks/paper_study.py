@@ -39,6 +39,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from jaxact._cli import OneLineParser  # noqa: E402  (jax-free)
 from jaxact._files import atomic_target, atomic_write_text  # noqa: E402  (jax-free)
 STAGE_SCHEMA = 1
 # jaxact.evaluate's row names of the references -> the keys a stage stores them under.
@@ -706,8 +707,8 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python benchmarks/paper_study.py",
-                                description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="python benchmarks/paper_study.py",
+                      description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     ps = sub.add_parser("stage", help="train + evaluate one (encoding, seed): one GPU job")
     ps.add_argument("--encoding", default="eps", choices=ENCODINGS)

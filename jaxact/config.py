@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from jaxact import encodings, normalize
+from jaxact._cli import OneLineParser  # noqa: F401  (evaluate and feedback take it from here)
 from jaxact.models.act import ACTConfig
 
 
@@ -245,13 +246,6 @@ def preset(name: str, **overrides) -> TrainConfig:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}: expected one of {list(PRESETS)}")
     return TrainConfig(**{**PRESETS[name], "preset": name, **overrides})
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse with CLI mistakes reported as one line on stderr (exit 2), no usage dump."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def add_dataclass_flags(p: argparse.ArgumentParser, cls, defaults, default_label: str) -> None:

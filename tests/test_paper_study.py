@@ -156,3 +156,11 @@ def test_a_refused_run_collects_nothing(tmp_path, capsys, flags, match):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(match, err)
     assert not data.exists() and not out.exists()
+
+
+def test_a_flag_mistake_is_one_line(capsys):
+    with pytest.raises(SystemExit) as e:
+        ps.main(["stage", "--encoding", "absx"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "invalid choice: 'absx'" in err and "usage" not in err
