@@ -53,14 +53,14 @@ ENCODINGS = ("abs", "eps", "chunk", "statefree")
 DEADLINE_MARGIN_S = 15.0
 
 
-def _log(msg: str) -> None:
-    tag = getattr(_WORKER, "tag", "")  # which stage speaks, when several run at once
-    print(f"[paper_study {time.strftime('%H:%M:%S')}{tag}] {msg}", flush=True)
-
-
 # The accelerator a `run --devices` worker thread's stage runs on (its subprocesses inherit it
 # as CUDA_VISIBLE_DEVICES); unset: the process's own.
 _WORKER = threading.local()
+
+
+def _log(msg: str) -> None:
+    tag = getattr(_WORKER, "tag", "")  # which stage speaks, when several run at once
+    print(f"[paper_study {time.strftime('%H:%M:%S')}{tag}] {msg}", flush=True)
 
 
 def _env() -> dict[str, str]:

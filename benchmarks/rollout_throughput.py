@@ -17,7 +17,6 @@ compile time is reported separately.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -31,6 +30,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
 from jaxact.config import PRECISIONS, PRESETS, preset as make_preset  # noqa: E402
 from jaxact.execution import ExecMode  # noqa: E402
@@ -160,7 +160,7 @@ def time_render_only(env, n: int, repeats: int, cameras) -> dict:
 def main(argv=None) -> int:
     import sims
 
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--worlds", type=int, nargs="+", default=[4096])
     p.add_argument("--configs", nargs="+", default=["sim:chunk:10", "sim:ensemble"],
                    help="PRESET:EXEC[@PRECISION] entries, e.g. sim:chunk:10 sim:chunk:10@bf16 "
@@ -182,12 +182,12 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     for c in a.configs:  # PRESET:EXEC[@PRECISION], checked before anything compiles
         spec, at, own_precision = c.partition("@")
-        preset, colon, _ = spec.partition(":")
+        preset, colon, exec_mode = spec.partition(":")
         if not colon or preset not in PRESETS or (at and own_precision not in PRECISIONS):
             p.error(f"--configs {c}: expected PRESET:EXEC[@PRECISION] with PRESET one of "
                     f"{list(PRESETS)} and PRECISION one of {list(PRECISIONS)}")
         try:
-            ExecMode.parse(spec.split(":", 1)[1], make_preset(preset).chunk)
+            ExecMode.parse(exec_mode, make_preset(preset).chunk)
         except ValueError as e:
             p.error(f"--configs {c}: {e}")
     if a.precision is not None and a.precision not in PRECISIONS:

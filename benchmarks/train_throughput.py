@@ -37,7 +37,6 @@ the features of one batch of frames; the speedup is images-step time / features-
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -50,6 +49,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._cli import OneLineParser
 from jaxact._files import atomic_write_json
 from jaxact.config import TrainConfig, preset
 from jaxact.models import layers
@@ -428,7 +428,7 @@ def _flops_row(cfg, step_fn, state, batch, rng, feed, act_cfg) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = OneLineParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="CPU-sized models and images")
     p.add_argument("--config", default="all", choices=("all", "paper", "sim"))
     p.add_argument("--precision", default="all", choices=("all", "fp32", "tf32", "bf16"),
@@ -466,8 +466,7 @@ def main(argv=None) -> int:
     try:  # a --variant that names nothing is refused before anything compiles
         chosen = select_variants(variants(args.quick, args.config), args.variant)
     except ValueError as e:
-        print(f"train_throughput: error: {e}", file=sys.stderr)
-        return 2
+        p.error(str(e))
     if args.baseline:
         os.environ.update(BASELINE_ENV)  # read when the step is traced, i.e. below
     on_cpu = jax.devices()[0].platform == "cpu"
