@@ -27,6 +27,7 @@ import jax  # noqa: E402
 import mujoco  # noqa: E402
 from mujoco import mjx  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 R, H = 0.0325, 0.205
 
@@ -100,7 +101,7 @@ def measure(kind: str, batch: int, steps: int) -> dict:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--shapes", nargs="+", default=["capsule+feet", "capsule", "box", "convex32"])

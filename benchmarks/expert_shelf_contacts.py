@@ -10,7 +10,6 @@ deepest overlap, the bodies and phases involved. Writes JSON with `--json`.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -27,10 +26,11 @@ from mujoco import mjx  # noqa: E402
 from sims import collect, contacts  # noqa: E402
 from sims import expert as ex  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
+    ap = OneLineParser()
     ap.add_argument("--episodes", type=int, default=16)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)

@@ -14,7 +14,6 @@ dataset (2500 successful episodes) would take at that rate. Writes JSON with `--
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import sys
@@ -28,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from sims import collect  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 PAPER_EPISODES = 2500
 
@@ -88,7 +88,7 @@ def success(n: int, batch: int, seed: int) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--batch", type=int, nargs="+", default=[64, 256])
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)

@@ -32,7 +32,6 @@ training split are used.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import re
@@ -45,6 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxact import _xla  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 _xla.configure()
 
@@ -125,7 +125,7 @@ def perturb(lay, keys, name: str):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", required=True)
     ap.add_argument("--attempts", type=int, default=48)
     ap.add_argument("--conditions", default="own,noise,dx+1,dx-1,yaw+5,shift+1")

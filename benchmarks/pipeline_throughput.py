@@ -24,7 +24,6 @@ just written), which is the steady state of a multi-epoch run on a machine with 
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import tempfile
@@ -33,6 +32,7 @@ import warnings
 from pathlib import Path
 
 import jaxact  # noqa: F401  (XLA flags before jax)
+from jaxact._cli import OneLineParser
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,7 +130,7 @@ def bench(name, cfg, frames, episode_len, n, tmp):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="CPU-sized: small datasets, few batches")
     p.add_argument("--configs", default=",".join(CONFIGS))
     p.add_argument("--batches", type=int, default=None, help="timed batches per row")

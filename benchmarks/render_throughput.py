@@ -35,6 +35,7 @@ from mujoco import mjx
 
 from sims import render
 from jaxact._files import atomic_write_json
+from jaxact._cli import OneLineParser
 
 CAMERAS = ("head_left", "head_right", "wrist")
 
@@ -261,7 +262,7 @@ def _max_tile_load_models(scene, models, datas, cams, size, worlds):
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="CPU-sized: worlds (1, 64), sizes (32, 64)")
     p.add_argument("--scene", choices=("synthetic", "real"), default="synthetic")
     p.add_argument("--worlds", type=int, nargs="*", default=None)

@@ -24,6 +24,7 @@ import numpy as np  # noqa: E402
 
 from sims import kinematics as kin  # noqa: E402
 from sims import layouts, world  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 
 def write_png(path: str, rgb: np.ndarray) -> None:
@@ -43,7 +44,7 @@ def write_png(path: str, rgb: np.ndarray) -> None:
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "sim_snapshot.png"))
     args = p.parse_args(argv)

@@ -26,6 +26,7 @@ import sims  # noqa: E402  (sets XLA flags before jax)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from jaxact._cli import OneLineParser  # noqa: E402
 
 
 def _timed(fn, *args, repeats: int):
@@ -94,7 +95,7 @@ def measure(n: int, steps: int, image_size: int | None, repeats: int,
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = OneLineParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--worlds", type=int, nargs="+", default=[1, 64, 1024, 4096, 16384])
     p.add_argument("--steps", type=int, default=50, help="control steps per timed rollout")
     p.add_argument("--image-size", type=int, default=64, help="0 disables the camera timing")

@@ -7,12 +7,12 @@ step's shapes. Also checks cuDNN's result against XLA's in fp32 (relative L2 err
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
 import jaxact  # noqa: F401  (XLA flags before jax)
+from jaxact._cli import OneLineParser
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -108,7 +108,7 @@ def dropout_rows(quick: bool):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", default=None)
     ap.add_argument("--quick", action="store_true", help="batch 2 (a CPU check of the script)")
     args = ap.parse_args(argv)

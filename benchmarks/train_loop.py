@@ -36,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
+from jaxact._cli import OneLineParser  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -107,7 +108,7 @@ def in_process_rates(flags: list[str], reps: int, workdir: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = OneLineParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=60, help="steps of the jaxact.train loop")
     ap.add_argument("--log-every", type=int, default=10)
     ap.add_argument("--step-reps", type=int, default=20, help="timed calls of the step alone")

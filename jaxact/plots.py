@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxact._files import atomic_target
+from jaxact._cli import OneLineParser
 
 
 def _plt():
@@ -129,7 +130,7 @@ def dataset_figures(directory, out=None, n: int = 5, seed: int = 0) -> list[Path
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m jaxact.plots", description=__doc__,
+    p = OneLineParser(prog="python -m jaxact.plots", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     d = sub.add_parser("dataset", help="Fig. 4 and Fig. 6 of a native dataset")

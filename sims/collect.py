@@ -29,13 +29,13 @@ seed (not the clock), so the same seed and arguments give byte-identical files.
 
 from __future__ import annotations
 
-import argparse
 import datetime
 import sys
 from pathlib import Path
 from typing import Any, NamedTuple, Sequence
 
 from jaxact import _xla
+from jaxact._cli import OneLineParser
 
 _xla.configure()
 
@@ -427,7 +427,7 @@ def ensure_dataset(recipe: str = "quickstart", out=None, progress: bool = True) 
 def main(argv: Sequence[str] | None = None) -> int:
     from sims import recipes
 
-    p = argparse.ArgumentParser(prog="python -m sims.collect", description=__doc__.split("\n\n")[0])
+    p = OneLineParser(prog="python -m sims.collect", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, help="dataset directory to write, e.g. data/smoke")
     p.add_argument("--recipe", choices=recipes.names(), help="a named recipe (other flags override)")
     p.add_argument("--episodes", type=int, help="successful episodes to keep (default 64)")
