@@ -1,10 +1,19 @@
 """Shared test set-up: CPU XLA flags before jax is imported, and the persistent compile cache."""
 
 import hashlib
+import os
 import re
 from pathlib import Path
 
-import jaxact  # noqa: F401  (XLA_FLAGS and $JAXACT_COMPILATION_CACHE before jax is imported)
+# The suite is compile-bound on CPU (MJX rollouts and renders of a few steps): LLVM at -O0
+# compiles those programs ~35% faster (an MJX scan of 4 worlds: 59 s -> 38 s) and runs them ~3x
+# slower, which a few steps barely feel (the whole suite on 2 cores: 1483 s -> 1009 s). Set before jax is imported; CLI subprocesses inherit it.
+# An XLA_FLAGS that already names the level wins.
+_OPT = "xla_backend_optimization_level"
+if _OPT not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_OPT}=0".strip()
+
+import jaxact  # noqa: E402,F401  (XLA_FLAGS and $JAXACT_COMPILATION_CACHE before jax is imported)
 import pytest
 
 
