@@ -3,7 +3,7 @@ LLVM -O0: tests/conftest.py).
 
 The program: 4 worlds reset, then 12 control steps of `vmap(env.step)` and
 `observe_as_trained` at 32x32 in one `lax.scan`, jitted. Each flag set runs in a fresh process
-with no compilation cache, so every figure is a cold compile:
+with no compilation cache, so every figure is a cold compile (beside the CPU flag jaxact sets):
   python benchmarks/cpu_compile_flags.py [--flag= --flag=--xla_backend_optimization_level=0 ...]
 (`--flag=` with nothing after it: no extra flag; without any --flag, the four sets below).
 """
@@ -20,6 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from jaxact._cli import OneLineParser  # noqa: E402
+from jaxact._xla import cpu_flags  # noqa: E402
 
 CHILD = """
 import json, time
@@ -42,7 +43,7 @@ t = time.perf_counter(); out = jax.block_until_ready(compiled(keys, lay))
 print(json.dumps({"compile_s": round(compile_s, 1), "run_s": round(time.perf_counter() - t, 3),
                   "qpos_sum": float(jnp.sum(out[0]))}))
 """
-BASE = "--xla_cpu_use_fusion_emitters=false"
+BASE = cpu_flags()  # the flag jaxact itself sets on this jaxlib ("" where XLA dropped it)
 DEFAULT_FLAGS = ["", "--xla_backend_optimization_level=0", "--xla_backend_optimization_level=1",
                  "--xla_llvm_disable_expensive_passes=true"]
 

@@ -32,11 +32,11 @@ import warnings
 from pathlib import Path
 
 import jaxact  # noqa: F401  (XLA flags before jax)
-from jaxact._cli import OneLineParser
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxact._cli import OneLineParser
 import jaxact.datasets as jd
 from jaxact.datasets.synthetic import make_episode
 from jaxact.spec import GHOST

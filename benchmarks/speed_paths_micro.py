@@ -12,13 +12,13 @@ import sys
 import time
 
 import jaxact  # noqa: F401  (XLA flags before jax)
-from jaxact._cli import OneLineParser
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxact._files import atomic_write_json
+from jaxact._cli import OneLineParser
 from jaxact.models.layers import PackedDropout, attend
 
 # (name, B, T, S, heads, head_dim, padded keys?)

@@ -131,7 +131,7 @@ def dataset_figures(directory, out=None, n: int = 5, seed: int = 0) -> list[Path
 
 def main(argv=None) -> int:
     p = OneLineParser(prog="python -m jaxact.plots", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     d = sub.add_parser("dataset", help="Fig. 4 and Fig. 6 of a native dataset")
     d.add_argument("dir")
