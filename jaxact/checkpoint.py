@@ -115,15 +115,22 @@ def _first_line(err: Exception) -> str:
 
 
 class Checkpointer:
-    def __init__(self, run_dir: str | Path, keep: int = 3):
+    """The run's Orbax checkpoints. `background` True: `save` returns once the state is copied
+    off the device and the write goes on in a thread (the training loop's choice: a
+    sim-preset state is ~290 MB, seconds to write), so the state may be donated to the next
+    step at once; `wait`/`close` (and the next `save`) wait for it. A step appears under
+    `checkpoints/` only when its write has finished, either way (Orbax commits by renaming)."""
+
+    def __init__(self, run_dir: str | Path, keep: int = 3, background: bool = False):
         self.run_dir = Path(run_dir).absolute()
         self.directory = self.run_dir / "checkpoints"
         self.keep = keep
+        self.background = bool(background)
         self._mgr = self._manager()
 
     def _manager(self) -> ocp.CheckpointManager:
         options = ocp.CheckpointManagerOptions(
-            max_to_keep=self.keep, create=True, enable_async_checkpointing=False
+            max_to_keep=self.keep, create=True, enable_async_checkpointing=self.background
         )
         return ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
 
@@ -142,8 +149,13 @@ class Checkpointer:
                                     meta=ocp.args.JsonSave(meta)),
             force=True,
         )
-        self._mgr.wait_until_finished()
+        if not self.background:
+            self._mgr.wait_until_finished()
         return self.step_dir(step)
+
+    def wait(self) -> None:
+        """Until the last `save` is on disk (at once when nothing is being written)."""
+        self._mgr.wait_until_finished()
 
     def read_meta(self, step: int) -> dict[str, Any]:
         out = self._mgr.restore(int(step), args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
@@ -203,6 +215,7 @@ class Checkpointer:
         self._mgr = self._manager()  # forget the step
 
     def close(self) -> None:
+        self._mgr.wait_until_finished()  # a background write finishes before the run ends
         self._mgr.close()
 
 

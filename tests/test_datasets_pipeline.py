@@ -265,6 +265,25 @@ def test_pipeline_augmentation_is_reproducible(dataset, split, eps_pipe):
         _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, augment={"blur": 1})
 
 
+
+def test_pipeline_batch_key_is_fold_in_of_seed_and_step(dataset, split, eps_pipe):
+    # The pipeline derives a batch's key inside its jitted program (no host-side key ops per
+    # step): the draws must be those of fold_in(PRNGKey(seed), step), as computed outside.
+    from jaxact.datasets.pipeline import device_batch
+
+    aug = _pipe(dataset, split[0], "eps", stats=eps_pipe.stats, seed=3,
+                augment={"shift": 1, "brightness": 0.3})
+    step = 7
+    key = jax.random.fold_in(jax.random.PRNGKey(3), step)
+    ref = jax.jit(lambda h, k, st: device_batch(aug.chain, aug.augment, None, (0, BATCH), 0.0,
+                                                h, k, st))(aug.host_batch(step), key,
+                                                           aug.chain.stats_arrays())
+    got = aug.batch(step)
+    for k in ("images", "state", "actions"):
+        np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(ref[k]))
+    assert not np.array_equal(np.asarray(got["images"]), np.asarray(aug.batch(step + 1)["images"]))
+
+
 # ---------------------------------------------------------------------------------------------
 # on-device rendering from stored sim state
 

@@ -329,12 +329,13 @@ CKPT = """
     run, mode = sys.argv[1], sys.argv[2]
     state = {"step": jnp.int32(0), "params": {"w": jnp.asarray(
         np.random.default_rng(int(sys.argv[3])).standard_normal((256, 256)), jnp.float32)}}
-    ck = Checkpointer(run)
+    ck = Checkpointer(run, background=sys.argv[4] == "background")
     if mode == "limited":
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (32 * 1024, 32 * 1024))
     try:
         ck.save(int(sys.argv[3]), state, {"note": "x"})
+        ck.close()  # a background write's failure surfaces here
     except Exception as e:
         print(json.dumps({"error": type(e).__name__, "message": str(e)[:2000]}), flush=True)
         sys.exit(3)
@@ -342,14 +343,16 @@ CKPT = """
 """
 
 
-def test_full_disk_during_checkpoint_save_keeps_the_previous_step(tmp_path):
+@pytest.mark.parametrize("writer", ["foreground", "background"])
+def test_full_disk_during_checkpoint_save_keeps_the_previous_step(tmp_path, writer):
     """Step 1 saved; step 2's save hits a 32 KiB file-size limit (its 256 KiB array cannot be
-    written): the save raises, and step 1 still restores with a matching checksum."""
+    written): the save (or, written in the background as training does, the wait for it)
+    raises, and step 1 still restores with a matching checksum."""
     run = tmp_path / "run"
-    p = child(CKPT, run, "free", 1)
+    p = child(CKPT, run, "free", 1, writer)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
-    p = child(CKPT, run, "limited", 2)
+    p = child(CKPT, run, "limited", 2, writer)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 3, (out, err)
     failure = json.loads(out.strip().splitlines()[-1])
@@ -369,7 +372,7 @@ def test_full_disk_during_checkpoint_save_keeps_the_previous_step(tmp_path):
     finally:
         ck.close()
     # The next save of step 2 (a resumed run) replaces the unfinished temporary and lands.
-    p = child(CKPT, run, "free", 2)
+    p = child(CKPT, run, "free", 2, writer)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
     ck = Checkpointer(run)
@@ -379,6 +382,35 @@ def test_full_disk_during_checkpoint_save_keeps_the_previous_step(tmp_path):
         ck.close()
     assert sorted(q.name for q in (run / "checkpoints").iterdir()) == ["1", "2"]
 
+
+
+def test_a_background_save_keeps_the_state_it_was_given_when_the_next_step_donates_it(tmp_path):
+    """The training loop donates the state to the next step right after a background save
+    returns: what lands on disk is still the state that was saved."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxact.checkpoint import Checkpointer, state_checksum
+
+    w0 = np.random.default_rng(5).standard_normal((512, 512)).astype(np.float32)
+    state = {"step": jnp.int32(3), "params": {"w": jnp.asarray(w0)}}
+    want = state_checksum(state)
+    ck = Checkpointer(tmp_path / "run", background=True)
+    ck.save(3, state, {"note": "x"})
+    bump = jax.jit(lambda s: jax.tree_util.tree_map(lambda x: x + 1, s), donate_argnums=0)
+    for _ in range(3):
+        state = bump(state)
+    jax.block_until_ready(state)
+    ck.close()
+    ck = Checkpointer(tmp_path / "run")
+    try:
+        step, got, meta = ck.restore_latest(quarantine=False)
+    finally:
+        ck.close()
+    assert step == 3 and meta["state_checksum"] == want
+    np.testing.assert_array_equal(np.asarray(got["params"]["w"]), w0)
+    one = np.float32(1)
+    np.testing.assert_array_equal(np.asarray(state["params"]["w"]), w0 + one + one + one)
 
 def test_atomic_target_keeps_the_suffix_and_leaves_the_old_file_on_failure(tmp_path):
     """Writers that choose the format from the name (matplotlib here) write through

@@ -11,7 +11,7 @@ import optax
 import pytest
 
 from jaxact.config import PRESETS, TrainConfig, build_parser, parse_args, preset
-from jaxact.train import lr_schedule, make_optimizer
+from jaxact.train import lr_schedule, lr_values, make_optimizer
 
 
 def _formula(t, peak=1e-4, end=1e-5, warmup=1000, decay=150000):
@@ -43,6 +43,19 @@ def test_schedule_without_warmup():
     for t in (0, 50, 100, 300):
         np.testing.assert_allclose(float(lr_schedule(cfg)(t)),
                                    _formula(t, 1e-3, 1e-4, 0, 100), rtol=1e-5)
+
+
+
+def test_the_loops_lr_table_is_the_schedule():
+    # The loop reads each step's lr from a table computed once (not the schedule per step):
+    # the same curve as the closed form, and as the schedule evaluated alone.
+    cfg = TrainConfig(warmup=100, decay_steps=900, lr=2e-4, lr_end=2e-5, steps=1200)
+    table = lr_values(lr_schedule(cfg), cfg.steps)
+    assert table.shape == (1200,) and table.dtype == np.float32
+    for t in (0, 1, 50, 99, 100, 101, 550, 999, 1000, 1001, 1199):
+        np.testing.assert_allclose(table[t], _formula(t, 2e-4, 2e-5, 100, 900), rtol=1e-5)
+        np.testing.assert_allclose(table[t], float(lr_schedule(cfg)(t)), rtol=5e-6, atol=0)
+    assert lr_values(lr_schedule(cfg), 0).shape == (0,)
 
 
 def _tree(seed):

@@ -80,6 +80,12 @@ def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
     return out
 
 
+def _device_batch_of_step(seed: int, fn: Callable, h: dict, step, stats: dict) -> dict:
+    """`fn` with the batch's key derived inside the jitted program from `step` (a uint32
+    array): deriving it on the host took two eager device ops per step."""
+    return fn(h, jax.random.fold_in(jax.random.PRNGKey(seed), step), stats)
+
+
 class BatchPipeline:
     """Deterministic ACT batches: `batch(step)` is a pure function of (seed, step).
 
@@ -191,8 +197,9 @@ class BatchPipeline:
         self.s0_noise = float(s0_noise)
         if not (np.isfinite(self.s0_noise) and self.s0_noise >= 0):
             raise ValueError(f"{where}: s0_noise must be a number >= 0 (m), got {s0_noise}")
-        fn = functools.partial(device_batch, self.chain, self.augment, self.render_fn,
-                               (lo, self.batch_size), self.s0_noise)
+        fn = functools.partial(_device_batch_of_step, self.seed, functools.partial(
+            device_batch, self.chain, self.augment, self.render_fn, (lo, self.batch_size),
+            self.s0_noise))
         if sharding is None:
             self._device_fn = jax.jit(fn)
         else:
@@ -214,13 +221,10 @@ class BatchPipeline:
     # ------------------------------------------------------------------------------------
     # device side
 
-    def _key(self, step: int):
-        return jax.random.fold_in(jax.random.PRNGKey(self.seed), int(step))
-
     def _to_device(self, host: dict, step: int) -> dict:
         if self.sharding is not None:
             host = jax.device_put(host, self.sharding)
-        return self._device_fn(host, self._key(step), self._stats_arrays)
+        return self._device_fn(host, np.uint32(step), self._stats_arrays)
 
     def batch(self, step: int) -> dict[str, jnp.ndarray]:
         """The batch of `step` (device arrays; this pipeline's rows of it); see the module

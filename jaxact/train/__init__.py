@@ -78,6 +78,14 @@ def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
     return optax.join_schedules([warm, cosine], [cfg.warmup])
 
 
+def lr_values(schedule: optax.Schedule, steps: int) -> np.ndarray:
+    """float32[steps]: `schedule` at steps 0..steps-1, computed in one jitted call (XLA fuses
+    its arithmetic, so values may differ from evaluating it step by step by a few float32
+    roundings, ~1e-6 relative)."""
+    return np.asarray(jax.jit(jax.vmap(schedule))(jnp.arange(max(int(steps), 0))),
+                      dtype=np.float32)
+
+
 def backbone_mask(params) -> dict:
     """Pytree of bools: True for the backbone's parameters."""
     return {k: jax.tree_util.tree_map(lambda _: k == "backbone", v) for k, v in params.items()}
@@ -484,7 +492,9 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                          "start a new run there)")
     created = not out.exists()
     try:
-        ckpt = Checkpointer(out, keep=cfg.ckpt_keep)
+        # Checkpoints are written in the background: the loop goes on once the state is
+        # off the device (a SIGTERM or the run's end waits for the write).
+        ckpt = Checkpointer(out, keep=cfg.ckpt_keep, background=True)
         restored_meta = None
         if ckpt.steps() and not cfg.resume:
             raise ValueError(f"{ckpt.directory} already holds checkpoints {ckpt.steps()}: pass "
@@ -555,7 +565,10 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         text = json.dumps(meta["config"], indent=2, sort_keys=True).encode()
         atomic_write(out / "config.json", lambda f: f.write(text))
 
-    schedule = lr_schedule(cfg)
+    # The learning rate of every step, read on the host: evaluating the schedule per step
+    # ran a dozen eager device ops whose result the host then waited for, which also
+    # waited for the step before, so the next step was never queued ahead of the device.
+    lr_table = lr_values(lr_schedule(cfg), cfg.steps)
     cache = None
     if cfg.cache_backbone_features:
         from jaxact.feature_cache import FeatureCache
@@ -595,7 +608,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         for step, batch in pipe.iterate(start, cfg.steps):
             batch = {k: batch[k] for k in MODEL_KEYS if k in batch} | (
                 {"features": cache.gather(batch)} if cache is not None else {})
-            lr = np.float32(schedule(step))
+            lr = lr_table[step]
             state, metrics = step_fn(state, feed(batch), base_rng, lr)
             done = step + 1
             sigterm = stop["sigterm"]  # read once: the handler may set it at any time
@@ -644,6 +657,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                 last_ckpt = done
                 window_t = time.perf_counter()  # throughput excludes checkpoint writes
             if sigterm:
+                ckpt.wait()
                 status, exit_code = "sigterm", EXIT_SIGTERM
                 log(f"\njaxact.train: SIGTERM — saved {ckpt.step_dir(done)}; continue with "
                     f"--resume --out {out}")
