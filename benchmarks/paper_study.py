@@ -137,17 +137,65 @@ def _time_left(deadline: float | None) -> float | None:
     return None if deadline is None else deadline - DEADLINE_MARGIN_S - time.time()
 
 
-def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
-              out: Path, references: bool, seconds: float | None = None) -> dict:
+def _eval_cmd(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
+              out: Path | None, references: bool) -> list[str]:
+    """The jaxact.evaluate command of one evaluation (out None: --compile-only, its program)."""
     cmd = [sys.executable, "-m", "jaxact.evaluate", "--checkpoint", str(train_dir),
            "--step", str(step), "--split", split, "--episodes", str(episodes),
-           "--batch", str(a.eval_batch), "--exec", exec_mode, "--out", str(out), "--no-progress"]
+           "--batch", str(a.eval_batch), "--exec", exec_mode, "--no-progress"]
+    cmd += ["--compile-only"] if out is None else ["--out", str(out)]
     if split != "train":  # --split train: the checkpoint's own demonstrations are the layouts
         cmd += ["--seed", str(a.eval_seed), "--environment", "B"]
     # The references beside the first final evaluation: the expert (the ceiling), the floor
     # (hold the start pose) and the nearest demonstration replayed open-loop (needs cameras?).
     cmd += ["--expert", "--hold", "--replay"] if references else ["--no-expert"]
-    cmd += a.eval_arg
+    return cmd + a.eval_arg
+
+
+def _warm_evaluations(a, train_dir: Path, step: int, sdir: Path) -> list[subprocess.Popen]:
+    """Compile the policy rollouts of the stage's evaluations (`jaxact.evaluate --compile-only`
+    on checkpoint `step`: the program depends on the architecture, the execution mode and the
+    world count, not on the weights) in the background while training goes on, so each
+    evaluation loads its program from the compilation cache instead of compiling it after
+    training (~2-3 min on a GPU host). One process per (execution mode, world count); the fit
+    probe shares the first final mode's program when it has as many worlds."""
+    wanted = [(mode, a.final_split, a.episodes) for mode in a.final_exec]
+    if a.eval_at:
+        wanted.append((a.probe_exec, "id", a.probe_episodes))
+    if a.fit_probe and a.final_exec:
+        wanted.append((a.final_exec[0], "id", a.fit_probe))
+    jobs = {}
+    for mode, split, episodes in wanted:
+        # ID and OOD share the world count (and so the program); --split train as well
+        jobs.setdefault((mode, min(episodes, a.eval_batch)), ("id" if split == "all" else split,
+                                                               episodes))
+    procs = []
+    for (mode, _), (split, episodes) in jobs.items():
+        cmd = _eval_cmd(a, train_dir, step, split, episodes, mode, None, references=False)
+        _log(f"warm: compiling the {mode} rollout ({min(episodes, a.eval_batch)} worlds) "
+             f"beside training, from checkpoint {step}")
+        logf = open(sdir / f"warm_{mode.replace(':', '')}_{min(episodes, a.eval_batch)}.log", "w")
+        procs.append(subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=logf,
+                                      stderr=subprocess.STDOUT))
+        logf.close()  # the child has its own descriptor
+    return procs
+
+
+def _finish_warm(procs: list[subprocess.Popen], deadline: float | None) -> None:
+    """Let warm compiles still running finish (the evaluation would compile the same program),
+    up to the deadline; stopped there."""
+    for proc in procs:
+        left = _time_left(deadline)
+        try:
+            proc.wait(timeout=None if left is None else max(left, 1.0))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
+              out: Path, references: bool, seconds: float | None = None) -> dict:
+    cmd = _eval_cmd(a, train_dir, step, split, episodes, exec_mode, out, references)
     t0 = time.time()
     _log(f"evaluate step {step} {split} x{episodes} {exec_mode}")
     with open(out.parent / f"{out.name}.log", "w") as logf:
@@ -279,9 +327,12 @@ def stage(a) -> int:
     if timer:
         timer.daemon = True
         timer.start()
+    warm: list[subprocess.Popen] | None = None if a.warm_eval else []
     try:
         while True:
             done = _done_steps(train_dir)
+            if warm is None and done and (a.final_exec or pending):
+                warm = _warm_evaluations(a, train_dir, min(done), sdir)
             if pending and pending[0] in done:
                 s = pending.pop(0)
                 if deadline and time.time() > deadline - a.final_reserve_s:
@@ -297,6 +348,8 @@ def stage(a) -> int:
     except KeyboardInterrupt:
         proc.terminate()
         proc.wait()
+        for w in warm or []:
+            w.kill()
         raise
     rc = proc.wait()
     if timer:
@@ -319,6 +372,11 @@ def stage(a) -> int:
     if final is not None and a.weights_out:
         wpath = Path(a.weights_out)  # relative: inside the stage's directory (one per stage)
         weights = _weights_bf16(train_dir, final, wpath if wpath.is_absolute() else sdir / wpath)
+    if warm:
+        t_warm = time.time()
+        _finish_warm(warm, deadline)
+        if time.time() - t_warm > 1:
+            _log(f"warm: waited {time.time() - t_warm:.0f} s for the rollouts' compilation")
     if final is not None and not a.final_exec:
         _log(f"no final evaluation of step {final} (--final-exec with no modes)")
     if final is not None and a.final_exec:
@@ -695,6 +753,9 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
                         "evaluate the step it reached as the last (a pilot's guard; 0: off)")
     p.add_argument("--train-arg", action="append", default=[],
                    help="extra argument for jaxact.train (repeatable, e.g. --train-arg=--lr=3e-4)")
+    p.add_argument("--warm-eval", action=argparse.BooleanOptionalAction, default=True,
+                   help="compile the evaluations' rollouts beside training, from its first "
+                        "checkpoint (jaxact.evaluate --compile-only), so they start at once")
     p.add_argument("--eval-arg", action="append", default=[],
                    help="extra argument for jaxact.evaluate (repeatable)")
     p.add_argument("--weights-out", default="",

@@ -75,6 +75,9 @@ class EvalConfig:
     compare: tuple = _f((), "more run directories evaluated on the same layouts and keys",
                         nargs="+")
     progress: bool = _f(True, "progress bars")
+    compile_only: bool = _f(False, "compile the policies' rollouts for these layouts and exit, "
+                            "writing nothing: fills JAX's persistent compilation cache (e.g. "
+                            "while training runs) so the real evaluation starts at once")
 
     def __post_init__(self):
         from jaxact.execution import ExecMode
@@ -97,6 +100,7 @@ class EvalConfig:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["compare"] = list(self.compare)
+        del d["compile_only"]  # how it ran, not what it measured (no results to tell apart)
         return d
 
 
@@ -692,6 +696,31 @@ def _label(pol, i: int) -> str:
     return f"{Path(pol.source).name} ({pol.core.encoding}, step {pol.step_number})" if pol.source else f"policy{i}"
 
 
+def precompile(cfg: EvalConfig, policies, log=print) -> dict[str, Any]:
+    """--compile-only: the programs `evaluate` would run for each policy's rollouts (one per
+    world count: splits of the same size share it), compiled and not run. The scripted expert
+    and the references are not compiled. Returns {"compiled": [{policy, worlds, seconds}]}."""
+    import sims
+    from jaxact import rollout
+
+    env = sims.make("bottle_recovery", image_size=None)
+    steps = cfg.steps or env.episode_length
+    sets = layout_sets(env, cfg)
+    if cfg.split == "train":
+        sets = {"train": training_layouts(policies[0], cfg.episodes, log)[0], **sets}
+    done = []
+    for pi, pol in enumerate(policies):
+        for n in sorted({min(sims.max_worlds(cfg.batch), _count(lay)) for lay in sets.values()}):
+            lay = next(v for v in sets.values() if _count(v) >= n)
+            t0 = time.perf_counter()
+            log(f"{_label(pol, pi)}: compiling the rollout ({n} worlds), not running it ...")
+            rollout.precompile(pol, env, _take(lay, 0, n), steps, cfg.latency_steps, cfg.contacts)
+            done.append({"policy": _label(pol, pi), "worlds": n,
+                         "seconds": round(time.perf_counter() - t0, 1)})
+            log(f"{_label(pol, pi)}: compiled the rollout ({n} worlds) in {done[-1]['seconds']} s")
+    return {"compiled": done}
+
+
 def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     """Run the evaluation of `cfg`; returns the eval.json content (also written to disk)."""
     import sims
@@ -700,6 +729,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     shapes = {p.core.input_image_shape for p in policies}
     if len(shapes) > 1:
         raise ValueError(f"--compare: the policies need different camera image sizes {shapes}")
+    if cfg.compile_only:
+        return precompile(cfg, policies, log)
     source = Path(policies[0].source)
     out = Path(cfg.out) if cfg.out else (source.with_name(source.stem + "_eval") if source.is_file()
                                          else source / "eval")

@@ -164,3 +164,33 @@ def test_a_flag_mistake_is_one_line(capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "invalid choice: 'absx'" in err and "usage" not in err
+
+
+
+def test_the_warm_compiles_are_the_evaluations_commands_without_their_output(tmp_path,
+                                                                             monkeypatch):
+    """What a stage compiles beside training: one `--compile-only` evaluation per execution
+    mode, each the command of that mode's evaluation with --out replaced (so the cached
+    program is the one the evaluation runs)."""
+    p = argparse.ArgumentParser()
+    ps._add_stage_flags(p)
+    a = p.parse_args(["--final-exec", "chunk:50", "chunk:10", "--eval-at", "1000",
+                      "--probe-exec", "chunk:10", "--episodes", "600", "--eval-batch", "512",
+                      "--eval-arg=--steps=40"])
+    started = []
+
+    class FakePopen:
+        def __init__(self, cmd, **kw):
+            started.append(cmd)
+
+    monkeypatch.setattr(ps.subprocess, "Popen", FakePopen)
+    train = tmp_path / "train"
+    # chunk:50 and chunk:10 at 512 worlds (the finals), chunk:10 at 256 (the probe's)
+    assert len(ps._warm_evaluations(a, train, 1000, tmp_path)) == 3
+    for (mode, episodes), cmd in zip((("chunk:50", 600), ("chunk:10", 600), ("chunk:10", 256)),
+                                     started):
+        real = ps._eval_cmd(a, train, 1000, "id", episodes, mode, tmp_path / "final",
+                            references=False)
+        i = real.index("--out")
+        assert cmd == real[:i] + ["--compile-only"] + real[i + 2:]
+    assert "--steps=40" in started[0] and all("--expert" not in c for c in started)

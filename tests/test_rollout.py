@@ -60,6 +60,29 @@ def test_precompile_builds_the_program_run_runs(setup):
     np.testing.assert_array_equal(again.clamps, ep.clamps)
 
 
+
+def test_evaluate_compile_only_compiles_the_program_evaluate_runs_and_writes_nothing(
+        setup, tmp_path, capsys):
+    """`jaxact.evaluate --compile-only` (the study compiles its evaluations beside training):
+    nothing is written, and its program is the one rollout.run compiled for the same policy,
+    world count and steps in `setup`: JAX serves it from that compilation (no XLA compile of
+    a rollout happens), while the programs new to this process (the 7-layout draw) compile."""
+    pol, *_ = setup
+    compiled = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, secs, **kw: compiled.append(kw.get("fun_name", ""))
+        if event == "/jax/core/compile/backend_compile_duration" else None)
+    out = tmp_path / "never"
+    args = ["--checkpoint", pol.source, "--episodes", str(N + 3), "--batch", str(N), "--steps",
+            str(STEPS), "--exec", EXEC, "--split", "id", "--no-expert", "--no-progress",
+            "--out", str(out), "--compile-only"]
+    assert evaluate.main(args) == 0
+    assert not out.exists()
+    text = capsys.readouterr().out
+    assert f"compiled the rollout ({N} worlds)" in text and text.count("compiling") == 1
+    assert compiled and not [n for n in compiled if "rollout" in n], compiled
+
+
 def test_a_diverged_world_leaves_the_others_bit_identical(setup):
     """... and the rollout that also keeps whole states (DAgger's branch points) is the same
     rollout: its snapshots are the states a Python loop reaches after that many steps."""
