@@ -170,11 +170,11 @@ def _warm_evaluations(a, train_dir: Path, step: int, sdir: Path) -> list[subproc
         jobs.setdefault((mode, min(episodes, a.eval_batch)), ("id" if split == "all" else split,
                                                                episodes))
     procs = []
-    for (mode, _), (split, episodes) in jobs.items():
+    for (mode, worlds), (split, episodes) in jobs.items():
         cmd = _eval_cmd(a, train_dir, step, split, episodes, mode, None, references=False)
-        _log(f"warm: compiling the {mode} rollout ({min(episodes, a.eval_batch)} worlds) "
-             f"beside training, from checkpoint {step}")
-        logf = open(sdir / f"warm_{mode.replace(':', '')}_{min(episodes, a.eval_batch)}.log", "w")
+        _log(f"warm: compiling the {mode} rollout ({worlds} worlds) beside training, from "
+             f"checkpoint {step}")
+        logf = open(sdir / f"warm_{mode.replace(':', '')}_{worlds}.log", "w")
         procs.append(subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=logf,
                                       stderr=subprocess.STDOUT))
         logf.close()  # the child has its own descriptor

@@ -17,8 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxact._files import atomic_write_json
 from jaxact._cli import OneLineParser
+from jaxact._files import atomic_write_json
 from jaxact.models.layers import PackedDropout, attend
 
 # (name, B, T, S, heads, head_dim, padded keys?)

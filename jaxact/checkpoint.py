@@ -215,8 +215,7 @@ class Checkpointer:
         self._mgr = self._manager()  # forget the step
 
     def close(self) -> None:
-        self._mgr.wait_until_finished()  # a background write finishes before the run ends
-        self._mgr.close()
+        self._mgr.close()  # Orbax's close waits for a background write first
 
 
 def load(run_or_checkpoints_dir: str | Path, step: int | None = None):

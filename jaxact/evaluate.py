@@ -236,6 +236,14 @@ FIELDS = ("score", "success", "stage_step", "steps", "upright_at_end", "clamps",
           "contact_steps", "upper_board_steps", "max_contact_depth", "diverged", "queries")
 
 
+def _worlds_per_call(batch: int, n: int) -> int:
+    """Worlds one compiled rollout holds for a set of n layouts at --batch `batch` (the CPU caps
+    it: sims.max_worlds); every batch of the set is padded to it, so it fixes the program."""
+    import sims
+
+    return min(sims.max_worlds(batch), n)
+
+
 def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc: str,
                  progress: bool, log) -> dict[str, np.ndarray]:
     """fn(layouts, keys) -> dict of per-world arrays, over batches, each saved as it finishes
@@ -248,7 +256,7 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
     per_call = sims.max_worlds(batch)
     if per_call < min(batch, n):
         log(f"{bar_desc}: {per_call} worlds per batch, not {batch} (CPU: sims.CPU_MAX_WORLDS)")
-    batch = min(per_call, n)
+    batch = _worlds_per_call(batch, n)
     chunks = []
     starts = list(range(0, n, batch))
     bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)
@@ -696,21 +704,31 @@ def _label(pol, i: int) -> str:
     return f"{Path(pol.source).name} ({pol.core.encoding}, step {pol.step_number})" if pol.source else f"policy{i}"
 
 
-def precompile(cfg: EvalConfig, policies, log=print) -> dict[str, Any]:
-    """--compile-only: the programs `evaluate` would run for each policy's rollouts (one per
-    world count: splits of the same size share it), compiled and not run. The scripted expert
-    and the references are not compiled. Returns {"compiled": [{policy, worlds, seconds}]}."""
+def _episode_sets(cfg: EvalConfig, policies, log):
+    """(env, control steps, {split: layouts}, {split: reset keys}) of `cfg`'s evaluation; with
+    --split train, the first policy's training demonstrations come first."""
     import sims
-    from jaxact import rollout
 
     env = sims.make("bottle_recovery", image_size=None)
     steps = cfg.steps or env.episode_length
     sets = layout_sets(env, cfg)
+    keys = layout_reset_keys(sets, cfg.seed)
     if cfg.split == "train":
-        sets = {"train": training_layouts(policies[0], cfg.episodes, log)[0], **sets}
+        train = training_layouts(policies[0], cfg.episodes, log)
+        sets, keys = {"train": train[0], **sets}, {"train": train[1], **keys}
+    return env, steps, sets, keys
+
+
+def precompile(cfg: EvalConfig, policies, log=print) -> dict[str, Any]:
+    """--compile-only: the programs `evaluate` would run for each policy's rollouts (one per
+    world count: splits of the same size share it), compiled and not run. The scripted expert
+    and the references are not compiled. Returns {"compiled": [{policy, worlds, seconds}]}."""
+    from jaxact import rollout
+
+    env, steps, sets, _ = _episode_sets(cfg, policies, log)
     done = []
     for pi, pol in enumerate(policies):
-        for n in sorted({min(sims.max_worlds(cfg.batch), _count(lay)) for lay in sets.values()}):
+        for n in sorted({_worlds_per_call(cfg.batch, _count(lay)) for lay in sets.values()}):
             lay = next(v for v in sets.values() if _count(v) >= n)
             t0 = time.perf_counter()
             log(f"{_label(pol, pi)}: compiling the rollout ({n} worlds), not running it ...")
@@ -723,8 +741,6 @@ def precompile(cfg: EvalConfig, policies, log=print) -> dict[str, Any]:
 
 def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     """Run the evaluation of `cfg`; returns the eval.json content (also written to disk)."""
-    import sims
-
     policies = _load_policies(cfg)
     shapes = {p.core.input_image_shape for p in policies}
     if len(shapes) > 1:
@@ -744,13 +760,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
             f.unlink()
     atomic_write_text(saved, resolved)
 
-    env = sims.make("bottle_recovery", image_size=None)
-    steps = cfg.steps or env.episode_length
-    sets = layout_sets(env, cfg)
-    keys = layout_reset_keys(sets, cfg.seed)
-    if cfg.split == "train":
-        train = training_layouts(policies[0], cfg.episodes, log)
-        sets, keys = {"train": train[0], **sets}, {"train": train[1], **keys}
+    env, steps, sets, keys = _episode_sets(cfg, policies, log)
     labels = [_label(p, i) for i, p in enumerate(policies)]
     if len(set(labels)) < len(labels):  # e.g. two runs' train/ directories at the same step
         labels = [f"{lab} [{i}]" for i, lab in enumerate(labels)]
