@@ -292,7 +292,39 @@ def arm_name(encoding: str, variant: str = "") -> str:
     return f"{encoding}+{variant}" if variant else encoding
 
 
+def precompile(a) -> int:
+    """Compile the stage's training programs (the batch program and the train step) into the
+    persistent compilation cache from another dataset of the same recipe, e.g. a few episodes
+    carried to a GPU host, while the stage's own dataset is still being collected there.
+    Their programs depend on the recipe's shapes and the renderer, not on the data (the
+    statistics are traced arguments), so the stage's trainer then loads them from the cache.
+    Runs the stage's own jaxact.train command on that dataset for one step, in a temporary
+    directory it removes; writes nothing of the stage."""
+    import tempfile  # noqa: PLC0415
+
+    if not (Path(a.precompile_on) / "CURRENT").exists():
+        raise ValueError(f"--precompile-on {a.precompile_on}: not a jaxact dataset (no CURRENT "
+                         "file)")
+    with tempfile.TemporaryDirectory(prefix="jaxact_precompile_") as tmp:
+        cmd = _train_cmd(a, Path(tmp) / "train")
+        # the same flags with another dataset, one step, no checkpoint before its end
+        cmd += ["--dataset", str(Path(a.precompile_on).absolute()), "--steps", "1"]
+        _log("precompile: " + " ".join(cmd[2:]))
+        t0 = time.time()
+        with open(Path(tmp) / "train.log", "w") as logf:
+            rc = run_until(cmd, logf, None)
+        text = (Path(tmp) / "train.log").read_text()
+    first = [ln for ln in text.splitlines() if "compiled and ran the first step" in ln]
+    _log(f"precompile: rc {rc} after {time.time() - t0:.0f} s"
+         + (f" ({first[-1].split('jaxact.train: ')[-1]})" if first else ""))
+    if rc != 0:
+        print(text[-3000:], flush=True)
+    return 0 if rc == 0 else 1
+
+
 def stage(a) -> int:
+    if getattr(a, "precompile_on", ""):
+        return precompile(a)
     name = f"{arm_name(a.encoding, getattr(a, 'variant', ''))}_s{a.seed}"
     sdir = Path(a.out) / name
     result = sdir / "stage.json"
@@ -776,6 +808,10 @@ def main(argv=None) -> int:
     ps.add_argument("--seed", type=int, default=0)
     ps.add_argument("--variant", default="", help="name of an ablation arm (its stage directory "
                     "is ENCODING+VARIANT_sSEED; pass its training change with --train-arg)")
+    ps.add_argument("--precompile-on", default="", metavar="DATASET",
+                    help="only compile this stage's training programs into the compilation "
+                         "cache, from DATASET (another dataset of the same recipe, e.g. a few "
+                         "episodes), for one step; the stage itself is not run")
     _add_stage_flags(ps)
     ps.set_defaults(func=stage)
     pa = sub.add_parser("run", help="the whole study: collect, every stage, report (resumes)")

@@ -41,9 +41,26 @@ ds=${STUDY_DATASET:-data/study}
 if [ -n "${STUDY_DATA:-}" ]; then mkdir -p data && tar -xf "$STUDY_DATA" -C data || exit 1
 elif [ ! -f "$ds/CURRENT" ]; then
   t0=$(date +%s); rm -rf "$ds"
+  # STUDY_PRECOMPILE=DIR or .tar (a few episodes of the same recipe, e.g. collected on a CPU
+  # with benchmarks/study_data.env's flags and --episodes 4): the stage's training programs
+  # compile from it into the cache while the collection runs (`paper_study.py stage
+  # --precompile-on`), instead of after it; both allocate GPU memory on demand meanwhile.
+  pc_pid=""
+  if [ -n "${STUDY_PRECOMPILE:-}" ]; then
+    pc=$STUDY_PRECOMPILE
+    if [ -f "$pc" ]; then mkdir -p /tmp/precompile_data && tar -xf "$pc" -C /tmp/precompile_data \
+      && pc=/tmp/precompile_data/$(tar -tf "$pc" | head -n 1 | cut -d/ -f1); fi
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    python3 benchmarks/paper_study.py stage --out /tmp/precompile_stage "$@" --precompile-on "$pc" \
+      > "$OUT/precompile.log" 2>&1 &
+    pc_pid=$!
+  fi
   python3 -m sims.collect $STUDY_COLLECT --no-progress --out "$ds" 2>&1 | tee "$OUT/collect.log" | tail -n 3
   [ -f "$ds/CURRENT" ] || { echo "study_job: collect failed (see $OUT/collect.log)"; exit 1; }
   echo "study_job: collected $ds in $(( $(date +%s) - t0 )) s"
+  if [ -n "$pc_pid" ]; then
+    wait "$pc_pid"; echo "study_job: precompile rc $? at $(( $(date +%s) - t0 )) s:"; tail -n 1 "$OUT/precompile.log"
+  fi
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 python3 -c "import jax, flax, mujoco; print('jax', jax.__version__, 'flax', flax.__version__, 'mujoco', mujoco.__version__, jax.devices())" | tee -a "$OUT/gpu.txt"
