@@ -194,3 +194,33 @@ def test_the_warm_compiles_are_the_evaluations_commands_without_their_output(tmp
         i = real.index("--out")
         assert cmd == real[:i] + ["--compile-only"] + real[i + 2:]
     assert "--steps=40" in started[0] and all("--expert" not in c for c in started)
+
+
+def test_the_precompile_is_the_stages_training_on_another_dataset_for_one_step(tmp_path,
+                                                                              monkeypatch):
+    """`stage --precompile-on D` runs the stage's own jaxact.train command with only the
+    dataset and the step count changed (as the trainer resolves them: a repeated flag's last
+    value wins), so the programs it puts in the cache are the stage's; it writes nothing of
+    the stage."""
+    from jaxact.train.__main__ import parse
+
+    other = tmp_path / "few"
+    other.mkdir()
+    (other / "CURRENT").write_text("v000001\n")
+    flags = ["--steps", "5836", "--warmup", "200", "--lr", "6.08e-5", "--lr-end", "2e-5",
+             "--train-arg=--s0-noise=0.01", "--out", str(tmp_path / "study")]
+    seen = []
+    monkeypatch.setattr(ps, "run_until", lambda cmd, logf, seconds: seen.append(cmd) or 0)
+    assert ps.main(["stage", "--encoding", "eps", *flags, "--precompile-on", str(other)]) == 0
+    assert not (tmp_path / "study").exists()
+    p = argparse.ArgumentParser()
+    ps._add_stage_flags(p)
+    a = p.parse_args(flags)
+    a.encoding, a.seed = "eps", 0
+    stage_cfg = parse(ps._train_cmd(a, tmp_path / "train")[3:]).to_dict()
+    pre_cfg = parse(seen[0][3:]).to_dict()
+    assert (pre_cfg["dataset"], pre_cfg["steps"]) == (str(other), 1)
+    assert {k: v for k, v in pre_cfg.items() if k not in ("dataset", "steps", "out")} == {
+        k: v for k, v in stage_cfg.items() if k not in ("dataset", "steps", "out")}
+    assert stage_cfg["decay_steps"] == 5636 and stage_cfg["s0_noise"] == 0.01
+    assert ps.main(["stage", "--precompile-on", str(tmp_path / "none")]) == 2
