@@ -1,0 +1,149 @@
+"""How a policy's grasped-but-never-upright episodes fail (issue 17's pilot): where the pads
+closed on the bottle, whether the bottle turned with the hand, and where it ended.
+
+    python benchmarks/pilot_grasp.py --weights .carry/eps2500_s0_w14164.npz --episodes 128 \
+        --save-trajectories /tmp/traj.npz --json benchmarks/pilot_grasp_w14164_cpu.json
+    python benchmarks/pilot_grasp.py --trajectories /tmp/traj.npz --json ...   (no rollout)
+
+Rolls the policy on evaluate's first N ID layouts (`--seed 0`, environment B, the same layouts
+and reset keys as `python -m jaxact.evaluate --split id --seed 0`) recording every world's qpos,
+then rebuilds each recorded state with MuJoCo's kinematics (the world's own model variant) and
+measures, per episode: the pad midpoint's offset from the bottle's axis (radial) and along it
+from the bottle's centre, shortly after the grasp; the bottle's tilt from vertical after the
+grasp (does it turn with the hand?); whether it fell below its board (off the shelf).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jaxact  # noqa: E402,F401  (XLA flags before jax)
+
+AFTER_GRASP = 5  # control steps after the grasp flag at which the grasp point is measured
+TURN_CHECK = 60  # ... at which the bottle's tilt says whether it turned with the hand
+FAR_ALONG_MM = 20.0
+
+
+def record(weights: str, episodes: int, exec_mode: str) -> dict:
+    import jax
+
+    import sims
+    from jaxact import policy as policy_lib
+    from jaxact import rollout
+    from jaxact.evaluate import _take, layout_reset_keys
+
+    pol = policy_lib.load(weights, exec=exec_mode)
+    env = sims.make("bottle_recovery", image_size=None)
+    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
+    keys = layout_reset_keys({"id": lay}, 0)["id"]
+    t0 = time.perf_counter()
+    res = rollout.run(pol, env, _take(lay, 0, episodes), jax.random.PRNGKey(0), env.episode_length,
+                      record=tuple(range(episodes)), keys=keys)
+    print(f"rolled {episodes} worlds in {time.perf_counter() - t0:.0f} s", flush=True)
+    return {"traj": np.asarray(res.trajectories), "score": np.asarray(res.score),
+            "stage_step": np.asarray(res.stage_step), "steps": np.asarray(res.steps),
+            "bottle_type": np.asarray(lay.bottle_type), "environment": np.asarray(lay.environment),
+            "weights": weights, "exec": exec_mode}
+
+
+def measure(rec: dict) -> dict[str, np.ndarray]:
+    import mujoco
+
+    import sims
+    from sims import mjcf
+
+    env = sims.make("bottle_recovery", image_size=None)
+    b = env.bottle_qpos_id
+    pads = [env.geom_ids["pad_left"], env.geom_ids["pad_right"]]
+    models: dict = {}
+    traj, score, stage = rec["traj"], rec["score"], rec["stage_step"]
+    n = len(score)
+    out = {k: np.full(n, np.nan) for k in ("radial_mm", "along_mm", "tilt_after_deg", "fell_m")}
+    for i in range(n):
+        end = int(min(rec["steps"][i], traj.shape[1]))
+        z0 = traj[i, 0, b + 2]
+        out["fell_m"][i] = z0 - traj[i, end - 1, b + 2]  # > 0: below where it lay
+        g = int(stage[i, 0])
+        if g < 0:
+            continue
+        key = (int(rec["environment"][i]), int(rec["bottle_type"][i]))
+        if key not in models:
+            models[key] = mujoco.MjModel.from_xml_string(mjcf.build_xml(*key))
+        m = models[key]
+        d = mujoco.MjData(m)
+        d.qpos[:] = traj[i, min(g + AFTER_GRASP, end - 1)]
+        mujoco.mj_kinematics(m, d)
+        centre = d.xpos[env.bottle_body_id]
+        axis = d.xmat[env.bottle_body_id].reshape(3, 3)[:, 2]
+        rel = (d.geom_xpos[pads[0]] + d.geom_xpos[pads[1]]) / 2 - centre
+        along = float(rel @ axis)
+        out["along_mm"][i] = along * 1000
+        out["radial_mm"][i] = float(np.linalg.norm(rel - along * axis)) * 1000
+        q = traj[i, min(g + TURN_CHECK, end - 1), b + 3:b + 7]  # w, x, y, z
+        out["tilt_after_deg"][i] = np.degrees(np.arccos(np.clip(1 - 2 * (q[1] ** 2 + q[2] ** 2), -1, 1)))
+    return out
+
+
+def summarize(rec: dict, per: dict) -> dict:
+    from jaxact import intervals
+
+    score = rec["score"]
+    rows = {}
+    for name, mask in (("success (4)", score == 4), ("grasped, never upright (1)", score == 1),
+                       ("never grasped (0)", score == 0)):
+        if not mask.any():
+            continue
+        row = {"episodes": int(mask.sum()),
+               "fell_off_the_shelf": intervals.cluster_bootstrap(
+                   (per["fell_m"][mask] > 0.05).astype(float)).to_dict()}
+        grasped = mask & np.isfinite(per["along_mm"])
+        if grasped.any():
+            far = (np.abs(per["along_mm"][grasped]) > FAR_ALONG_MM).astype(float)
+            row.update({
+                f"grasp_along_over_{FAR_ALONG_MM:.0f}mm": intervals.cluster_bootstrap(far).to_dict(),
+                **{f"{k}_p10_p50_p90": np.percentile(per[k][grasped], [10, 50, 90]).round(1).tolist()
+                   for k in ("along_mm", "radial_mm", "tilt_after_deg")}})
+        rows[name] = row
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--weights", default="")
+    p.add_argument("--episodes", type=int, default=128)
+    p.add_argument("--exec", default="chunk:50")
+    p.add_argument("--trajectories", default="", help="a --save-trajectories file: no rollout")
+    p.add_argument("--save-trajectories", default="")
+    p.add_argument("--json", default="")
+    a = p.parse_args(argv)
+    if a.trajectories:
+        rec = dict(np.load(a.trajectories, allow_pickle=False))
+        rec["weights"], rec["exec"] = str(rec["weights"]), str(rec["exec"])
+    elif a.weights:
+        rec = record(a.weights, a.episodes, a.exec)
+        if a.save_trajectories:
+            np.savez_compressed(a.save_trajectories, **rec)
+    else:
+        p.error("pass --weights or --trajectories")
+    per = measure(rec)
+    rows = summarize(rec, per)
+    print(json.dumps(rows, indent=1))
+    if a.json:
+        doc = {"weights": rec["weights"], "exec": rec["exec"], "episodes": int(len(rec["score"])),
+               "layouts": "evaluate --split id --seed 0 --environment B, the first N",
+               "after_grasp_steps": AFTER_GRASP, "turn_check_steps": TURN_CHECK, "rows": rows,
+               "per_episode": {"score": rec["score"].tolist(),
+                               **{k: np.round(v, 2).tolist() for k, v in per.items()}}}
+        Path(a.json).write_text(json.dumps(doc, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
