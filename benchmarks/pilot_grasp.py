@@ -15,7 +15,6 @@ grasp (does it turn with the hand?); whether it fell below its board (off the sh
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -25,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
+from jaxact._cli import OneLineParser  # noqa: E402
 
 AFTER_GRASP = 5  # control steps after the grasp flag at which the grasp point is measured
 TURN_CHECK = 60  # ... at which the bottle's tilt says whether it turned with the hand
@@ -115,7 +115,7 @@ def summarize(rec: dict, per: dict) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", default="")
     p.add_argument("--episodes", type=int, default=128)
     p.add_argument("--exec", default="chunk:50")
