@@ -3,7 +3,8 @@ closed on the bottle, whether the bottle turned with the hand, and where it ende
 
     python benchmarks/pilot_grasp.py --weights .carry/eps2500_s0_w14164.npz --episodes 128 \
         --save-trajectories /tmp/traj.npz --json benchmarks/pilot_grasp_w14164_cpu.json
-    python benchmarks/pilot_grasp.py --trajectories /tmp/traj.npz --json ...   (no rollout)
+    python benchmarks/pilot_grasp.py --trajectories /tmp/traj.npz /tmp/traj2.npz --json ...
+        (no rollout; --first 128 --episodes 128 records evaluate's layouts 128-255)
 
 Rolls the policy on evaluate's first N ID layouts (`--seed 0`, environment B, the same layouts
 and reset keys as `python -m jaxact.evaluate --split id --seed 0`) recording every world's qpos,
@@ -31,7 +32,7 @@ TURN_CHECK = 60  # ... at which the bottle's tilt says whether it turned with th
 FAR_ALONG_MM = 20.0
 
 
-def record(weights: str, episodes: int, exec_mode: str) -> dict:
+def record(weights: str, episodes: int, exec_mode: str, first: int = 0) -> dict:
     import jax
 
     import sims
@@ -41,16 +42,20 @@ def record(weights: str, episodes: int, exec_mode: str) -> dict:
 
     pol = policy_lib.load(weights, exec=exec_mode)
     env = sims.make("bottle_recovery", image_size=None)
-    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
-    keys = layout_reset_keys({"id": lay}, 0)["id"]
+    # evaluate's layouts and keys are drawn for the whole set, so the first + N of them
+    lay = env.eval_layouts(0, first + episodes, split="id", environment="B", ood="all")
+    keys = layout_reset_keys({"id": lay}, 0)["id"][first:]
+    lay = _take(lay, first, first + episodes)
     t0 = time.perf_counter()
-    res = rollout.run(pol, env, _take(lay, 0, episodes), jax.random.PRNGKey(0), env.episode_length,
+    res = rollout.run(pol, env, lay, jax.random.PRNGKey(0), env.episode_length,
                       record=tuple(range(episodes)), keys=keys)
+    traj = np.asarray(res.trajectories)  # waits for the rollout (JAX dispatches asynchronously)
     print(f"rolled {episodes} worlds in {time.perf_counter() - t0:.0f} s", flush=True)
-    return {"traj": np.asarray(res.trajectories), "score": np.asarray(res.score),
+    return {"traj": traj, "score": np.asarray(res.score),
             "stage_step": np.asarray(res.stage_step), "steps": np.asarray(res.steps),
             "bottle_type": np.asarray(lay.bottle_type), "environment": np.asarray(lay.environment),
-            "weights": weights, "exec": exec_mode}
+            "layout_index": np.arange(first, first + episodes), "weights": weights,
+            "exec": exec_mode}
 
 
 def measure(rec: dict) -> dict[str, np.ndarray]:
@@ -118,16 +123,20 @@ def main(argv=None) -> int:
     p = OneLineParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--weights", default="")
     p.add_argument("--episodes", type=int, default=128)
+    p.add_argument("--first", type=int, default=0, help="start at evaluate's layout K")
     p.add_argument("--exec", default="chunk:50")
-    p.add_argument("--trajectories", default="", help="a --save-trajectories file: no rollout")
+    p.add_argument("--trajectories", nargs="*", default=[],
+                   help="--save-trajectories files (of one policy): no rollout")
     p.add_argument("--save-trajectories", default="")
     p.add_argument("--json", default="")
     a = p.parse_args(argv)
     if a.trajectories:
-        rec = dict(np.load(a.trajectories, allow_pickle=False))
-        rec["weights"], rec["exec"] = str(rec["weights"]), str(rec["exec"])
+        parts = [dict(np.load(f, allow_pickle=False)) for f in a.trajectories]
+        rec = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]
+               if k not in ("weights", "exec")}
+        rec["weights"], rec["exec"] = str(parts[0]["weights"]), str(parts[0]["exec"])
     elif a.weights:
-        rec = record(a.weights, a.episodes, a.exec)
+        rec = record(a.weights, a.episodes, a.exec, a.first)
         if a.save_trajectories:
             np.savez_compressed(a.save_trajectories, **rec)
     else:
@@ -140,6 +149,7 @@ def main(argv=None) -> int:
                "layouts": "evaluate --split id --seed 0 --environment B, the first N",
                "after_grasp_steps": AFTER_GRASP, "turn_check_steps": TURN_CHECK, "rows": rows,
                "per_episode": {"score": rec["score"].tolist(),
+                               "layout_index": rec.get("layout_index", np.arange(len(rec["score"]))).tolist(),
                                **{k: np.round(v, 2).tolist() for k, v in per.items()}}}
         Path(a.json).write_text(json.dumps(doc, indent=1))
     return 0
