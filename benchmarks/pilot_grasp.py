@@ -26,10 +26,12 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 from jaxact._cli import OneLineParser  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
 
 AFTER_GRASP = 5  # control steps after the grasp flag at which the grasp point is measured
 TURN_CHECK = 60  # ... at which the bottle's tilt says whether it turned with the hand
 FAR_ALONG_MM = 20.0
+FELL_M = 0.05  # ended this far below where it lay: off the shelf
 
 
 def record(weights: str, episodes: int, exec_mode: str, first: int = 0) -> dict:
@@ -81,18 +83,20 @@ def measure(rec: dict) -> dict[str, np.ndarray]:
         key = (int(rec["environment"][i]), int(rec["bottle_type"][i]))
         if key not in models:
             models[key] = mujoco.MjModel.from_xml_string(mjcf.build_xml(*key))
-        m = models[key]
-        d = mujoco.MjData(m)
-        d.qpos[:] = traj[i, min(g + AFTER_GRASP, end - 1)]
-        mujoco.mj_kinematics(m, d)
-        centre = d.xpos[env.bottle_body_id]
-        axis = d.xmat[env.bottle_body_id].reshape(3, 3)[:, 2]
-        rel = (d.geom_xpos[pads[0]] + d.geom_xpos[pads[1]]) / 2 - centre
+        m, d = models[key], mujoco.MjData(models[key])
+
+        def at(t):  # the bottle's centre and axis (neck up, as the rubric's) and the pad midpoint
+            d.qpos[:] = traj[i, min(g + t, end - 1)]
+            mujoco.mj_kinematics(m, d)
+            return (d.xpos[env.bottle_body_id], d.xmat[env.bottle_body_id].reshape(3, 3)[:, 2],
+                    (d.geom_xpos[pads[0]] + d.geom_xpos[pads[1]]) / 2)
+
+        centre, axis, pad_mid = at(AFTER_GRASP)
+        rel = pad_mid - centre
         along = float(rel @ axis)
         out["along_mm"][i] = along * 1000
         out["radial_mm"][i] = float(np.linalg.norm(rel - along * axis)) * 1000
-        q = traj[i, min(g + TURN_CHECK, end - 1), b + 3:b + 7]  # w, x, y, z
-        out["tilt_after_deg"][i] = np.degrees(np.arccos(np.clip(1 - 2 * (q[1] ** 2 + q[2] ** 2), -1, 1)))
+        out["tilt_after_deg"][i] = np.degrees(np.arccos(np.clip(at(TURN_CHECK)[1][2], -1, 1)))
     return out
 
 
@@ -107,7 +111,7 @@ def summarize(rec: dict, per: dict) -> dict:
             continue
         row = {"episodes": int(mask.sum()),
                "fell_off_the_shelf": intervals.cluster_bootstrap(
-                   (per["fell_m"][mask] > 0.05).astype(float)).to_dict()}
+                   (per["fell_m"][mask] > FELL_M).astype(float)).to_dict()}
         grasped = mask & np.isfinite(per["along_mm"])
         if grasped.any():
             far = (np.abs(per["along_mm"][grasped]) > FAR_ALONG_MM).astype(float)
@@ -130,28 +134,31 @@ def main(argv=None) -> int:
     p.add_argument("--save-trajectories", default="")
     p.add_argument("--json", default="")
     a = p.parse_args(argv)
-    if a.trajectories:
-        parts = [dict(np.load(f, allow_pickle=False)) for f in a.trajectories]
-        rec = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]
-               if k not in ("weights", "exec")}
-        rec["weights"], rec["exec"] = str(parts[0]["weights"]), str(parts[0]["exec"])
-    elif a.weights:
-        rec = record(a.weights, a.episodes, a.exec, a.first)
-        if a.save_trajectories:
-            np.savez_compressed(a.save_trajectories, **rec)
-    else:
+    if not (a.trajectories or a.weights):
         p.error("pass --weights or --trajectories")
+    try:  # a missing or wrong file: one line, exit 2
+        if a.trajectories:
+            parts = [dict(np.load(f, allow_pickle=False)) for f in a.trajectories]
+            rec = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]
+                   if k not in ("weights", "exec")}
+            rec["weights"], rec["exec"] = str(parts[0]["weights"]), str(parts[0]["exec"])
+        else:
+            rec = record(a.weights, a.episodes, a.exec, a.first)
+    except (OSError, ValueError, KeyError) as e:
+        p.error(str(e))
+    if a.save_trajectories and not a.trajectories:
+        np.savez_compressed(a.save_trajectories, **rec)
     per = measure(rec)
     rows = summarize(rec, per)
     print(json.dumps(rows, indent=1))
     if a.json:
         doc = {"weights": rec["weights"], "exec": rec["exec"], "episodes": int(len(rec["score"])),
-               "layouts": "evaluate --split id --seed 0 --environment B, the first N",
+               "layouts": "evaluate --split id --seed 0 --environment B (layout_index)",
                "after_grasp_steps": AFTER_GRASP, "turn_check_steps": TURN_CHECK, "rows": rows,
                "per_episode": {"score": rec["score"].tolist(),
-                               "layout_index": rec.get("layout_index", np.arange(len(rec["score"]))).tolist(),
+                               "layout_index": rec["layout_index"].tolist(),
                                **{k: np.round(v, 2).tolist() for k, v in per.items()}}}
-        Path(a.json).write_text(json.dumps(doc, indent=1))
+        atomic_write_json(a.json, doc)
     return 0
 
 

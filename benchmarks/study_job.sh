@@ -51,7 +51,7 @@ elif [ ! -f "$ds/CURRENT" ]; then
     if [ -f "$pc" ]; then mkdir -p /tmp/precompile_data && tar -xf "$pc" -C /tmp/precompile_data \
       && pc=/tmp/precompile_data/$(tar -tf "$pc" | head -n 1 | cut -d/ -f1); fi
     export XLA_PYTHON_CLIENT_PREALLOCATE=false
-    python3 benchmarks/paper_study.py stage --out /tmp/precompile_stage "$@" --precompile-on "$pc" \
+    python3 benchmarks/paper_study.py stage "$@" --precompile-on "$pc" \
       > "$OUT/precompile.log" 2>&1 &
     pc_pid=$!
   fi

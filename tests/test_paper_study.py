@@ -166,7 +166,6 @@ def test_a_flag_mistake_is_one_line(capsys):
     assert err.count("\n") == 1 and "invalid choice: 'absx'" in err and "usage" not in err
 
 
-
 def test_the_warm_compiles_are_the_evaluations_commands_without_their_output(tmp_path,
                                                                              monkeypatch):
     """What a stage compiles beside training: one `--compile-only` evaluation per execution

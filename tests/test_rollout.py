@@ -60,7 +60,6 @@ def test_precompile_builds_the_program_run_runs(setup):
     np.testing.assert_array_equal(again.clamps, ep.clamps)
 
 
-
 def test_evaluate_compile_only_compiles_the_program_evaluate_runs_and_writes_nothing(
         setup, tmp_path, capsys):
     """`jaxact.evaluate --compile-only` (the study compiles its evaluations beside training):
