@@ -24,7 +24,10 @@ episode, and `render_fn` redraws the frames on device).
 
 Deterministic given the seed: layouts, expert styles and every per-step draw are derived from
 it, batches are processed in a fixed order, and the dataset's timestamps are derived from the
-seed (not the clock), so the same seed and arguments give byte-identical files.
+seed (not the clock), so the same seed and arguments give byte-identical files on one
+machine. Across GPUs they need not: MJX's float results differ with the card and its autotuning,
+so a few expert episodes end a step apart or fail (the 2500-episode recipe gave 1,354,374 /
+1,354,202 / 1,354,381 frames on two H200s and an H100; benchmarks/RESULTS.md, 2026-12-24).
 """
 
 from __future__ import annotations
