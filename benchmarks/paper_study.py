@@ -216,7 +216,9 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
         key = REFERENCE_ROWS.get(name, "policy")
         row[key] = {s: {k: summ[s][k] for k in ("episodes", "score", "score_sd", "success",
                                                 "histogram", "failures", "time_to_stage_s",
-                                                "clamp_episodes", "link_contact_episodes")
+                                                "clamp_episodes", "arm_clamp_episodes",
+                                                "clamp_episodes_by_joint",
+                                                "link_contact_episodes")
                         if k in summ[s]} for s in summ}
     pol = row.get("policy", {})
     brief = ", ".join(f"{s} success {100 * v['success']['value']:.1f}% "
@@ -542,7 +544,19 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
                 "success_seeds": _seed_interval(succ),
                 "success": sum(c["episodes"] * c["success"]["value"] for c in cells) / n,
             }
+            if all("histogram" in c for c in cells):
+                enc[split]["histogram"] = [sum(c["histogram"][k] for c in cells) for k in range(5)]
+            for key, field in DANGER_FIELDS:
+                if all(field in c for c in cells):  # a fraction of every seed's episodes
+                    enc[split][key] = sum(c["episodes"] * c[field]["value"] for c in cells) / n
     return res
+
+
+# The report's failure and "dangerous movement" columns: (key in collect_results' split rows,
+# evaluate's summary field). The rails-or-arm clamps are the safety envelope stopping a motion;
+# the gripper's alone are mostly an empty hand reopening (RESULTS.md, 2026-12-24).
+DANGER_FIELDS = (("arm_clamped", "arm_clamp_episodes"), ("clamped", "clamp_episodes"),
+                 ("shelf_contact", "link_contact_episodes"))
 
 
 def _fmt_pct(x: float) -> str:
@@ -606,6 +620,21 @@ def format_report(res: dict) -> str:
         lines.append(f"- {e} ({r['exec']}): {per_seed}{change}")
         probes = "; ".join(", ".join(f"{st}: {_fmt_pct(v)}" for st, v in pr) for pr in r["probes"])
         lines.append(f"  ID success by training step: {probes}")
+    lines += ["", "Failures and dangerous movements, pooled over seeds: the score histogram (a "
+              "failed episode stopped at the stage of its score), the share of episodes in which "
+              "the safety envelope clamped a rail or arm target / any target (the gripper's "
+              "included), and those with an arm link inside shelf geometry", "",
+              "| arm | split | scores 0/1/2/3/4 | rails or arm clamped | any joint clamped | "
+              "arm link in a shelf |", "|---|---|---|---|---|---|"]
+    for e in encs:
+        for split in SPLIT_ORDER:
+            r = res[e].get(split)
+            if r is None:
+                continue
+            hist = "/".join(map(str, r["histogram"])) if "histogram" in r else "n/a"
+            cells = [_fmt_pct(r[k]) if k in r else "n/a" for k, _ in DANGER_FIELDS]
+            lines.append(f"| {e} | {split} | {hist} | " + " | ".join(cells) + " |")
+    lines.append("")
     titles = {"expert": "scripted expert (the ceiling)", "hold": "hold the start pose (the floor)",
               "replay": "nearest demonstration replayed open-loop in the eps frame"}
     for ref, title in titles.items():

@@ -437,8 +437,15 @@ expert_fn = _expert_fn
 
 # ------------------------------------------------------------------------------ summaries
 
-def summarize(res: dict[str, np.ndarray], control_dt: float, seed: int = 0) -> dict[str, Any]:
-    """Table I/II figures of one policy on one set of episodes (one episode per layout)."""
+def summarize(res: dict[str, np.ndarray], control_dt: float, seed: int = 0,
+              joint_names: Sequence[str] | None = None,
+              arm_joints: Sequence[int] = ()) -> dict[str, Any]:
+    """Table I/II figures of one policy on one set of episodes (one episode per layout).
+
+    With `joint_names` (the robot spec's order of `res["clamps"]`' columns) the clamps are also
+    counted per joint, and for the `arm_joints` (the rails and the arm) alone: a gripper reopening after it lost the
+    bottle is clamped by the envelope's rate limit at every reopening, which is no dangerous
+    movement, and in a failing policy's episodes it outnumbers every other joint's clamps."""
     score = res["score"].astype(np.float64)
     n = len(score)
     out = {
@@ -463,6 +470,17 @@ def summarize(res: dict[str, np.ndarray], control_dt: float, seed: int = 0) -> d
         }
         out["clamp_episodes"] = intervals.cluster_bootstrap((res["clamp_steps"] > 0).astype(float),
                                                             seed=seed).to_dict()
+        if joint_names is not None and "clamps" in res:
+            clamped = np.asarray(res["clamps"]) > 0  # (episodes, joints)
+            if clamped.shape[1] != len(joint_names):
+                raise ValueError(f"summarize: clamps have {clamped.shape[1]} joints, the spec "
+                                 f"names {len(joint_names)}")
+            arm = clamped[:, list(arm_joints)].any(axis=1)
+            out["clamp_episodes_by_joint"] = {n: int(clamped[:, i].sum())
+                                              for i, n in enumerate(joint_names)}
+            out["arm_clamp_episodes"] = intervals.cluster_bootstrap(arm.astype(float),
+                                                                    seed=seed).to_dict()
+            out["failures"]["with_arm_clamps"] = int(np.sum(failed & arm))
         out["link_contact_episodes"] = intervals.cluster_bootstrap(
             (res["contact_steps"] > 0).astype(float), seed=seed).to_dict()
         out["upper_board_episodes"] = int(np.sum(res["upper_board_steps"] > 0))
@@ -510,12 +528,17 @@ def format_details(name: str, summary: dict[str, dict], splits) -> str:
             continue
         f = s["failures"]
         t = ", ".join("-" if v is None else f"{v:.1f}s" for v in s["time_to_stage_s"])
+        arm_failed = (f" ({f['with_arm_clamps']} of the rails or arm)"
+                      if "with_arm_clamps" in f else "")
+        arm_all = (f" (rails or arm {_est(s['arm_clamp_episodes']).fmt(pct=True)})"
+                   if "arm_clamp_episodes" in s else "")
         lines.append(
             f"  {split:<5} scores 0-4: {s['histogram']}; median time to stages 1-4: {t}; "
             f"failed {f['episodes']} (stopped at stage 0/1/2/3: "
             f"{[f['stopped_at_stage'][str(k)] for k in range(4)]}, diverged {f['diverged']}, "
-            f"with clamps {f['with_clamps']}, with arm-shelf contacts {f['with_link_contacts']}); "
-            f"episodes with clamps {_est(s['clamp_episodes']).fmt(pct=True)}, with arm-shelf "
+            f"with clamps {f['with_clamps']}{arm_failed}, with arm-shelf contacts "
+            f"{f['with_link_contacts']}); episodes with clamps "
+            f"{_est(s['clamp_episodes']).fmt(pct=True)}{arm_all}, with arm-shelf "
             f"contacts {_est(s['link_contact_episodes']).fmt(pct=True)}")
     return "\n".join(lines)
 
@@ -787,13 +810,16 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
                                          f"{tag} {s}", cfg.progress, log)
                          for s in sets if s != "sweep"}
 
+    from sims.facts import JOINTS
+
     splits = [s for s in sets if s != "sweep"]
     dt = env.control_dt
     summaries = {}
     for name, by_split in results.items():
-        summ = {s: summarize(by_split[s], dt, cfg.seed) for s in splits}
+        summ = {s: summarize(by_split[s], dt, cfg.seed, env.joint_names, JOINTS.rails_and_arm)
+                for s in splits}
         total = {k: np.concatenate([by_split[s][k] for s in splits]) for k in by_split[splits[0]]}
-        summ["total"] = summarize(total, dt, cfg.seed)
+        summ["total"] = summarize(total, dt, cfg.seed, env.joint_names, JOINTS.rails_and_arm)
         summaries[name] = summ
     report = {"tables": format_tables(summaries, splits)}
     details = [format_details(n, summaries[n], splits) for n in labels]

@@ -20,9 +20,14 @@ import paper_study as ps  # noqa: E402
 
 def _split_row(scores: np.ndarray) -> dict:
     succ = float(np.mean(scores == 4))
+    arm_clamped = scores < 2  # a synthetic rule, so the pooled share can be computed directly
     return {"episodes": int(scores.size), "score": {"value": float(scores.mean())},
             "score_sd": float(scores.std(ddof=1)),
-            "success": {"value": succ, "lo": max(0.0, succ - 0.1), "hi": min(1.0, succ + 0.1)}}
+            "success": {"value": succ, "lo": max(0.0, succ - 0.1), "hi": min(1.0, succ + 0.1)},
+            "histogram": [int(np.sum(scores == k)) for k in range(5)],
+            "arm_clamp_episodes": {"value": float(np.mean(arm_clamped))},
+            "clamp_episodes": {"value": float(np.mean(scores < 4))},
+            "link_contact_episodes": {"value": float(np.mean(scores == 0))}}
 
 
 def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> None:
@@ -59,6 +64,10 @@ def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
             assert got["score_mean"] == pytest.approx(pooled.mean())
             assert got["score_sd"] == pytest.approx(pooled.std(ddof=1))
             assert got["success"] == pytest.approx(np.mean(pooled == 4))
+            assert got["histogram"] == [int(np.sum(pooled == k)) for k in range(5)]
+            assert got["arm_clamped"] == pytest.approx(np.mean(pooled < 2))
+            assert got["clamped"] == pytest.approx(np.mean(pooled < 4))
+            assert got["shelf_contact"] == pytest.approx(np.mean(pooled == 0))
             mean, lo, hi = got["success_seeds"]
             assert lo < mean < hi and mean == pytest.approx(np.mean([np.mean(r[split] == 4)
                                                                      for r in runs]))
@@ -66,6 +75,9 @@ def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
     assert "eps+s0noise0.05 (sim) | eps+s0noise0.05 (paper)" in text
     assert "3.30 +- 0.80" in text.split("Table II")[0]  # the paper's Eps/Eps ID score beside ours
     assert "| - |" in text  # no paper figure for the ablation arm
+    abs_id = res["abs"]["id"]
+    assert (f"| abs | id | {'/'.join(map(str, abs_id['histogram']))} | "
+            f"{100 * abs_id['arm_clamped']:.1f}% |") in text
     assert ps.report(type("A", (), {"out": str(tmp_path), "exec": None})()) == 0
     assert (tmp_path / "report.md").exists() and (tmp_path / "scores.png").exists()
 

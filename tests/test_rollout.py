@@ -152,6 +152,33 @@ def test_cluster_bootstrap_and_mcnemar_against_independent_formulas():
     assert abs(m["p_value"] - 2 * (1 + 6) / 2 ** 6) < 1e-12  # exact two-sided binomial
 
 
+def test_summarize_counts_the_rails_and_arm_clamps_apart_from_the_grippers():
+    """An episode whose only clamps are the gripper's is clamped but has no rail or arm clamp;
+    the per-joint counts are episodes, not clamp events."""
+    from sims.facts import JOINTS
+    from jaxact.spec import GHOST
+
+    clamps = np.zeros((4, 10), np.int32)
+    clamps[0, 9] = 190  # the gripper alone, many times
+    clamps[1, [0, 9]] = (2, 5)  # the X rail and the gripper
+    clamps[2, 4] = 1  # one arm joint once
+    res = {"score": np.array([1, 0, 4, 4]), "success": np.array([False, False, True, True]),
+           "stage_step": np.full((4, 4), -1), "diverged": np.zeros(4, bool),
+           "clamps": clamps, "clamp_steps": (clamps > 0).sum(1) * 3,
+           "contact_steps": np.zeros(4, np.int32), "upper_board_steps": np.zeros(4, np.int32),
+           "upright_at_end": np.zeros(4, bool)}
+    s = evaluate.summarize(res, 0.02, 0, GHOST.joint_names, JOINTS.rails_and_arm)
+    assert s["clamp_episodes"]["value"] == 0.75
+    assert s["arm_clamp_episodes"]["value"] == 0.5  # episodes 1 and 2
+    assert s["failures"]["with_clamps"] == 2 and s["failures"]["with_arm_clamps"] == 1
+    by = s["clamp_episodes_by_joint"]
+    assert (by["gripper"], by["rail_x"], by["arm_3"], by["rail_z"]) == (2, 1, 1, 0)
+    assert "(1 of the rails or arm)" in evaluate.format_details("p", {"id": s}, ["id"])
+    with pytest.raises(ValueError, match="9 joints, the spec names 10"):
+        evaluate.summarize({**res, "clamps": clamps[:, :9]}, 0.02, 0, GHOST.joint_names,
+                           JOINTS.rails_and_arm)
+
+
 def test_evaluate_videos_replay_the_best_and_worst_episodes(setup, tmp_path):
     """--videos 1: the best and the worst episode as mp4s that decode to one frame per two
     control steps of the episode, the overview (256 px) beside the policy's cameras."""
