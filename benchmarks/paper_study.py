@@ -194,8 +194,11 @@ def _finish_warm(procs: list[subprocess.Popen], deadline: float | None) -> None:
 
 
 def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mode: str,
-              out: Path, references: bool, seconds: float | None = None) -> dict:
+              out: Path, references: bool, seconds: float | None = None,
+              sweep: int = 0) -> dict:
     cmd = _eval_cmd(a, train_dir, step, split, episodes, exec_mode, out, references)
+    if sweep:
+        cmd += ["--sweep", str(sweep)]
     t0 = time.time()
     _log(f"evaluate step {step} {split} x{episodes} {exec_mode}")
     with open(out.parent / f"{out.name}.log", "w") as logf:
@@ -220,6 +223,8 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
                                                 "clamp_episodes_by_joint",
                                                 "link_contact_episodes")
                         if k in summ[s]} for s in summ}
+    if doc.get("sweep_dxdz"):
+        row["sweep"] = _sweep_row(doc)
     pol = row.get("policy", {})
     brief = ", ".join(f"{s} success {100 * v['success']['value']:.1f}% "
                       f"[{100 * v['success']['lo']:.1f}, {100 * v['success']['hi']:.1f}] "
@@ -227,6 +232,19 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
                       for s, v in pol.items())
     _log(f"  step {step} {exec_mode}: {brief} ({wall:.0f} s)")
     return row
+
+
+def _sweep_row(doc: dict) -> dict:
+    """The policy's per-episode sweep results, compact: offsets, success, score and the scene
+    (the sweep repeats the same scenes in every (dx, dz) cell: they are the clusters)."""
+    dxdz = doc["sweep_dxdz"]
+    name = next(n for n in doc["episodes"] if n not in REFERENCE_ROWS)
+    ep = doc["episodes"][name]["sweep"]
+    cells = len({(round(dx, 4), round(dz, 4)) for dx, dz in dxdz})
+    per_cell = len(dxdz) // cells  # worlds are ordered dx-major, then dz, then scene
+    return {"dxdz": [[round(dx, 4), round(dz, 4)] for dx, dz in dxdz],
+            "success": [bool(v) for v in ep["success"]], "score": [int(v) for v in ep["score"]],
+            "scene": [i % per_cell for i in range(len(dxdz))]}
 
 
 def _write_file(what: str, cmd: list[str], out: Path) -> dict:
@@ -283,8 +301,9 @@ def _check_stage_args(a) -> None:
                         ("--eval-batch", a.eval_batch)):
         if value < 1:
             raise ValueError(f"{flag} must be >= 1, got {value}")
-    if a.fit_probe < 0:
-        raise ValueError(f"--fit-probe must be >= 0 (0: off), got {a.fit_probe}")
+    for flag, value in (("--fit-probe", a.fit_probe), ("--sweep", a.sweep)):
+        if value < 0:
+            raise ValueError(f"{flag} must be >= 0 (0: off), got {value}")
     if not (ROOT / a.dataset / "CURRENT").exists():
         raise ValueError(f"--dataset {a.dataset}: not a jaxact dataset (no CURRENT file)")
 
@@ -429,7 +448,8 @@ def stage(a) -> int:
             evals.append(_evaluate(a, train_dir, final, split, episodes, mode,
                                    sdir / ("final_train" if fit else f"final_{mode.replace(':', '')}"),
                                    references=a.references and i == 0,
-                                   seconds=_time_left(deadline)))
+                                   seconds=_time_left(deadline),
+                                   sweep=a.sweep if i == 0 else 0))
     exported = None
     if final is not None and a.export:  # the stage's small result: the numpy-only policy
         if deadline and time.time() > deadline - a.final_reserve_s / 2:
@@ -519,8 +539,10 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
         if row is None:
             continue
         enc = res.setdefault(arm_name(doc["encoding"], doc.get("variant", "")),
-                             {"seeds": [], "rows": [], "probes": []})
+                             {"seeds": [], "rows": [], "probes": [], "sweeps": []})
         enc["seeds"].append(doc["seed"])
+        if row.get("sweep"):
+            enc["sweeps"].append(row["sweep"])
         enc["rows"].append(row["policy"])
         enc["probes"].append([(e["step"], e["policy"]["id"]["success"]["value"])
                               for e in doc["evals"] if e.get("rc") == 0 and "policy" in e
@@ -532,6 +554,8 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
     for name, enc in res.items():
         if name.startswith("_"):
             continue
+        if enc["sweeps"]:
+            enc["sweep"] = pooled_sweep(enc["sweeps"])
         for split in SPLIT_ORDER:
             cells = [r[split] for r in enc["rows"] if split in r]
             if not cells:
@@ -550,6 +574,79 @@ def collect_results(out: Path, exec_mode: str | None = None) -> dict:
                 if all(field in c for c in cells):  # a fraction of every seed's episodes
                     enc[split][key] = sum(c["episodes"] * c[field]["value"] for c in cells) / n
     return res
+
+
+def pooled_sweep(sweeps: list[dict]) -> dict:
+    """{"dx": {offset: interval dict}, "dz": {...}}: success at each start offset along one
+    axis, pooled over the other axis and over the seeds' stages; 95% interval from resampling
+    scenes (one scene's episodes at every offset and seed form a cluster: the stages evaluate
+    the same scenes)."""
+    import numpy as np
+
+    from jaxact import intervals
+
+    dxdz = np.concatenate([np.asarray(s["dxdz"], float) for s in sweeps])
+    success = np.concatenate([np.asarray(s["success"], float) for s in sweeps])
+    scene = np.concatenate([np.asarray(s["scene"]) for s in sweeps])
+    out = {}
+    for axis, name in ((0, "dx"), (1, "dz")):
+        out[name] = {}
+        for v in sorted(set(dxdz[:, axis].tolist())):
+            m = dxdz[:, axis] == v
+            out[name][v] = intervals.cluster_bootstrap(success[m], scene[m]).to_dict()
+    return out
+
+
+def _sweep_tables(res: dict, encs: list[str]) -> list[str]:
+    arms = [e for e in encs if "sweep" in res[e]]
+    if not arms:
+        return []
+    lines = ["Success against the carriage's start offset (`jaxact.evaluate --sweep`: the same ID "
+             "scenes started at every offset from the training distribution's centre), pooled "
+             "over the other axis and the seeds; 95% interval over scenes", ""]
+    for axis, title in (("dx", "dx (X rail, cm)"), ("dz", "dz (Z rail, cm)")):
+        values = sorted({v for e in arms for v in res[e]["sweep"][axis]})
+        lines += [f"| {title} | " + " | ".join(arms) + " |", "|---|" + "---|" * len(arms)]
+        for v in values:
+            cells = []
+            for e in arms:
+                c = res[e]["sweep"][axis].get(v)
+                cells.append("-" if c is None else f"{_fmt_pct(c['value'])} [{_fmt_pct(c['lo'])}, "
+                             f"{_fmt_pct(c['hi'])}] (n={c['n']})")
+            lines.append(f"| {100 * v:+.0f} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def sweep_plot(path: Path, res: dict) -> bool:
+    """Success against the start offset along X and along Z, one line per arm (False: no arm
+    has a sweep)."""
+    arms = [e for e in _arms(res) if "sweep" in res[e]]
+    if not arms:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    for ax, axis, label in zip(axes, ("dx", "dz"), ("X", "Z")):
+        for e in arms:
+            cells = res[e]["sweep"][axis]
+            xs = sorted(cells)
+            v = [cells[x]["value"] for x in xs]
+            err = [[cells[x]["value"] - cells[x]["lo"] for x in xs],
+                   [cells[x]["hi"] - cells[x]["value"] for x in xs]]
+            ax.errorbar([100 * x for x in xs], v, yerr=err, marker="o", capsize=3, label=e)
+        ax.set_xlabel(f"start offset along the {label} rail (cm)")
+    axes[0].set_ylabel("success (95% CI over scenes)")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    return True
 
 
 # The report's failure and "dangerous movement" columns: (key in collect_results' split rows,
@@ -635,6 +732,7 @@ def format_report(res: dict) -> str:
             cells = [_fmt_pct(r[k]) if k in r else "n/a" for k, _ in DANGER_FIELDS]
             lines.append(f"| {e} | {split} | {hist} | " + " | ".join(cells) + " |")
     lines.append("")
+    lines += _sweep_tables(res, encs)
     titles = {"expert": "scripted expert (the ceiling)", "hold": "hold the start pose (the floor)",
               "replay": "nearest demonstration replayed open-loop in the eps frame"}
     for ref, title in titles.items():
@@ -680,9 +778,13 @@ def report(a) -> int:
     text = format_report(res)
     bar_plot(out / "scores.png", res)
     doc = "# Paper study report\n\n" + text + "\n\n![scores](scores.png)\n"
+    written = [out / "report.md", out / "scores.png"]
+    if sweep_plot(out / "sweep.png", res):
+        doc += "\n![success against the start offset](sweep.png)\n"
+        written.append(out / "sweep.png")
     atomic_write_text(out / "report.md", doc)
     print(text)
-    print(f"\nwrote {out / 'report.md'} and {out / 'scores.png'}")
+    print("\nwrote " + ", ".join(str(w) for w in written))
     return 0
 
 
@@ -798,6 +900,10 @@ def _add_stage_flags(p: argparse.ArgumentParser) -> None:
                         "up to this many of its own training demonstrations (jaxact.evaluate "
                         "--split train, the first --final-exec mode): does it fit its data, or "
                         "fail to generalize? (0: off; skipped when the deadline is near)")
+    p.add_argument("--sweep", type=int, default=16,
+                   help="with the first final evaluation, success against the carriage's start "
+                        "offset (jaxact.evaluate --sweep N: N ID scenes at each of 9 dx x 5 dz "
+                        "offsets, |dx| to 20 cm, |dz| to 8 cm; the paper's central claim); 0: off")
     p.add_argument("--eval-batch", type=int, default=1024)
     p.add_argument("--eval-seed", type=int, default=0, help="layouts of every evaluation")
     p.add_argument("--references", action=argparse.BooleanOptionalAction, default=True,

@@ -864,6 +864,8 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
         "summaries": summaries,
         "comparison": comparison,
         "sweep": sweep,
+        # the (dx, dz) start offset of each sweep episode, in the order of episodes[...]["sweep"]
+        "sweep_dxdz": None if sweep is None else dxdz.tolist(),
         "files": files,
         "episodes": {name: {s: {k: v.tolist() for k, v in r.items()} for s, r in by.items()}
                      for name, by in results.items()},

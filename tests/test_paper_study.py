@@ -30,7 +30,20 @@ def _split_row(scores: np.ndarray) -> dict:
             "link_contact_episodes": {"value": float(np.mean(scores == 0))}}
 
 
-def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> None:
+SWEEP_DX, SWEEP_DZ, SWEEP_SCENES = (-0.2, 0.0, 0.2), (-0.08, 0.08), 4
+
+
+def _sweep(rng, p_far: float) -> dict:
+    """A stage's sweep row: evaluate's order (dx-major, then dz, then scene); success always at
+    dx = 0, with probability p_far elsewhere."""
+    dxdz = [[dx, dz] for dx in SWEEP_DX for dz in SWEEP_DZ for _ in range(SWEEP_SCENES)]
+    success = [dx == 0.0 or bool(rng.random() < p_far) for dx, _ in dxdz]
+    return {"dxdz": dxdz, "success": success, "score": [4 if s else 1 for s in success],
+            "scene": [i % SWEEP_SCENES for i in range(len(dxdz))]}
+
+
+def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict,
+           sweep: dict | None = None) -> None:
     name = f"{ps.arm_name(encoding, variant)}_s{seed}"
     doc = {"encoding": encoding, "seed": seed, "variant": variant,
            "checkpoint": {"step": 100}, "args": {"final_split": "all"},
@@ -38,7 +51,8 @@ def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> N
            "evals": [{"step": 100, "rc": 0, "split": "train", "exec": "chunk:10",
                       "policy": {sp: _split_row(np.full(8, 4)) for sp in ("train", "total")}},
                      {"step": 100, "rc": 0, "split": "all", "exec": "chunk:10",
-                      "policy": {sp: _split_row(v) for sp, v in scores.items()}},
+                      "policy": {sp: _split_row(v) for sp, v in scores.items()},
+                      **({"sweep": sweep} if sweep else {})},
                      {"step": 50, "rc": 0, "split": "id", "exec": "chunk:10",
                       "policy": {"id": _split_row(scores["id"][:10])}}]}
     (out / name).mkdir(parents=True)
@@ -47,13 +61,16 @@ def _stage(out: Path, encoding: str, seed: int, variant: str, scores: dict) -> N
 
 def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
     rng = np.random.default_rng(0)
-    draws = {}
+    draws, sweeps = {}, {}
     for arm, variant, p in (("eps", "", 0.6), ("eps", "s0noise0.05", 0.4), ("abs", "", 0.2)):
         for seed in range(3):
             sc = {sp: np.where(rng.random(50) < p, 4, rng.integers(0, 4, 50)) for sp in ("id", "ood")}
             sc["total"] = np.concatenate([sc["id"], sc["ood"]])
             draws.setdefault(ps.arm_name(arm, variant), []).append(sc)
-            _stage(tmp_path, arm, seed, variant, sc)
+            sweep = _sweep(rng, p) if variant == "" else None  # the ablation arm has none
+            if sweep:
+                sweeps.setdefault(arm, []).append(sweep)
+            _stage(tmp_path, arm, seed, variant, sc, sweep)
     res = ps.collect_results(tmp_path)
     assert ps._arms(res) == ["abs", "eps", "eps+s0noise0.05"]
     for arm, runs in draws.items():
@@ -78,8 +95,21 @@ def test_report_pools_seeds_and_lists_the_ablation_arm(tmp_path):
     abs_id = res["abs"]["id"]
     assert (f"| abs | id | {'/'.join(map(str, abs_id['histogram']))} | "
             f"{100 * abs_id['arm_clamped']:.1f}% |") in text
+    # the sweep: pooled over dz and seeds, against a direct count
+    for arm, runs in sweeps.items():
+        dx = np.concatenate([np.asarray(r["dxdz"])[:, 0] for r in runs])
+        ok = np.concatenate([r["success"] for r in runs])
+        for v in SWEEP_DX:
+            cell = res[arm]["sweep"]["dx"][v]
+            assert cell["value"] == pytest.approx(ok[dx == v].mean())
+            assert cell["n"] == len(runs) * len(SWEEP_DZ) * SWEEP_SCENES
+            assert cell["clusters"] == SWEEP_SCENES  # a scene repeats over offsets and seeds
+        assert res[arm]["sweep"]["dx"][0.0]["value"] == 1.0
+    assert "sweep" not in res["eps+s0noise0.05"]
+    assert "| dx (X rail, cm) | abs | eps |" in text and "| +0 | 100.0% [100.0%, 100.0%] (n=24)" in text
     assert ps.report(type("A", (), {"out": str(tmp_path), "exec": None})()) == 0
     assert (tmp_path / "report.md").exists() and (tmp_path / "scores.png").exists()
+    assert (tmp_path / "sweep.png").exists() and "sweep.png" in (tmp_path / "report.md").read_text()
 
 
 def test_device_deps_names_a_missing_core_dependency(tmp_path, monkeypatch):

@@ -201,6 +201,33 @@ def test_evaluate_videos_replay_the_best_and_worst_episodes(setup, tmp_path):
     assert 4 >= scores[0] >= scores[1] >= 0  # best, then worst
 
 
+def test_evaluate_sweep_runs_every_offset_and_the_study_keeps_it_per_episode(setup, tmp_path):
+    """--sweep 1: one ID scene at each (dx, dz) of the grid, in the grid's order; eval.json
+    names each episode's offset, and the study's stage row (paper_study._sweep_row) keeps
+    them with the scene index."""
+    import sys
+    from pathlib import Path
+
+    from sims import layouts as sim_layouts
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import paper_study
+
+    pol, *_ = setup
+    out = tmp_path / "sweep"
+    assert evaluate.main(["--checkpoint", pol.source, "--split", "id", "--episodes", str(N),
+                          "--batch", str(N), "--steps", str(STEPS), "--exec", EXEC, "--no-expert",
+                          "--no-progress", "--sweep", "1", "--out", str(out)]) == 0
+    doc = json.loads((out / "eval.json").read_text())
+    grid = [[dx, dz] for dx in sim_layouts.SWEEP_DX for dz in sim_layouts.SWEEP_DZ]
+    np.testing.assert_allclose(doc["sweep_dxdz"], grid, atol=1e-6)
+    (label, cells), = doc["sweep"].items()
+    assert len(cells) == len(grid) and (out / "sweep.png").stat().st_size > 1000
+    row = paper_study._sweep_row(doc)
+    assert len(row["success"]) == len(grid) and set(row["scene"]) == {0}
+    assert row["score"] == doc["episodes"][label]["sweep"]["score"]
+
+
 def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     pol, *_ = setup
     out = tmp_path / "eval"
