@@ -40,7 +40,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from jaxact._cli import OneLineParser  # noqa: E402  (jax-free)
-from jaxact._files import atomic_target, atomic_write_text  # noqa: E402  (jax-free)
+from jaxact._files import atomic_write_text  # noqa: E402  (jax-free)
+from jaxact.plots import pyplot, save_figure  # noqa: E402  (jax-free)
 STAGE_SCHEMA = 1
 # jaxact.evaluate's row names of the references -> the keys a stage stores them under.
 REFERENCE_ROWS = {"scripted expert": "expert", "hold start pose (floor)": "hold",
@@ -237,12 +238,11 @@ def _evaluate(a, train_dir: Path, step: int, split: str, episodes: int, exec_mod
 def _sweep_row(doc: dict) -> dict:
     """The policy's per-episode sweep results, compact: offsets, success, score and the scene
     (the sweep repeats the same scenes in every (dx, dz) cell: they are the clusters)."""
-    dxdz = doc["sweep_dxdz"]
+    dxdz = [[round(dx, 4), round(dz, 4)] for dx, dz in doc["sweep_dxdz"]]
     name = next(n for n in doc["episodes"] if n not in REFERENCE_ROWS)
     ep = doc["episodes"][name]["sweep"]
-    cells = len({(round(dx, 4), round(dz, 4)) for dx, dz in dxdz})
-    per_cell = len(dxdz) // cells  # worlds are ordered dx-major, then dz, then scene
-    return {"dxdz": [[round(dx, 4), round(dz, 4)] for dx, dz in dxdz],
+    per_cell = len(dxdz) // len({tuple(c) for c in dxdz})  # dx-major, then dz, then scene
+    return {"dxdz": dxdz,
             "success": [bool(v) for v in ep["success"]], "score": [int(v) for v in ep["score"]],
             "scene": [i % per_cell for i in range(len(dxdz))]}
 
@@ -624,11 +624,7 @@ def sweep_plot(path: Path, res: dict) -> bool:
     arms = [e for e in _arms(res) if "sweep" in res[e]]
     if not arms:
         return False
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
     for ax, axis, label in zip(axes, ("dx", "dz"), ("X", "Z")):
         for e in arms:
@@ -642,10 +638,7 @@ def sweep_plot(path: Path, res: dict) -> bool:
     axes[0].set_ylabel("success (95% CI over scenes)")
     axes[0].set_ylim(-0.02, 1.02)
     axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
     return True
 
 
@@ -747,11 +740,7 @@ def format_report(res: dict) -> str:
 
 def bar_plot(path: Path, res: dict) -> None:
     """Fig. 5 of the paper: mean score per encoding, ID / OOD / total, SD as error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     encs = _arms(res)
     fig, ax = plt.subplots(figsize=(1.8 + 1.6 * len(encs), 3.2))
     width = 0.26
@@ -764,10 +753,7 @@ def bar_plot(path: Path, res: dict) -> None:
     ax.set_ylim(0, 4.2)
     ax.set_ylabel("score (0-4), mean +- SD")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def report(a) -> int:

@@ -38,6 +38,7 @@ import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
 from jaxact._files import atomic_target, atomic_write, atomic_write_text
 from jaxact.config import _f, add_dataclass_flags
+from jaxact.plots import pyplot, save_figure
 
 EVAL_SCHEMA = 1
 SPLITS = ("id", "ood")
@@ -439,13 +440,16 @@ expert_fn = _expert_fn
 
 def summarize(res: dict[str, np.ndarray], control_dt: float, seed: int = 0,
               joint_names: Sequence[str] | None = None,
-              arm_joints: Sequence[int] = ()) -> dict[str, Any]:
+              arm_joints: Sequence[int] | None = None) -> dict[str, Any]:
     """Table I/II figures of one policy on one set of episodes (one episode per layout).
 
-    With `joint_names` (the robot spec's order of `res["clamps"]`' columns) the clamps are also
-    counted per joint, and for the `arm_joints` (the rails and the arm) alone: a gripper reopening after it lost the
-    bottle is clamped by the envelope's rate limit at every reopening, which is no dangerous
-    movement, and in a failing policy's episodes it outnumbers every other joint's clamps."""
+    With `joint_names` (the robot spec's order of `res["clamps"]`' columns) and `arm_joints`
+    (the indices of the rails and the arm) the clamps are also counted per joint and for the
+    rails and arm alone: a gripper reopening after it lost the bottle is clamped by the
+    envelope's rate limit at every reopening, which is no dangerous movement, and in a failing
+    policy's episodes it outnumbers every other joint's clamps."""
+    if (joint_names is None) != (arm_joints is None):
+        raise ValueError("summarize: pass joint_names and arm_joints together")
     score = res["score"].astype(np.float64)
     n = len(score)
     out = {
@@ -584,18 +588,11 @@ def manifest(cfg: EvalConfig, policies, keys_by_split) -> dict[str, Any]:
 
 # ------------------------------------------------------------------------------ figures
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None:
     """Mean score over the carriage's start X x Z (binned), with the episode count per cell."""
-    plt = _plt()
+    plt = pyplot()
     xb = np.linspace(rail[:, 0].min() - 1e-6, rail[:, 0].max() + 1e-6, 13)
     zb = np.linspace(rail[:, 1].min() - 1e-6, rail[:, 1].max() + 1e-6, 7)
     total = np.histogram2d(rail[:, 0], rail[:, 1], [xb, zb], weights=score)[0]
@@ -612,14 +609,11 @@ def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None
     ax.set_ylabel("carriage start Z (m)")
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="mean score (0-4); numbers: episodes")
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def sweep_plot(path: Path, dxdz: np.ndarray, success: np.ndarray, title: str) -> dict:
-    plt = _plt()
+    plt = pyplot()
     cells = {}
     for key in sorted({(round(float(a), 4), round(float(b), 4)) for a, b in dxdz}):
         m = (np.round(dxdz[:, 0], 4) == key[0]) & (np.round(dxdz[:, 1], 4) == key[1])
@@ -638,16 +632,13 @@ def sweep_plot(path: Path, dxdz: np.ndarray, success: np.ndarray, title: str) ->
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
     return {f"{k[0]:+.3f},{k[1]:+.3f}": v.to_dict() for k, v in cells.items()}
 
 
 def compare_plot(path: Path, rows: dict[str, dict], splits) -> None:
     """Fig. 5 of the paper: mean score per policy, ID / OOD / total, with 95% intervals."""
-    plt = _plt()
+    plt = pyplot()
     groups = [*splits, "total"]
     names = list(rows)
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -661,10 +652,7 @@ def compare_plot(path: Path, rows: dict[str, dict], splits) -> None:
     ax.set_ylabel("average score (0-4), 95% CI")
     ax.set_ylim(0, 4.2)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def write_videos(directory: Path, pol, env, cfg, layouts, keys, res, steps: int, log) -> list[str]:

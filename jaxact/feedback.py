@@ -71,8 +71,9 @@ import numpy as np
 
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
-from jaxact._files import atomic_target, atomic_write_text
+from jaxact._files import atomic_write_text
 from jaxact.config import TrainConfig, _f, add_dataclass_flags
+from jaxact.plots import pyplot, save_figure
 
 STRATEGIES = ("expert", "uniform", "dagger")
 PROBE_SEED = 7_000_003  # + 1000 * seed + round: the probe's layout seeds
@@ -643,11 +644,7 @@ def write_logs(out: Path, records: list[dict]) -> None:
 
 def plot(path: Path, records: list[dict]) -> None:
     """Score and success (95% intervals) per round, ID and OOD, and the added episodes."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     rounds = [r["round"] for r in records]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for ax, key, ylabel, top in ((axes[0], "score", "mean score (0-4), 95% CI", 4.2),
@@ -673,10 +670,7 @@ def plot(path: Path, records: list[dict]) -> None:
         ax.set_xticks(xs)
     ax.set_xlabel("round")
     ax.set_ylabel("demonstrations added")
-    fig.tight_layout()
-    with atomic_target(path) as tmp:
-        fig.savefig(tmp, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 # ------------------------------------------------------------------------------ the loop

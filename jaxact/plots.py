@@ -20,7 +20,8 @@ from jaxact._files import atomic_target
 from jaxact._cli import OneLineParser
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed): every figure of the project."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -29,12 +30,13 @@ def _plt():
     return plt
 
 
-def _save(plt, fig, path) -> Path:
+def save_figure(fig, path, dpi: float | None = None) -> Path:
+    """Lay `fig` out, write it to `path` whole or not at all (temp file, then rename), close it."""
     fig.tight_layout()
     path = Path(path)
-    with atomic_target(path) as tmp:  # whole or not at all
-        fig.savefig(tmp)
-    plt.close(fig)
+    with atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    pyplot().close(fig)
     return path
 
 
@@ -51,7 +53,7 @@ def start_positions(ds) -> np.ndarray:
 
 
 def plot_start_distribution(ds, path) -> Path:
-    plt = _plt()
+    plt = pyplot()
     x_dim, z_dim = _rails(ds)
     names = ds.spec.joint_names
     s0 = start_positions(ds)
@@ -81,7 +83,7 @@ def plot_start_distribution(ds, path) -> Path:
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, markerscale=1.2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.grid(alpha=0.3)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def random_episodes(ds, n: int = 5, seed: int = 0) -> np.ndarray:
@@ -97,7 +99,7 @@ def relative_rail_trajectory(ds, episode: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def plot_relative_trajectories(ds, path, n: int = 5, seed: int = 0) -> Path:
-    plt = _plt()
+    plt = pyplot()
     _rails(ds)
     names = ds.spec.joint_names
     chosen = random_episodes(ds, n, seed)
@@ -114,7 +116,7 @@ def plot_relative_trajectories(ds, path, n: int = 5, seed: int = 0) -> Path:
     axes[0, 0].set_title(f"{len(chosen)} random episodes, episode-wise relative rail values")
     axes[0, 0].legend(fontsize=7, loc="best")
     axes[-1, 0].set_xlabel("time in episode (s)")
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def dataset_figures(directory, out=None, n: int = 5, seed: int = 0) -> list[Path]:
