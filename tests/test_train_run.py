@@ -162,9 +162,19 @@ def test_corrupt_latest_checkpoint_falls_back_to_the_previous(uninterrupted, bas
     data = victim.read_bytes()
     victim.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
     messages = []
+    t0 = time.perf_counter()
     result = run(dataclasses.replace(base_cfg, out=str(run_dir), resume=True),
                  log=messages.append)
+    wall = time.perf_counter() - t0
     assert any("corrupt" in m and "/8" in m for m in messages), messages
+    # The set-up before the first step is reported phase by phase, restore included, and the
+    # phases add up to the stated total, which the run's own wall time bounds.
+    (setup,) = [m for m in messages if m.startswith("jaxact.train: set up in ")]
+    total = float(setup.split("set up in ")[1].split(" s")[0])
+    parts = dict(p.rsplit(" ", 2)[:2] for p in setup.split("(", 1)[1].rstrip(")").split(", "))
+    assert {"data", "init", "restore"} <= parts.keys(), setup
+    assert abs(sum(map(float, parts.values())) - total) <= 0.05 * len(parts), setup
+    assert 0 < total < wall
     assert result.start_step == 6 and result.end_step == 8
     assert list((run_dir / "corrupt_checkpoints").iterdir())
     resumed, one = _losses(run_dir), _losses(src)

@@ -471,6 +471,15 @@ class _Writer:
 
 
 def run(cfg: TrainConfig, log=print) -> RunResult:
+    # Each phase before the first step is timed: on a device lent by the call, a restart's
+    # set-up is device time too, and the log is the only place that shows where it went.
+    phases, phase_t = {}, [time.perf_counter()]
+
+    def phase_done(name: str) -> None:
+        now = time.perf_counter()
+        phases[name] = now - phase_t[0]
+        phase_t[0] = now
+
     maybe_initialize_distributed()
     from jaxact.checkpoint import CHECKPOINT_SCHEMA, Checkpointer
 
@@ -510,8 +519,10 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         init = None
         if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
             init = load_init(cfg.init_from)
+        phase_done("checkpoint scan")
         ds, pipe, val_pipe, data_record = open_data(
             cfg, restored_meta, log, init_meta=None if init is None else init["meta"], feed=feed)
+        phase_done("data")
     except ValueError:
         if created and primary:
             shutil.rmtree(out, ignore_errors=True)
@@ -530,6 +541,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             shutil.rmtree(out, ignore_errors=True)
         raise
     state = jax.device_put(state, feed.replicated)
+    phase_done("init")
     start = 0
     if cfg.resume:
         target = jax.tree_util.tree_map(
@@ -540,6 +552,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         else:
             start, state, _ = got
             log(f"resumed from {ckpt.step_dir(start)} (step {start})")
+        phase_done("restore")
     if init is not None and start == 0:
         log(f"--init-from: weights of {init['path']} (step {init['step']}); fresh optimizer "
             f"state and learning-rate schedule from step 0 (warm-up {cfg.warmup} steps to "
@@ -592,6 +605,9 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
 
     # Compilation is its own phase: the progress bar (and its ETA) starts after the first step.
     bar = None
+    phase_done("the rest")
+    log(f"jaxact.train: set up in {sum(phases.values()):.1f} s ("
+        + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()) + ")")
     if start < cfg.steps:
         log(f"jaxact.train: compiling the train step and running step {start + 1} ...")
     compile_t0 = time.perf_counter()
