@@ -11,7 +11,8 @@ Each side is a `jaxact.evaluate` eval.json, or FILE:KEY for one entry of a commi
 field: a paired comparison of different layouts would be meaningless, so that is refused.
 Prints each side's success and score with 95% intervals over layouts, their paired difference
 and McNemar's exact test, and with --by the same per group (start offset along X in 3 cm bands,
-bottle type, cabinet or level).
+bottle type, cabinet, level, or the fallen bottle's neck direction: towards +X or -X, the two
+mirrored motions the expert demonstrates).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
 
 OFFSET_BANDS_M = (-0.03, 0.0, 0.03)  # the bands' inner edges: < -3, -3..0, 0..+3, > +3 cm
-GROUPINGS = ("offset", "bottle", "cabinet", "level")
+GROUPINGS = ("offset", "bottle", "cabinet", "level", "neck")
 
 
 def load_side(spec: str, split: str) -> dict:
@@ -81,6 +82,9 @@ def groups(layouts: dict, by: str) -> list[tuple[str, np.ndarray]]:
         edges = (-np.inf, *OFFSET_BANDS_M, np.inf)
         names = ("< -3 cm", "-3 to 0 cm", "0 to +3 cm", "> +3 cm")
         return [(n, (off >= lo) & (off < hi)) for n, lo, hi in zip(names, edges[:-1], edges[1:])]
+    if by == "neck":  # bottle_yaw: the neck's heading (0 = +X); the expert splits on cos >= 0
+        plus = np.cos(layouts["bottle_yaw"]) >= 0
+        return [("neck +X", plus), ("neck -X", ~plus)]
     field = {"bottle": "bottle_type"}.get(by, by)
     values = layouts[field]
     return [(f"{by} {v}", values == v) for v in np.unique(values)]

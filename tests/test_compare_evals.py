@@ -24,7 +24,8 @@ def _layouts(n: int, rng) -> dict:
     return {"bottle_pos": np.stack([bottle_x, np.full(n, 0.65), np.full(n, 0.633)], 1).tolist(),
             "rail_start": np.stack([bottle_x + rng.uniform(-0.06, 0.06, n), np.full(n, 0.45)],
                                    1).tolist(),
-            "bottle_type": rng.integers(0, 2, n).tolist()}
+            "bottle_type": rng.integers(0, 2, n).tolist(),
+            "bottle_yaw": (rng.uniform(-0.5, 0.5, n) + np.pi * rng.integers(0, 2, n)).tolist()}
 
 
 def test_paired_counts_and_groups_match_a_direct_computation(tmp_path, capsys):
@@ -40,7 +41,7 @@ def test_paired_counts_and_groups_match_a_direct_computation(tmp_path, capsys):
     (tmp_path / "pilot.json").write_text(json.dumps(pilot))
     out = tmp_path / "cmp.json"
     assert compare_evals.main([str(a), f"{tmp_path / 'pilot.json'}:run_b", "--by", "offset",
-                               "--by", "bottle", "--json", str(out)]) == 0
+                               "--by", "bottle", "--by", "neck", "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     r = doc["all"]
     assert r["mcnemar"]["a_only"] == int(np.sum(sa & ~sb))
@@ -56,6 +57,11 @@ def test_paired_counts_and_groups_match_a_direct_computation(tmp_path, capsys):
     assert abs(bands["> +3 cm"]["success_a"]["value"] - sa[far].mean()) < 1e-12
     bottle = np.asarray(lay["bottle_type"])
     assert doc["by"]["bottle"]["bottle 1"]["layouts"] == int(np.sum(bottle == 1))
+    # the neck's direction from its heading, computed another way: the x of the unit heading
+    minus_x = np.asarray([np.real(np.exp(1j * y)) < 0 for y in lay["bottle_yaw"]])
+    neck = doc["by"]["neck"]
+    assert neck["neck -X"]["layouts"] == int(minus_x.sum()) and 0 < minus_x.sum() < n
+    assert abs(neck["neck -X"]["success_b"]["value"] - sb[minus_x].mean()) < 1e-12
     assert "McNemar" in capsys.readouterr().out
 
 
