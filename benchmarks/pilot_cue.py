@@ -1,0 +1,108 @@
+"""Does the pilot policy read the fallen bottle's neck direction from its cap? (issue 17)
+
+    python benchmarks/pilot_cue.py --weights .carry/eps5000_s0_w20000.npz --episodes 128 \
+        --json benchmarks/pilot_cue_d5000_w20000_cpu.json
+
+Rolls the policy twice on evaluate's first N ID layouts (`--seed 0`, environment B, the same
+layouts and reset keys as `python -m jaxact.evaluate --split id --seed 0`): once as the world is
+drawn, once with the bottle's cap drawn in the body's colour (the neck's narrower shape stays;
+the physics is untouched, only the cameras' pixels change: 2 per head camera at 64x64). Success
+is then split by the neck's direction (towards +X or -X, `cos(bottle_yaw) >= 0`, as the expert
+splits) and compared paired by layout.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import jaxact  # noqa: E402,F401  (XLA flags before jax)
+from jaxact._cli import OneLineParser  # noqa: E402
+from jaxact._files import atomic_write_json  # noqa: E402
+
+
+def capless(env) -> None:
+    """Draw every bottle variant's cap in its body's colour (in place, before any rollout)."""
+    import mujoco
+
+    def geom(name):
+        return mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, name)
+
+    cap, body = geom("bottle_cap_vis"), geom("bottle_body_vis")
+    rgba = env._tables["geom_rgba"]
+    env._tables["geom_rgba"] = rgba.at[:, cap].set(rgba[:, body])
+
+
+def roll(weights: str, episodes: int, cap: bool) -> dict:
+    import jax
+
+    import sims
+    from jaxact import policy as policy_lib
+    from jaxact import rollout
+    from jaxact.evaluate import layout_reset_keys
+
+    pol = policy_lib.load(weights, exec="chunk:50")
+    env = sims.make("bottle_recovery", image_size=None)
+    if not cap:
+        capless(env)
+    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
+    keys = layout_reset_keys({"id": lay}, 0)["id"][:episodes]
+    t0 = time.perf_counter()
+    res = rollout.run(pol, env, lay, jax.random.PRNGKey(0), env.episode_length, keys=keys)
+    score = np.asarray(res.score)  # waits for the rollout (JAX dispatches asynchronously)
+    print(f"{'cap drawn' if cap else 'capless'}: rolled {episodes} worlds in "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
+    return {"score": score, "bottle_yaw": np.asarray(lay.bottle_yaw)}
+
+
+def summarize(with_cap: dict, without: dict) -> dict:
+    from jaxact import intervals
+
+    plus = np.cos(with_cap["bottle_yaw"]) >= 0
+    out = {}
+    for name, m in (("all", np.ones_like(plus)), ("neck +X", plus), ("neck -X", ~plus)):
+        a = (with_cap["score"][m] == 4).astype(float)
+        b = (without["score"][m] == 4).astype(float)
+        out[name] = {"layouts": int(m.sum()),
+                     "success_with_cap": intervals.cluster_bootstrap(a).to_dict(),
+                     "success_capless": intervals.cluster_bootstrap(b).to_dict(),
+                     "capless_minus_cap": intervals.paired_difference(b, a).to_dict(),
+                     "mcnemar_capless_vs_cap": intervals.mcnemar(b, a)}
+    return out
+
+
+def main(argv=None) -> int:
+    p = OneLineParser(prog="python benchmarks/pilot_cue.py")
+    p.add_argument("--weights", required=True, help="a checkpoint or weights .npz")
+    p.add_argument("--episodes", type=int, default=128)
+    p.add_argument("--json", default="", help="write the result here")
+    a = p.parse_args(argv)
+    if a.episodes < 2:
+        p.error(f"--episodes {a.episodes}: expected at least 2")
+    if not Path(a.weights).exists():
+        p.error(f"--weights {a.weights}: no such file or directory")
+    with_cap, without = roll(a.weights, a.episodes, True), roll(a.weights, a.episodes, False)
+    rows = summarize(with_cap, without)
+    for name, r in rows.items():
+        c, n, d = r["success_with_cap"], r["success_capless"], r["capless_minus_cap"]
+        m = r["mcnemar_capless_vs_cap"]
+        print(f"{name:<8} n={r['layouts']:<4} cap {100 * c['value']:.1f}%  capless "
+              f"{100 * n['value']:.1f}%  difference {100 * d['value']:+.1f} [{100 * d['lo']:+.1f}, "
+              f"{100 * d['hi']:+.1f}] points, McNemar {m['a_only']} / {m['b_only']}, "
+              f"p = {m['p_value']:.2g}")
+    if a.json:
+        atomic_write_json(a.json, {
+            "weights": a.weights, "exec": "chunk:50", "episodes": a.episodes,
+            "layouts": "evaluate --split id --seed 0 --environment B (first N)",
+            "rows": rows, "score_with_cap": with_cap["score"].tolist(),
+            "score_capless": without["score"].tolist(),
+            "bottle_yaw": with_cap["bottle_yaw"].tolist()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,56 @@
+"""benchmarks/pilot_cue.py: the capless world differs from the drawn one only in the cap's
+colour; the neck-direction split and the paired counts against a direct computation."""
+
+import sys
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import pilot_cue  # noqa: E402
+
+import sims  # noqa: E402
+
+
+def test_capless_recolours_the_cap_alone():
+    env = sims.make("bottle_recovery", image_size=None)
+    before = {k: np.asarray(v) for k, v in env._tables.items()}
+    pilot_cue.capless(env)
+    after = {k: np.asarray(v) for k, v in env._tables.items()}
+    assert before.keys() == after.keys()
+    for k in before:
+        if k != "geom_rgba":
+            np.testing.assert_array_equal(before[k], after[k], err_msg=k)
+    cap = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "bottle_cap_vis")
+    body = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "bottle_body_vis")
+    changed = np.argwhere((before["geom_rgba"] != after["geom_rgba"]).any(-1))
+    assert set(changed[:, 1].tolist()) == {cap}  # every variant's cap, nothing else
+    np.testing.assert_array_equal(after["geom_rgba"][:, cap], before["geom_rgba"][:, body])
+    assert (before["geom_rgba"][:, cap] != before["geom_rgba"][:, body]).any(-1).all()
+
+
+def test_summary_splits_by_neck_and_pairs_by_layout():
+    rng = np.random.default_rng(0)
+    n = 300
+    yaw = rng.uniform(-0.5, 0.5, n) + np.pi * rng.integers(0, 2, n)
+    cap, capless = rng.choice([0, 1, 4], n), rng.choice([0, 1, 4], n)
+    rows = pilot_cue.summarize({"score": cap, "bottle_yaw": yaw},
+                               {"score": capless, "bottle_yaw": yaw})
+    minus_x = np.array([np.real(np.exp(1j * y)) < 0 for y in yaw])  # the heading's x, another way
+    r = rows["neck -X"]
+    assert r["layouts"] == minus_x.sum() and rows["neck +X"]["layouts"] == n - minus_x.sum()
+    a, b = cap[minus_x] == 4, capless[minus_x] == 4
+    assert r["mcnemar_capless_vs_cap"]["a_only"] == int(np.sum(b & ~a))
+    assert r["mcnemar_capless_vs_cap"]["b_only"] == int(np.sum(a & ~b))
+    assert abs(r["capless_minus_cap"]["value"] - (b.mean() - a.mean())) < 1e-12
+    assert rows["all"]["layouts"] == n
+
+
+def test_missing_weights_is_a_one_line_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        pilot_cue.main(["--weights", str(tmp_path / "none.npz")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "no such file" in err and len(err.splitlines()) == 1
