@@ -23,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+from compare_evals import groups  # noqa: E402  (the neck split, one definition)
 
 
 def capless(env) -> None:
@@ -37,15 +38,13 @@ def capless(env) -> None:
     env._tables["geom_rgba"] = rgba.at[:, cap].set(rgba[:, body])
 
 
-def roll(weights: str, episodes: int, cap: bool) -> dict:
+def roll(pol, episodes: int, cap: bool) -> dict:
     import jax
 
     import sims
-    from jaxact import policy as policy_lib
     from jaxact import rollout
     from jaxact.evaluate import layout_reset_keys
 
-    pol = policy_lib.load(weights, exec="chunk:50")
     env = sims.make("bottle_recovery", image_size=None)
     if not cap:
         capless(env)
@@ -62,9 +61,9 @@ def roll(weights: str, episodes: int, cap: bool) -> dict:
 def summarize(with_cap: dict, without: dict) -> dict:
     from jaxact import intervals
 
-    plus = np.cos(with_cap["bottle_yaw"]) >= 0
+    everything = np.ones(len(with_cap["score"]), bool)
     out = {}
-    for name, m in (("all", np.ones_like(plus)), ("neck +X", plus), ("neck -X", ~plus)):
+    for name, m in [("all", everything), *groups({"bottle_yaw": with_cap["bottle_yaw"]}, "neck")]:
         a = (with_cap["score"][m] == 4).astype(float)
         b = (without["score"][m] == 4).astype(float)
         out[name] = {"layouts": int(m.sum()),
@@ -85,7 +84,10 @@ def main(argv=None) -> int:
         p.error(f"--episodes {a.episodes}: expected at least 2")
     if not Path(a.weights).exists():
         p.error(f"--weights {a.weights}: no such file or directory")
-    with_cap, without = roll(a.weights, a.episodes, True), roll(a.weights, a.episodes, False)
+    from jaxact import policy as policy_lib
+
+    pol = policy_lib.load(a.weights, exec="chunk:50")
+    with_cap, without = roll(pol, a.episodes, True), roll(pol, a.episodes, False)
     rows = summarize(with_cap, without)
     for name, r in rows.items():
         c, n, d = r["success_with_cap"], r["success_capless"], r["capless_minus_cap"]

@@ -589,7 +589,6 @@ def manifest(cfg: EvalConfig, policies, keys_by_split) -> dict[str, Any]:
 # ------------------------------------------------------------------------------ figures
 
 
-
 def heatmap(path: Path, rail: np.ndarray, score: np.ndarray, title: str) -> None:
     """Mean score over the carriage's start X x Z (binned), with the episode count per cell."""
     plt = pyplot()
