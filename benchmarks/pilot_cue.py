@@ -9,6 +9,13 @@ drawn, once with the bottle's cap drawn in the body's colour (the neck's narrowe
 the physics is untouched, only the cameras' pixels change: 2 per head camera at 64x64). Success
 is then split by the neck's direction (towards +X or -X, `cos(bottle_yaw) >= 0`, as the expert
 splits) and compared paired by layout.
+
+    python benchmarks/pilot_cue.py --cap-pixels 64,96 --episodes 64 \
+        --json benchmarks/pilot_cue_pixels_cpu.json
+
+counts instead, on the same layouts' first frames, how many pixels the cap covers in each
+camera at each image size (the pixels that change when it is drawn in the body's colour), split
+by the neck's direction: the size of the cue a policy at that resolution can read.
 """
 
 from __future__ import annotations
@@ -58,6 +65,41 @@ def roll(pol, episodes: int, cap: bool) -> dict:
     return {"score": score, "bottle_yaw": np.asarray(lay.bottle_yaw)}
 
 
+def cap_pixels(episodes: int, sizes: list[int]) -> dict:
+    """Per camera and image size: the first frame's pixels that the cap covers, per layout."""
+    import jax
+
+    import sims
+    from jaxact.evaluate import layout_reset_keys
+
+    env = sims.make("bottle_recovery", image_size=None)  # cached: the env capless() edits
+    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
+    keys = layout_reset_keys({"id": lay}, 0)["id"][:episodes]
+    frames = {}
+    for drawn in (True, False):  # drawn first: capless() recolours the cached env in place
+        if not drawn:
+            capless(env)
+        for size in sizes:
+            first = jax.vmap(lambda k, l, s=size: env.render_qpos(env.reset(k, l).data.qpos, l,
+                                                                  image_size=s))
+            frames[drawn, size] = np.asarray(jax.jit(first)(keys, lay))
+    yaw = np.asarray(lay.bottle_yaw)
+    out = {"cameras": list(env.cameras), "bottle_yaw": yaw.tolist(), "sizes": {}}
+    for size in sizes:
+        px = np.any(frames[True, size] != frames[False, size], axis=-1).sum(axis=(2, 3))
+        rows = {}
+        for name, m in [("all", np.ones(len(yaw), bool)), *groups({"bottle_yaw": yaw}, "neck")]:
+            rows[name] = {"layouts": int(m.sum()),
+                          "mean_pixels": dict(zip(env.cameras, px[m].mean(0).round(3).tolist())),
+                          "min_pixels": dict(zip(env.cameras, px[m].min(0).tolist())),
+                          "max_pixels": dict(zip(env.cameras, px[m].max(0).tolist()))}
+            print(f"{size}x{size} {name:<8} n={m.sum():<4} cap pixels, mean (min-max): " + ", ".join(
+                f"{c} {px[m, i].mean():.2f} ({px[m, i].min()}-{px[m, i].max()})"
+                for i, c in enumerate(env.cameras)), flush=True)
+        out["sizes"][str(size)] = {"rows": rows, "pixels": px.tolist()}
+    return out
+
+
 def summarize(with_cap: dict, without: dict) -> dict:
     from jaxact import intervals
 
@@ -76,12 +118,28 @@ def summarize(with_cap: dict, without: dict) -> dict:
 
 def main(argv=None) -> int:
     p = OneLineParser(prog="python benchmarks/pilot_cue.py")
-    p.add_argument("--weights", required=True, help="a checkpoint or weights .npz")
+    p.add_argument("--weights", help="a checkpoint or weights .npz")
+    p.add_argument("--cap-pixels", default="", metavar="SIZES",
+                   help="count the cap's pixels at these image sizes (e.g. 64,96) instead of rolling")
     p.add_argument("--episodes", type=int, default=128)
     p.add_argument("--json", default="", help="write the result here")
     a = p.parse_args(argv)
     if a.episodes < 2:
         p.error(f"--episodes {a.episodes}: expected at least 2")
+    if a.cap_pixels:
+        try:
+            sizes = [int(x) for x in a.cap_pixels.split(",")]
+        except ValueError:
+            sizes = []
+        if not sizes or min(sizes) < 8:
+            p.error(f"--cap-pixels {a.cap_pixels}: expected image sizes like 64,96 (each >= 8)")
+        out = cap_pixels(a.episodes, sizes)
+        if a.json:
+            atomic_write_json(a.json, {"episodes": a.episodes, "layouts": "evaluate --split id "
+                                       "--seed 0 --environment B (first N), first frame", **out})
+        return 0
+    if not a.weights:
+        p.error("--weights: required (or --cap-pixels SIZES)")
     if not Path(a.weights).exists():
         p.error(f"--weights {a.weights}: no such file or directory")
     from jaxact import policy as policy_lib

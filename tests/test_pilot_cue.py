@@ -54,3 +54,14 @@ def test_missing_weights_is_a_one_line_error(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert "no such file" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("argv,words", [(["--cap-pixels", "64,x"], "--cap-pixels"),
+                                        (["--cap-pixels", "4"], ">= 8"),
+                                        ([], "--weights")])
+def test_bad_arguments_are_one_line_errors(argv, words, capsys):
+    with pytest.raises(SystemExit) as e:
+        pilot_cue.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and len(err.splitlines()) == 1
