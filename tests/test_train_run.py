@@ -262,6 +262,24 @@ def test_missing_dataset_explains_itself(base_cfg, tmp_path, capsys):
     assert not (tmp_path / "no_such_run").exists()
 
 
+def test_phase_times_add_up_each_phase_and_survive_errors():
+    from jaxact.train.__main__ import PhaseTimes
+
+    ticks = iter([0.0, 2.0, 10.0, 40.4, 50.0, 51.0, 60.0, 60.5])
+    times = PhaseTimes(clock=lambda: next(ticks))
+    with times.phase("dataset"):
+        pass
+    with times.phase("training"):
+        pass
+    with pytest.raises(RuntimeError):  # a phase that fails still counts its time
+        with times.phase("evaluation"):
+            raise RuntimeError("boom")
+    with times.phase("training"):  # a phase run twice adds up
+        pass
+    assert times.seconds == pytest.approx({"dataset": 2.0, "training": 30.9, "evaluation": 1.0})
+    assert times.summary() == "34 s (dataset 2 s, training 31 s, evaluation 1 s)"
+
+
 def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, tmp_path):
     # Frozen backbone, no augmentation: cached features must give the same losses as the
     # backbone recomputed every step (the uninterrupted run).

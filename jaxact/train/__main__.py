@@ -15,8 +15,10 @@ exist is an error (a mistyped path must not start a simulation).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
+import time
 from pathlib import Path
 from typing import Sequence
 
@@ -47,6 +49,26 @@ def ensure_quickstart_dataset(cfg: TrainConfig, log=print) -> None:
     collect.ensure_dataset(recipe="quickstart", out=str(path))
 
 
+class PhaseTimes:
+    """Wall time of each phase of a job, for its closing line (which phase a slow run lost
+    its time in: the compiles inside each phase are logged on their own)."""
+
+    def __init__(self, clock=time.perf_counter):
+        self._clock, self.seconds = clock, {}
+
+    @contextlib.contextmanager
+    def phase(self, name: str):
+        t0 = self._clock()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + self._clock() - t0
+
+    def summary(self) -> str:
+        parts = ", ".join(f"{name} {s:.0f} s" for name, s in self.seconds.items())
+        return f"{sum(self.seconds.values()):.0f} s ({parts})"
+
+
 def parse(argv: Sequence[str] | None = None) -> TrainConfig:
     """The CLI's config: flags over the preset (TrainConfig checks the values, naming the flag),
     then what the run needs of the files it names (`TrainConfig.check_run_inputs`)."""
@@ -69,10 +91,14 @@ def main(argv=None) -> int:
             print(f"jaxact.train: {cfg.out} already holds checkpoints {steps}; continuing that "
                   f"run (--resume)")
             cfg = dataclasses.replace(cfg, resume=True)
-        ensure_quickstart_dataset(cfg)
-        result = train.run(cfg)
+        times = PhaseTimes()
+        with times.phase("dataset"):
+            ensure_quickstart_dataset(cfg)
+        with times.phase("training"):
+            result = train.run(cfg)
         if _is_main_job(dataclasses.replace(cfg, resume=False)) and result.status == "done":
-            finish_main_job(cfg)
+            finish_main_job(cfg, times=times)
+            print(f"jaxact.train: the main job took {times.summary()}")
         if cfg.feedback_rounds and result.status == "done":
             # The shortcut for `python -m jaxact.feedback --run OUT --rounds K` (its defaults).
             from jaxact import feedback
@@ -91,18 +117,21 @@ def main(argv=None) -> int:
 QUICKSTART_EVAL = dict(episodes=8, batch=8, exec="chunk:10", steps=500, split="all")
 
 
-def finish_main_job(cfg: TrainConfig, log=print) -> None:
+def finish_main_job(cfg: TrainConfig, log=print, times: PhaseTimes | None = None) -> None:
     """Evaluate the quickstart policy in the simulator and export it for the robot."""
     from jaxact import evaluate, export
 
+    times = times or PhaseTimes()
     out = Path(cfg.out)
     log(f"\njaxact.train: evaluating {out} in the simulator "
         f"({QUICKSTART_EVAL['episodes']} ID + {QUICKSTART_EVAL['episodes']} OOD episodes, "
         f"{QUICKSTART_EVAL['exec']}, {QUICKSTART_EVAL['steps']} control steps each) ...")
-    evaluate.evaluate(evaluate.EvalConfig(checkpoint=str(out), out=str(out / "eval"),
-                                          **QUICKSTART_EVAL), log=log)
+    with times.phase("evaluation"):
+        evaluate.evaluate(evaluate.EvalConfig(checkpoint=str(out), out=str(out / "eval"),
+                                              **QUICKSTART_EVAL), log=log)
     path = out / "policy.npz"
-    result = export.export(out, path, exec=QUICKSTART_EVAL["exec"])
+    with times.phase("export"):
+        result = export.export(out, path, exec=QUICKSTART_EVAL["exec"])
     log(f"jaxact.train: exported the policy to {path} ({result.bytes / 1e6:.2f} MB, numpy "
         f"only; targets within {result.parity['targets_max_abs_diff']:.2g} of the JAX policy). "
         f"Run it on the robot with jaxact.numpy_policy.NumpyPolicy.load('{path}')")
