@@ -45,18 +45,24 @@ def capless(env) -> None:
     env._tables["geom_rgba"] = rgba.at[:, cap].set(rgba[:, body])
 
 
+def first_id_layouts(env, episodes: int):
+    """evaluate's first N ID layouts and reset keys (`--split id --seed 0`, environment B)."""
+    from jaxact.evaluate import layout_reset_keys
+
+    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
+    return lay, layout_reset_keys({"id": lay}, 0)["id"][:episodes]
+
+
 def roll(pol, episodes: int, cap: bool) -> dict:
     import jax
 
     import sims
     from jaxact import rollout
-    from jaxact.evaluate import layout_reset_keys
 
     env = sims.make("bottle_recovery", image_size=None)
     if not cap:
         capless(env)
-    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
-    keys = layout_reset_keys({"id": lay}, 0)["id"][:episodes]
+    lay, keys = first_id_layouts(env, episodes)
     t0 = time.perf_counter()
     res = rollout.run(pol, env, lay, jax.random.PRNGKey(0), env.episode_length, keys=keys)
     score = np.asarray(res.score)  # waits for the rollout (JAX dispatches asynchronously)
@@ -70,11 +76,9 @@ def cap_pixels(episodes: int, sizes: list[int]) -> dict:
     import jax
 
     import sims
-    from jaxact.evaluate import layout_reset_keys
 
     env = sims.make("bottle_recovery", image_size=None)  # cached: the env capless() edits
-    lay = env.eval_layouts(0, episodes, split="id", environment="B", ood="all")
-    keys = layout_reset_keys({"id": lay}, 0)["id"][:episodes]
+    lay, keys = first_id_layouts(env, episodes)
     frames = {}
     for drawn in (True, False):  # drawn first: capless() recolours the cached env in place
         if not drawn:
