@@ -263,9 +263,9 @@ def test_missing_dataset_explains_itself(base_cfg, tmp_path, capsys):
 
 
 def test_phase_times_add_up_each_phase_and_survive_errors():
-    from jaxact.train.__main__ import PhaseTimes
+    from jaxact.train import PhaseTimes
 
-    ticks = iter([0.0, 2.0, 10.0, 40.4, 50.0, 51.0, 60.0, 60.5])
+    ticks = iter([-5.0, 0.0, 2.0, 10.0, 40.4, 50.0, 51.0, 60.0, 60.5])  # the first: its creation
     times = PhaseTimes(clock=lambda: next(ticks))
     with times.phase("dataset"):
         pass
@@ -278,6 +278,12 @@ def test_phase_times_add_up_each_phase_and_survive_errors():
         pass
     assert times.seconds == pytest.approx({"dataset": 2.0, "training": 30.9, "evaluation": 1.0})
     assert times.summary() == "34 s (dataset 2 s, training 31 s, evaluation 1 s)"
+    # laps: each ends the phase begun at the previous lap (or at creation); digits as asked
+    ticks = iter([100.0, 100.25, 103.0])
+    laps = PhaseTimes(clock=lambda: next(ticks))
+    laps.lap("data")
+    laps.lap("init")
+    assert laps.summary(digits=2) == "3.00 s (data 0.25 s, init 2.75 s)"
 
 
 def test_feature_cache_trains_exactly_like_recomputing(uninterrupted, base_cfg, tmp_path):

@@ -16,6 +16,7 @@ jax.distributed is initialised and each process feeds its slice of the global ba
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -470,15 +471,42 @@ class _Writer:
             self.jsonl.close()
 
 
+class PhaseTimes:
+    """Wall time per named phase of a job, for one closing line that says where a slow run
+    lost its time (the compiles inside a phase are logged on their own). A phase is timed
+    either as a block (`with times.phase(name):`) or as a lap (`times.lap(name)` ends the
+    phase that began at the previous lap, or when the PhaseTimes was made)."""
+
+    def __init__(self, clock=time.perf_counter):
+        self._clock, self.seconds = clock, {}
+        self._lap_t0 = clock()
+
+    def _add(self, name: str, seconds: float) -> None:
+        self.seconds[name] = self.seconds.get(name, 0.0) + seconds
+
+    def lap(self, name: str) -> None:
+        now = self._clock()
+        self._add(name, now - self._lap_t0)
+        self._lap_t0 = now
+
+    @contextlib.contextmanager
+    def phase(self, name: str):
+        t0 = self._clock()
+        try:
+            yield
+        finally:
+            self._add(name, self._clock() - t0)
+
+    def summary(self, digits: int = 0) -> str:
+        """"T s (a A s, b B s, ...)": the total, then each phase in the order first timed."""
+        parts = ", ".join(f"{name} {s:.{digits}f} s" for name, s in self.seconds.items())
+        return f"{sum(self.seconds.values()):.{digits}f} s ({parts})"
+
+
 def run(cfg: TrainConfig, log=print) -> RunResult:
     # Each phase before the first step is timed: on a device lent by the call, a restart's
     # set-up is device time too, and the log is the only place that shows where it went.
-    phases, phase_t = {}, [time.perf_counter()]
-
-    def phase_done(name: str) -> None:
-        now = time.perf_counter()
-        phases[name] = now - phase_t[0]
-        phase_t[0] = now
+    setup = PhaseTimes()
 
     maybe_initialize_distributed()
     from jaxact.checkpoint import CHECKPOINT_SCHEMA, Checkpointer
@@ -519,10 +547,10 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         init = None
         if cfg.init_from and restored_meta is None:  # a resumed run continues its own weights
             init = load_init(cfg.init_from)
-        phase_done("checkpoint scan")
+        setup.lap("checkpoint scan")
         ds, pipe, val_pipe, data_record = open_data(
             cfg, restored_meta, log, init_meta=None if init is None else init["meta"], feed=feed)
-        phase_done("data")
+        setup.lap("data")
     except ValueError:
         if created and primary:
             shutil.rmtree(out, ignore_errors=True)
@@ -541,7 +569,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             shutil.rmtree(out, ignore_errors=True)
         raise
     state = jax.device_put(state, feed.replicated)
-    phase_done("init")
+    setup.lap("init")
     start = 0
     if cfg.resume:
         target = jax.tree_util.tree_map(
@@ -552,7 +580,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         else:
             start, state, _ = got
             log(f"resumed from {ckpt.step_dir(start)} (step {start})")
-        phase_done("restore")
+        setup.lap("restore")
     if init is not None and start == 0:
         log(f"--init-from: weights of {init['path']} (step {init['step']}); fresh optimizer "
             f"state and learning-rate schedule from step 0 (warm-up {cfg.warmup} steps to "
@@ -605,9 +633,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
 
     # Compilation is its own phase: the progress bar (and its ETA) starts after the first step.
     bar = None
-    phase_done("the rest")
-    log(f"jaxact.train: set up in {sum(phases.values()):.1f} s ("
-        + ", ".join(f"{k} {v:.1f} s" for k, v in phases.items()) + ")")
+    setup.lap("the rest")
+    log(f"jaxact.train: set up in {setup.summary(digits=1)}")
     if start < cfg.steps:
         log(f"jaxact.train: compiling the train step and running step {start + 1} ...")
     compile_t0 = time.perf_counter()

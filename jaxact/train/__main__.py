@@ -15,10 +15,8 @@ exist is an error (a mistyped path must not start a simulation).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import sys
-import time
 from pathlib import Path
 from typing import Sequence
 
@@ -49,26 +47,6 @@ def ensure_quickstart_dataset(cfg: TrainConfig, log=print) -> None:
     collect.ensure_dataset(recipe="quickstart", out=str(path))
 
 
-class PhaseTimes:
-    """Wall time of each phase of a job, for its closing line (which phase a slow run lost
-    its time in: the compiles inside each phase are logged on their own)."""
-
-    def __init__(self, clock=time.perf_counter):
-        self._clock, self.seconds = clock, {}
-
-    @contextlib.contextmanager
-    def phase(self, name: str):
-        t0 = self._clock()
-        try:
-            yield
-        finally:
-            self.seconds[name] = self.seconds.get(name, 0.0) + self._clock() - t0
-
-    def summary(self) -> str:
-        parts = ", ".join(f"{name} {s:.0f} s" for name, s in self.seconds.items())
-        return f"{sum(self.seconds.values()):.0f} s ({parts})"
-
-
 def parse(argv: Sequence[str] | None = None) -> TrainConfig:
     """The CLI's config: flags over the preset (TrainConfig checks the values, naming the flag),
     then what the run needs of the files it names (`TrainConfig.check_run_inputs`)."""
@@ -91,7 +69,7 @@ def main(argv=None) -> int:
             print(f"jaxact.train: {cfg.out} already holds checkpoints {steps}; continuing that "
                   f"run (--resume)")
             cfg = dataclasses.replace(cfg, resume=True)
-        times = PhaseTimes()
+        times = train.PhaseTimes()
         with times.phase("dataset"):
             ensure_quickstart_dataset(cfg)
         with times.phase("training"):
@@ -117,9 +95,11 @@ def main(argv=None) -> int:
 QUICKSTART_EVAL = dict(episodes=8, batch=8, exec="chunk:10", steps=500, split="all")
 
 
-def finish_main_job(cfg: TrainConfig, log=print, times: PhaseTimes | None = None) -> None:
-    """Evaluate the quickstart policy in the simulator and export it for the robot."""
+def finish_main_job(cfg: TrainConfig, log=print, times=None) -> None:
+    """Evaluate the quickstart policy in the simulator and export it for the robot (`times`:
+    a `jaxact.train.PhaseTimes` that gets the two phases)."""
     from jaxact import evaluate, export
+    from jaxact.train import PhaseTimes
 
     times = times or PhaseTimes()
     out = Path(cfg.out)
