@@ -53,6 +53,12 @@ def first_id_layouts(env, episodes: int):
     return lay, layout_reset_keys({"id": lay}, 0)["id"][:episodes]
 
 
+def neck_rows(bottle_yaw) -> list[tuple[str, np.ndarray]]:
+    """The rows every table here has: all layouts, then compare_evals' neck split."""
+    yaw = np.asarray(bottle_yaw)
+    return [("all", np.ones(len(yaw), bool)), *groups({"bottle_yaw": yaw}, "neck")]
+
+
 def roll(pol, episodes: int, cap: bool) -> dict:
     import jax
 
@@ -92,7 +98,7 @@ def cap_pixels(episodes: int, sizes: list[int]) -> dict:
     for size in sizes:
         px = np.any(frames[True, size] != frames[False, size], axis=-1).sum(axis=(2, 3))
         rows = {}
-        for name, m in [("all", np.ones(len(yaw), bool)), *groups({"bottle_yaw": yaw}, "neck")]:
+        for name, m in neck_rows(yaw):
             rows[name] = {"layouts": int(m.sum()),
                           "mean_pixels": dict(zip(env.cameras, px[m].mean(0).round(3).tolist())),
                           "min_pixels": dict(zip(env.cameras, px[m].min(0).tolist())),
@@ -107,9 +113,8 @@ def cap_pixels(episodes: int, sizes: list[int]) -> dict:
 def summarize(with_cap: dict, without: dict) -> dict:
     from jaxact import intervals
 
-    everything = np.ones(len(with_cap["score"]), bool)
     out = {}
-    for name, m in [("all", everything), *groups({"bottle_yaw": with_cap["bottle_yaw"]}, "neck")]:
+    for name, m in neck_rows(with_cap["bottle_yaw"]):
         a = (with_cap["score"][m] == 4).astype(float)
         b = (without["score"][m] == 4).astype(float)
         out[name] = {"layouts": int(m.sum()),
