@@ -89,11 +89,14 @@ def time_rollout(pol, env, n: int, steps: int, contacts: bool) -> dict:
 
 
 def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | None,
-                       preset: str = "sim", compile_only: bool = False) -> dict:
+                       preset: str = "sim", compile_only: bool = False,
+                       steps: int | None = None) -> dict:
     """The study's evaluation cost: `n` worlds of `preset` to the episode's end for each
     encoding, one after the other, the wall time counted from building the policy (so it holds
     every compilation; run it with an empty compilation cache for the cold figure). Random
-    weights never reach stage 4, so every episode runs to the timeout: the worst case."""
+    weights never reach stage 4, so every episode runs to the timeout: the worst case. The
+    encodings share one compiled program (the encoding is a traced argument of the policy), so
+    only the first row holds a compilation. `steps` cuts the episodes short (a CPU smoke)."""
     from jaxact import rollout
 
     lay = _layouts(env, n)
@@ -103,11 +106,11 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
         t0 = time.perf_counter()
         pol = make_policy(preset, exec_mode, precision, encoding=enc)
         if compile_only:  # fill the persistent compilation cache only (rollout.run's program)
-            rollout.precompile(pol, env, lay)
+            rollout.precompile(pol, env, lay, steps=steps)
             per[enc] = {"compile_s": round(time.perf_counter() - t0, 1)}
             print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
             continue
-        ep = jax.block_until_ready(rollout.run(pol, env, lay, jax.random.PRNGKey(0)))
+        ep = jax.block_until_ready(rollout.run(pol, env, lay, jax.random.PRNGKey(0), steps=steps))
         steps = np.asarray(ep.steps)
         per[enc] = {"wall_s": round(time.perf_counter() - t0, 1),
                     "env_steps": int(steps.sum()), "max_steps": int(steps.max())}
@@ -117,7 +120,7 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
         return {"config": f"{preset}:{exec_mode} compile only", "worlds": n, "encodings": per,
                 "total_wall_s": round(total, 1)}
     return {"config": f"{preset}:{exec_mode} full episodes", "worlds": n, "episode_length":
-            env.episode_length, "encodings": per, "total_wall_s": round(total, 1),
+            steps or env.episode_length, "encodings": per, "total_wall_s": round(total, 1),
             "env_steps_per_s_overall": sum(v["env_steps"] for v in per.values()) / total}
 
 
@@ -175,6 +178,9 @@ def main(argv=None) -> int:
     p.add_argument("--encodings", default="abs,eps,chunk")
     p.add_argument("--exec", dest="exec_mode", default="chunk:10", help="with --full-episodes")
     p.add_argument("--preset", default="sim", help="with --full-episodes")
+    p.add_argument("--episode-steps", type=int, default=None, metavar="T",
+                   help="with --full-episodes: cut the episodes at T control steps (default: "
+                        "the episode's length; a CPU smoke)")
     p.add_argument("--compile-only", action="store_true",
                    help="with --full-episodes: only compile (fills the compilation cache)")
     p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
@@ -192,12 +198,14 @@ def main(argv=None) -> int:
             p.error(f"--configs {c}: {e}")
     if a.precision is not None and a.precision not in PRECISIONS:
         p.error(f"--precision {a.precision}: expected one of {list(PRECISIONS)}")
+    if a.episode_steps is not None and a.episode_steps < 1:
+        p.error(f"--episode-steps {a.episode_steps}: expected a positive number of control steps")
     if a.quick:
         a.worlds, a.steps, a.configs, a.baselines = [8], 10, ["quickstart:chunk:5"], True
     env = sims.make("bottle_recovery", image_size=None)
     if a.full_episodes:
         r = time_full_episodes(env, a.full_episodes, a.encodings.split(","), a.exec_mode,
-                               a.precision, a.preset, a.compile_only)
+                               a.precision, a.preset, a.compile_only, a.episode_steps)
         r.update(device=str(jax.devices()[0]), jax=jax.__version__)
         print(json.dumps(r), flush=True)
         if a.json:

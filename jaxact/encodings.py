@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+from typing import Any
 
 import numpy as np
 
@@ -91,16 +92,36 @@ def _check_actions(actions, state) -> None:
         )
 
 
-@dataclasses.dataclass(frozen=True)
-class Encoding:
-    """One encoding, bound to its rail dims. Hashable, so it can be a static jit argument."""
+# What an encoding does, as six yes/no facts. A static `Encoding` answers with Python bools; a
+# `TracedEncoding` answers with (possibly traced) bool arrays, so the policy's compiled program
+# takes the encoding as an argument and one compilation serves abs, eps and chunk checkpoints of
+# one configuration (the study's evaluations compiled once per encoding otherwise).
+FLAGS = ("hide_state", "zero_rail_state", "state_origin_episode", "reference_episode",
+         "reference_current", "ft_input")
 
-    name: str
+
+def select(flag, if_true, if_false, xp):
+    """`if_true()` where `flag`, else `if_false()` (both thunks). A Python bool (a static
+    encoding) builds one branch only, so what passes through does so bit for bit, with no op; an
+    array flag (a traced encoding) builds both and selects, which is exact too: a select copies."""
+    if isinstance(flag, (bool, np.bool_)):
+        return if_true() if flag else if_false()
+    return xp.where(flag, if_true(), if_false())
+
+
+def _either(a, b, xp):
+    if isinstance(a, (bool, np.bool_)) and isinstance(b, (bool, np.bool_)):
+        return bool(a or b)
+    return xp.logical_or(a, b)
+
+
+class _Operations:
+    """The encoding's array functions, written once over `flag(name)` for both kinds."""
+
     rail_dims: tuple[int, ...]
-    zero_state: str  # "none" | "rails" | "all": what of the state the policy never sees
-    state_origin: str  # "none" | "episode": subtract s_0 from the rail state
-    action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
-    ft_input: bool = True  # the policy sees the F/T (zeroed at the episode start); else zeros
+
+    def flag(self, name: str):
+        raise NotImplementedError
 
     def _pair(self, state, state0, xp):
         """(xp, state, state0, rail mask) of a checked (state, state0) pair."""
@@ -111,45 +132,94 @@ class Encoding:
 
     def encode_state(self, state, state0, xp=None):
         xp, state, state0, rails = self._pair(state, state0, xp)
-        if self.zero_state == "all":
-            return xp.zeros_like(state)
-        if self.zero_state == "rails":
-            return xp.where(rails, xp.zeros_like(state), state)
-        if self.state_origin == "episode":
-            return xp.where(rails, state - state0, state)
-        return state
+        zeros = xp.zeros_like(state)
+
+        def rails_encoded():
+            return select(self.flag("zero_rail_state"), lambda: xp.where(rails, zeros, state),
+                          lambda: select(self.flag("state_origin_episode"),
+                                         lambda: xp.where(rails, state - state0, state),
+                                         lambda: state, xp), xp)
+
+        return select(self.flag("hide_state"), lambda: zeros, rails_encoded, xp)
 
     def encode_ft(self, ft, ft0, xp=None):
         """The F/T this encoding feeds, (..., 6): zeroed at the episode start (`zero_ft`), or
         all zeros for an encoding that hides it (statefree). Shapes are checked either way."""
         xp = xp or default_xp()
         zeroed = zero_ft(ft, ft0, xp)
-        return zeroed if self.ft_input else xp.zeros_like(zeroed)
+        return select(self.flag("ft_input"), lambda: zeroed, lambda: xp.zeros_like(zeroed), xp)
 
     def reference(self, state, state0, xp=None):
         """The (..., D) offset subtracted from every action of the chunk (zero off the rails)."""
         xp, state, state0, rails = self._pair(state, state0, xp)
-        if self.action_reference == "episode":
-            return xp.where(rails, state0, xp.zeros_like(state0))
-        if self.action_reference == "current":
-            return xp.where(rails, state, xp.zeros_like(state))
-        return xp.zeros_like(state)
+        zeros = xp.zeros_like(state)
+        return select(self.flag("reference_episode"), lambda: xp.where(rails, state0, zeros),
+                      lambda: select(self.flag("reference_current"),
+                                     lambda: xp.where(rails, state, zeros), lambda: zeros, xp),
+                      xp)
 
     def _shift_actions(self, actions, state, state0, sign, xp):
         xp = xp or default_xp()
         actions, state = xp.asarray(actions), xp.asarray(state)
         _check_actions(actions, state)
-        if self.action_reference == "none":
-            return actions
-        rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
-        shifted = actions + sign * self.reference(state, state0, xp)[..., None, :]
-        return xp.where(rails, shifted, actions).astype(actions.dtype)
+
+        def shifted():
+            rails = _rail_mask(self.rail_dims, state.shape[-1], xp)
+            moved = actions + sign * self.reference(state, state0, xp)[..., None, :]
+            return xp.where(rails, moved, actions).astype(actions.dtype)
+
+        has_reference = _either(self.flag("reference_episode"), self.flag("reference_current"), xp)
+        return select(has_reference, shifted, lambda: actions, xp)
 
     def encode_actions(self, actions, state, state0, xp=None):
         return self._shift_actions(actions, state, state0, -1, xp)
 
     def decode_actions(self, actions_encoded, state, state0, xp=None):
         return self._shift_actions(actions_encoded, state, state0, +1, xp)
+
+
+@dataclasses.dataclass(frozen=True)
+class Encoding(_Operations):
+    """One encoding, bound to its rail dims. Hashable, so it can be a static jit argument."""
+
+    name: str
+    rail_dims: tuple[int, ...]
+    zero_state: str  # "none" | "rails" | "all": what of the state the policy never sees
+    state_origin: str  # "none" | "episode": subtract s_0 from the rail state
+    action_reference: str  # "none" | "episode" | "current": subtracted from rail actions
+    ft_input: bool = True  # the policy sees the F/T (zeroed at the episode start); else zeros
+
+    def flag(self, name: str) -> bool:
+        return {"hide_state": self.zero_state == "all",
+                "zero_rail_state": self.zero_state == "rails",
+                "state_origin_episode": self.state_origin == "episode",
+                "reference_episode": self.action_reference == "episode",
+                "reference_current": self.action_reference == "current",
+                "ft_input": bool(self.ft_input)}[name]
+
+    def flag_arrays(self) -> dict[str, np.ndarray]:
+        """The flags as numpy bools: what a `TracedEncoding` takes (a jitted argument)."""
+        return {f: np.asarray(self.flag(f)) for f in FLAGS}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TracedEncoding(_Operations):
+    """An encoding whose flags are arrays (`Encoding.flag_arrays()`, possibly traced): the same
+    functions as the static `Encoding` with the same results, bit for bit, with the encoding an
+    argument of the compiled program rather than part of it. It has no name: the metadata that
+    is written comes from the static encoding."""
+
+    rail_dims: tuple[int, ...]
+    flags: Any
+
+    def __post_init__(self):
+        object.__setattr__(self, "rail_dims", check_rail_dims(self.rail_dims))
+        missing = [f for f in FLAGS if f not in self.flags]
+        if missing:
+            raise ValueError(f"TracedEncoding: flags lack {missing} (expected {list(FLAGS)})")
+
+    def flag(self, name: str):
+        return self.flags[name]
 
 
 _REGISTRY: dict[str, dict] = {

@@ -580,7 +580,7 @@ def manifest(cfg: EvalConfig, policies, keys_by_split) -> dict[str, Any]:
         "policies": [{
             "run": p.source, "step": p.step_number,
             "checkpoint_hash": p.meta.get("state_checksum"),
-            "encoding": p.core.encoding, "exec": p.mode.name, "ensemble_m": p.mode.m,
+            "encoding": p.encoding, "exec": p.mode.name, "ensemble_m": p.mode.m,
             "envelope": p.envelope.to_dict()} for p in policies],
         "reset_keys": {s: np.asarray(k).tolist() for s, k in keys_by_split.items()},
     }
@@ -711,7 +711,7 @@ def _load_policies(cfg: EvalConfig):
 
 
 def _label(pol, i: int) -> str:
-    return f"{Path(pol.source).name} ({pol.core.encoding}, step {pol.step_number})" if pol.source else f"policy{i}"
+    return f"{Path(pol.source).name} ({pol.encoding}, step {pol.step_number})" if pol.source else f"policy{i}"
 
 
 def _episode_sets(cfg: EvalConfig, policies, log):

@@ -15,8 +15,9 @@ carry = policy.query(params, carry, obs)               # the two halves of step,
 carry, targets = policy.emit(params, carry, obs)       # that schedule queries themselves
 ```
 `params = policy.params` holds the network weights *and* the checkpoint's normalization
-statistics and safety envelope, so one compilation serves every checkpoint of a configuration
-(`policy.core` is the hashable static part: config, encoding, execution mode).
+statistics, safety envelope and encoding (as flags: `encodings.TracedEncoding`), so one
+compilation serves every checkpoint of a configuration, abs, eps and chunk alike (`policy.core`
+is the hashable static part: config, image sizes, execution mode; `policy.encoding` the name).
 
 Per query: the chain (`jaxact.transforms`) encodes and normalizes state and F/T with the
 episode's s0 and F/T origin, resizes the cameras to the network's size; the network predicts a
@@ -39,7 +40,7 @@ import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 
-from jaxact import execution, transforms
+from jaxact import encodings, execution, transforms
 from jaxact.checkpoint import check_schema, is_weights_file
 from jaxact.models.act import ACT, ACTConfig
 from jaxact.spec import RobotSpec
@@ -52,7 +53,6 @@ class PolicyCore:
 
     act_cfg: ACTConfig
     spec: RobotSpec
-    encoding: str
     norm_mode: str
     stats_floors: tuple[tuple[str, float], ...]
     image_shape: tuple[int, int]  # what the network sees
@@ -68,10 +68,11 @@ class PolicyCore:
         return self.act_cfg.chunk
 
     def chain(self, params) -> transforms.Chain:
-        """The chain with the statistics of `params` (arrays, possibly traced)."""
+        """The chain with the statistics and encoding flags of `params` (arrays, possibly
+        traced): the encoding is an argument of the compiled program, not part of it."""
         stats = transforms.stats_from_arrays(params["stats"], dict(self.stats_floors))
-        return transforms.Chain.make(self.spec, self.encoding, self.norm_mode, stats,
-                                     self.image_shape)
+        encoding = encodings.TracedEncoding(self.spec.rail_dims, params["encoding"])
+        return transforms.Chain(self.spec, encoding, self.norm_mode, stats, self.image_shape)
 
     # ---- observations -------------------------------------------------------------------
     def _ft(self, obs):
@@ -151,7 +152,11 @@ class Policy:
         self.meta = meta
         self.step_number = step
         self.source = source
-        self.chain = core.chain(params)
+        self.encoding: str = meta["data"]["encoding"]
+        # the named chain (what exports write), with the statistics of params
+        stats = transforms.stats_from_arrays(params["stats"], dict(core.stats_floors))
+        self.chain = transforms.Chain.make(core.spec, self.encoding, core.norm_mode, stats,
+                                           core.image_shape)
         env = params["envelope"]
         self.envelope = execution.Envelope(np.asarray(env["lower"]), np.asarray(env["upper"]),
                                            np.asarray(env["max_delta"]))
@@ -295,14 +300,15 @@ def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble
                          f"{chain.spec.action_dim}")
     mode = execution.ExecMode.parse(exec, act_cfg.chunk)
     core = PolicyCore(
-        act_cfg=act_cfg, spec=chain.spec, encoding=chain.encoding.name, norm_mode=chain.norm_mode,
+        act_cfg=act_cfg, spec=chain.spec, norm_mode=chain.norm_mode,
         stats_floors=tuple(sorted((k, float(v.floor)) for k, v in chain.stats.items())),
         image_shape=tuple(int(v) for v in meta["image_shape"]),
         input_image_shape=tuple(int(v) for v in data["image_shape"]),
         mode=mode)
     stats = jax.tree_util.tree_map(jnp.asarray, chain.stats_arrays())
     params = {"model": jax.tree_util.tree_map(jnp.asarray, params_model), "stats": stats,
-              "envelope": {k: jnp.asarray(v) for k, v in envelope.arrays().items()}}
+              "envelope": {k: jnp.asarray(v) for k, v in envelope.arrays().items()},
+              "encoding": {k: jnp.asarray(v) for k, v in chain.encoding.flag_arrays().items()}}
     return Policy(core, params, dict(meta), step, source)
 
 

@@ -98,7 +98,7 @@ class Chain:
     """
 
     spec: RobotSpec
-    encoding: encodings.Encoding
+    encoding: encodings.Encoding | encodings.TracedEncoding
     norm_mode: str = "mean_std"
     stats: Mapping[str, normalize.Stats] | None = None
     image_shape: tuple[int, int] | None = None
@@ -153,6 +153,9 @@ class Chain:
                 from None
 
     def to_meta(self) -> dict[str, Any]:
+        if not isinstance(self.encoding, encodings.Encoding):
+            raise ValueError("Chain.to_meta: this chain's encoding is traced (flags, no name); "
+                             "write metadata from the chain of the named encoding")
         return {
             "spec": self.spec.to_dict(),
             "encoding": self.encoding.name,
@@ -199,10 +202,11 @@ class Chain:
     def model_state(self, state, state0, xp=None):
         """The normalized encoded state the network sees, (..., D); exact zeros for an encoding
         that hides the whole state (statefree), whatever the statistics."""
+        xp = xp or default_xp()
         encoded = self.encode_state(state, state0, xp)
-        if self.encoding.zero_state == "all":
-            return (xp or default_xp()).zeros_like(encoded)
-        return normalize.normalize(encoded, self._stats("state"), self.norm_mode, xp)
+        return encodings.select(
+            self.encoding.flag("hide_state"), lambda: xp.zeros_like(encoded),
+            lambda: normalize.normalize(encoded, self._stats("state"), self.norm_mode, xp), xp)
 
     def model_ft(self, ft, ft0, xp=None):
         """The normalized F/T (zeroed at the episode start) the network sees, (..., 6): exact
@@ -212,9 +216,10 @@ class Chain:
         if not self.spec.has_ft:
             return xp.zeros((*xp.asarray(ft).shape[:-1], 0), xp.float32)
         encoded = self.zero_ft(ft, ft0, xp)
-        if not self.encoding.ft_input:
-            return xp.zeros_like(encoded)
-        return normalize.normalize(encoded, self._stats("ft"), self.norm_mode, xp)
+        return encodings.select(
+            self.encoding.flag("ft_input"),
+            lambda: normalize.normalize(encoded, self._stats("ft"), self.norm_mode, xp),
+            lambda: xp.zeros_like(encoded), xp)
 
     def model_targets(self, actions, state, state0, xp=None):
         """The normalized encoded action chunk the network learns, (..., H, D)."""

@@ -297,3 +297,47 @@ def test_decode_error_is_two_roundings_and_zero_where_sterbenz_applies(name):
     dec_j = np.asarray(enc.decode_actions(enc.encode_actions(jnp.asarray(actions), state, state0),
                                           state, state0))
     np.testing.assert_array_equal(dec_j, decoded)
+
+
+# ----------------------------------- the traced encoding (one compiled program for all four)
+
+def test_a_traced_encoding_equals_its_static_one_bit_for_bit_in_one_compiled_function():
+    """`TracedEncoding(flag_arrays())` inside jit gives what the static encoding gives in numpy,
+    bit for bit — signed zeros and subnormals included (selects, not arithmetic) — and the four
+    encodings run through ONE compiled function: the flags are arguments, not constants."""
+    rng = np.random.default_rng(3)
+    state, state0 = (rng.standard_normal((4, 10)).astype(np.float32) for _ in range(2))
+    actions = rng.standard_normal((4, 5, 10)).astype(np.float32)
+    ft, ft0 = (rng.standard_normal((4, 6)).astype(np.float32) for _ in range(2))
+    state[0], state0[1], actions[2], actions[3, :, 5:] = -0.0, -0.0, -0.0, 1e-45
+
+    @jax.jit
+    def traced(flags, state, state0, actions, ft, ft0):
+        enc = encodings.TracedEncoding(RAILS, flags)
+        return (enc.encode_state(state, state0), enc.encode_actions(actions, state, state0),
+                enc.decode_actions(actions, state, state0), enc.encode_ft(ft, ft0),
+                enc.reference(state, state0))
+
+    for name in encodings.names():
+        enc = encodings.get(name, RAILS)
+        got = traced(enc.flag_arrays(), state, state0, actions, ft, ft0)
+        want = (enc.encode_state(state, state0, np), enc.encode_actions(actions, state, state0, np),
+                enc.decode_actions(actions, state, state0, np), enc.encode_ft(ft, ft0, np),
+                enc.reference(state, state0, np))
+        for what, g, w in zip(("state", "actions", "decoded", "ft", "reference"), got, want):
+            assert np.asarray(g).dtype == w.dtype, (name, what)
+            np.testing.assert_array_equal(np.asarray(g).view(np.uint32), w.view(np.uint32),
+                                          err_msg=f"{name} {what}")
+    assert traced._cache_size() == 1
+
+
+def test_a_traced_encoding_names_missing_flags_and_has_no_metadata():
+    flags = encodings.get("eps").flag_arrays()
+    del flags["ft_input"]
+    with pytest.raises(ValueError, match=r"flags lack \['ft_input'\]"):
+        encodings.TracedEncoding(RAILS, flags)
+    from jaxact import transforms
+    from jaxact.spec import GHOST
+    chain = transforms.Chain(GHOST, encodings.TracedEncoding(RAILS, encodings.get("eps").flag_arrays()))
+    with pytest.raises(ValueError, match="traced"):
+        chain.to_meta()

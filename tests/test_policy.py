@@ -235,6 +235,36 @@ def test_rail_offset_equivariance(tiny_checkpoint, train_dataset, encoding):
     np.testing.assert_allclose(shifted[:, rest], base[:, rest], atol=1e-6)
 
 
+def test_every_encoding_shares_one_compiled_policy_and_decodes_as_its_named_chain(
+        tiny_checkpoint, train_dataset):
+    """Checkpoints of the four encodings (one configuration) have equal static cores, so one
+    jitted predict serves them all (the encoding is a traced argument: its flags); each
+    prediction equals the one built from the checkpoint's named chain (static encoding, the
+    definitions the numpy policy and the training pipeline run)."""
+    pols = [policy_lib.load(tiny_checkpoint(e)) for e in ("eps", "abs", "chunk", "statefree")]
+    assert len({p.core for p in pols}) == 1
+    predict = jax.jit(pols[0].core.predict)
+    forward = jax.jit(pols[0].core.forward)
+    ds = jd.open_dataset(train_dataset)
+    first, obs = _episode_obs(ds, ep=2, steps=5)[::4]
+    obs = _shift_rails(obs, np.array([0.05, -0.03], np.float32))  # a rail state unlike s0
+    preds = []
+    for pol in pols:
+        carry = pol.core.init(first)
+        got = np.asarray(predict(pol.params, carry, obs))
+        chain, s, s0 = pol.chain, jnp.asarray(obs["state"]), carry["s0"]
+        inputs = {"state": chain.model_state(s, s0, jnp),
+                  "ft": chain.model_ft(jnp.asarray(obs["ft"]), carry["ft0"], jnp),
+                  "images": chain.model_images(jnp.stack([obs["images"][c] for c in GHOST.cameras]),
+                                               jnp)}
+        want = np.asarray(chain.decode_actions(forward(pol.params["model"], inputs), s, s0, jnp))
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6, err_msg=pol.encoding)
+        preds.append(got)
+    assert predict._cache_size() == 1
+    for a, b in zip(preds, preds[1:]):
+        assert not np.allclose(a, b, atol=1e-4)
+
+
 def _with_ft(observations, ft):
     return [{**o, "ft": f} for o, f in zip(observations, ft)]
 

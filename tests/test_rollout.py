@@ -28,12 +28,8 @@ def setup(tiny_checkpoint):
     return pol, env, layouts, jax.device_get(ep)
 
 
-def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
-    """World i resets with split(rng, N)[i], then obs -> policy -> env.step each control step;
-    Policy.act schedules queries with its own lax.cond (the one-level schedule), the rollout
-    with its scan over queries around a scan over K steps (the two-level one)."""
-    pol, env, layouts, ep = setup
-    i = 2
+def _one_world_in_a_python_loop(pol, env, layouts, i):
+    """World i of a rollout with PRNGKey(7), stepped one control step at a time by Policy.act."""
     key = jax.random.split(jax.random.PRNGKey(7), N)[i]
     lay = jax.tree_util.tree_map(lambda x: x[i], layouts)
     state = jax.jit(env.reset)(key, lay)
@@ -42,11 +38,38 @@ def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
     pol.reset()
     for _ in range(STEPS):
         state = step(state, pol.act(jax.device_get(observe(state))))
+    return state
+
+
+def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
+    """World i resets with split(rng, N)[i], then obs -> policy -> env.step each control step;
+    Policy.act schedules queries with its own lax.cond (the one-level schedule), the rollout
+    with its scan over queries around a scan over K steps (the two-level one)."""
+    pol, env, layouts, ep = setup
+    i = 2
+    state = _one_world_in_a_python_loop(pol, env, layouts, i)
     np.testing.assert_allclose(np.asarray(state.data.qpos), ep.final_qpos[i], atol=1e-4)
     assert int(jnp.where(state.diverged, 0, state.score.stage)) == int(ep.score[i])
     np.testing.assert_array_equal(pol.clamp_counts, ep.clamps[i])
     assert ep.queries[i] == -(-STEPS // 4)  # chunk:4 -> a query every 4 steps
     assert np.all(ep.steps == STEPS)  # nobody succeeds in 12 steps: the cut-off ends them
+
+
+def test_an_abs_checkpoint_runs_in_the_eps_checkpoints_compiled_rollout(setup, tiny_checkpoint):
+    """The encoding travels in the policy's params (flags), not its static core: a checkpoint of
+    another encoding and the same configuration reuses the compiled rollout (the study's three
+    encodings compile once), and acts as abs there: its batched world equals its own one-world
+    loop, and differs from the eps policy's."""
+    pol, env, layouts, ep = setup
+    abs_pol = policy_lib.load(tiny_checkpoint("abs"), exec=EXEC)
+    assert abs_pol.encoding == "abs" and abs_pol.core == pol.core
+    builds = rollout._build.cache_info().misses
+    got = jax.device_get(rollout.run(abs_pol, env, layouts, jax.random.PRNGKey(7), steps=STEPS))
+    assert rollout._build.cache_info().misses == builds  # the same program, not a new build
+    i = 1
+    state = _one_world_in_a_python_loop(abs_pol, env, layouts, i)
+    np.testing.assert_allclose(np.asarray(state.data.qpos), got.final_qpos[i], atol=1e-4)
+    assert not np.allclose(got.final_qpos, ep.final_qpos, atol=1e-4)
 
 
 def test_precompile_builds_the_program_run_runs(setup):
