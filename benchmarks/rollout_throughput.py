@@ -111,9 +111,9 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
             print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
             continue
         ep = jax.block_until_ready(rollout.run(pol, env, lay, jax.random.PRNGKey(0), steps=steps))
-        steps = np.asarray(ep.steps)
+        ran = np.asarray(ep.steps)
         per[enc] = {"wall_s": round(time.perf_counter() - t0, 1),
-                    "env_steps": int(steps.sum()), "max_steps": int(steps.max())}
+                    "env_steps": int(ran.sum()), "max_steps": int(ran.max())}
         print(json.dumps({"encoding": enc, **per[enc]}), flush=True)
     total = time.perf_counter() - t_all
     if compile_only:

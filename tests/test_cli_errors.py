@@ -42,3 +42,15 @@ def test_a_flag_mistake_is_one_line_and_exit_2(capsys, tmp_path, monkeypatch, ma
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err.splitlines() == [message]
     assert list(tmp_path.iterdir()) == []  # nothing written
+
+
+def test_a_benchmarks_bad_episode_cut_is_refused_before_anything_compiles(capsys):
+    import sys
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import rollout_throughput
+
+    from conftest import refused_by
+    refused_by(capsys, rollout_throughput.main, ["--full-episodes", "4", "--episode-steps", "0"],
+               r"error: --episode-steps 0: expected a positive number of control steps "
+               r"\(see --help\)$")
