@@ -157,6 +157,10 @@ class Policy:
         stats = transforms.stats_from_arrays(params["stats"], dict(core.stats_floors))
         self.chain = transforms.Chain.make(core.spec, self.encoding, core.norm_mode, stats,
                                            core.image_shape)
+        flags = {f: bool(np.asarray(v)) for f, v in params["encoding"].items()}
+        if flags != {f: bool(v) for f, v in self.chain.encoding.flag_arrays().items()}:
+            raise ValueError(f"{source or 'policy'}: params['encoding'] {flags} are not the "
+                             f"flags of the metadata's encoding {self.encoding!r}")
         env = params["envelope"]
         self.envelope = execution.Envelope(np.asarray(env["lower"]), np.asarray(env["upper"]),
                                            np.asarray(env["max_delta"]))

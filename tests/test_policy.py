@@ -263,6 +263,10 @@ def test_every_encoding_shares_one_compiled_policy_and_decodes_as_its_named_chai
     assert predict._cache_size() == 1
     for a, b in zip(preds, preds[1:]):
         assert not np.allclose(a, b, atol=1e-4)
+    with pytest.raises(ValueError, match=r"params\['encoding'\] .* are not the flags of the "
+                                         r"metadata's encoding 'abs'"):
+        policy_lib.Policy(pols[1].core, {**pols[1].params, "encoding": pols[0].params["encoding"]},
+                          pols[1].meta)
 
 
 def _with_ft(observations, ft):
