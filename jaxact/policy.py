@@ -153,12 +153,11 @@ class Policy:
         self.step_number = step
         self.source = source
         self.encoding: str = meta["data"]["encoding"]
-        # the named chain (what exports write), with the statistics of params
-        stats = transforms.stats_from_arrays(params["stats"], dict(core.stats_floors))
-        self.chain = transforms.Chain.make(core.spec, self.encoding, core.norm_mode, stats,
-                                           core.image_shape)
+        # the core's chain with the named encoding in place of the flags (what exports write)
+        named = encodings.get(self.encoding, core.spec.rail_dims)
+        self.chain = dataclasses.replace(core.chain(params), encoding=named)
         flags = {f: bool(np.asarray(v)) for f, v in params["encoding"].items()}
-        if flags != {f: bool(v) for f, v in self.chain.encoding.flag_arrays().items()}:
+        if flags != {f: named.flag(f) for f in encodings.FLAGS}:
             raise ValueError(f"{source or 'policy'}: params['encoding'] {flags} are not the "
                              f"flags of the metadata's encoding {self.encoding!r}")
         env = params["envelope"]
