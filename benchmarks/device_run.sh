@@ -107,7 +107,10 @@ item() {  # one benchmark entry; D is its output folder
             else a+=(--steps ${T15_STEPS:-20} --warmup 3); fi
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
-            XLA_FLAGS="${XLA_FLAGS:-} $xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
+            # Never a blank XLA_FLAGS: XLA reads " " as a flag-file name and aborts (2026-12-24).
+            if [ -n "${XLA_FLAGS:-}$xla" ]; then
+              XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}"
+            else run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}"; fi ;;
   # The pilot's dataset, in the warm phase beside the compilations (a later study_job.sh call
   # on this still-warm machine finds it in data/study).
   collect_study) study_data ;;
