@@ -9,7 +9,8 @@ policy of that preset's architecture and random weights (throughput does not dep
 the weights learned; statistics and envelope come from a synthetic dataset's pipeline).
 Episodes never end early (untrained), so every world runs every step. Beside them, the same
 run times the env alone (no policy, no cameras) and the renderer alone at the same world
-count. The inference precision is the preset's (`--precision` overrides; PRESET:EXEC@PRECISION
+count, and each config's own pieces alone (`parts`: one policy query, one `emit`, one contact
+check), so that the rollout's time can be attributed by measurement, not subtraction. The inference precision is the preset's (`--precision` overrides; PRESET:EXEC@PRECISION
 sets one config's, e.g. `sim:chunk:10 sim:chunk:10@bf16` times both in one run, the way the
 study's bf16-trained policies act). A rollout compiles once per (config, world count); its
 compile time is reported separately.
@@ -147,17 +148,44 @@ def time_env_only(env, n: int, steps: int) -> dict:
     return {"compile_and_first_s": first, "run_s": dt, "control_steps_per_s": n * steps / dt}
 
 
-def time_render_only(env, n: int, repeats: int, cameras) -> dict:
-    lay = _layouts(env, n)
-    keys = jax.random.split(jax.random.PRNGKey(0), n)
-    s = jax.jit(jax.vmap(env.reset))(keys, lay)
-    fn = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, (IMAGE, IMAGE), cameras)["images"]))
-    jax.block_until_ready(fn(s))
+def _ms_per_call(fn, *args, repeats: int = 5) -> float:
+    """Milliseconds per call of the jitted `fn`, after one call that compiles it."""
+    jax.block_until_ready(fn(*args))
     t0 = time.perf_counter()
     for _ in range(repeats):
-        jax.block_until_ready(fn(s))
-    dt = (time.perf_counter() - t0) / repeats
+        jax.block_until_ready(fn(*args))
+    return 1e3 * (time.perf_counter() - t0) / repeats
+
+
+def _reset_states(env, n: int):
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    return jax.jit(jax.vmap(env.reset))(keys, _layouts(env, n))
+
+
+def time_render_only(env, n: int, repeats: int, cameras) -> dict:
+    s = _reset_states(env, n)
+    fn = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, (IMAGE, IMAGE), cameras)["images"]))
+    dt = _ms_per_call(fn, s, repeats=repeats) / 1e3
     return {"frames_per_s": n * len(cameras) / dt, "observations_per_s": n / dt}
+
+
+def time_policy_parts(pol, env, n: int, repeats: int = 5) -> dict:
+    """Where a rollout's time goes beside the env and the cameras: each per-world piece of
+    `rollout.run`'s step, jitted and vmapped alone over `n` worlds (ms per call): one policy
+    query (`PolicyCore.predict` on rendered observations), one control step's `emit` (pop and
+    decode the next action), and one step's arm-shelf contact check."""
+    core, params = pol.core, pol.params
+    s = _reset_states(env, n)
+    obs = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, core.input_image_shape,
+                                                             core.cameras)))(s)
+    carry = jax.jit(jax.vmap(core.init))(obs)
+    lowdim = {"state": jax.jit(jax.vmap(env.joint_state))(s)}
+    predict = jax.jit(jax.vmap(core.predict, in_axes=(None, 0, 0)))
+    emit = jax.jit(jax.vmap(core.emit, in_axes=(None, 0, 0)))
+    contacts = jax.jit(jax.vmap(env.shelf_contacts))
+    return {"query_ms": _ms_per_call(predict, params, carry, obs, repeats=repeats),
+            "emit_ms": _ms_per_call(emit, params, carry, lowdim, repeats=repeats),
+            "contacts_ms": _ms_per_call(contacts, s, repeats=repeats)}
 
 
 def main(argv=None) -> int:
@@ -171,7 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout")
     p.add_argument("--precision", default=None, help="override the presets' precision")
     p.add_argument("--no-contacts", action="store_true", help="skip the arm-shelf contact checks")
-    p.add_argument("--baselines", action="store_true", help="also time env-only and render-only")
+    p.add_argument("--baselines", action="store_true", help="also time env-only and render-only, and each config's policy query, emit and "
+                   "contact check alone (`parts`, ms per call)")
     p.add_argument("--full-episodes", type=int, default=0, metavar="N",
                    help="instead: N worlds of --preset to the episode's end for each of "
                         "--encodings, wall time including compilation")
@@ -231,6 +260,8 @@ def main(argv=None) -> int:
             pol = make_policy(preset, exec_mode, own_precision or a.precision)
             r = {"config": c, "worlds": n, "precision": pol.meta["config"]["precision"],
                  **time_rollout(pol, env, n, a.steps, not a.no_contacts)}
+            if a.baselines:
+                r["parts"] = time_policy_parts(pol, env, n)
             print(json.dumps(r), flush=True)
             rows.append(r)
     if a.json:
