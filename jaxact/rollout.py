@@ -185,13 +185,15 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
         def inner(c, pos):
             states, pcarry, track, fifo, snaps = c
             t = b * k + pos
-            # The chunk queried latency steps ago lands now (real control flow: `pos` is not
-            # batched over worlds).
+            # The chunk queried latency steps ago lands now. A select, not a `lax.cond`: on a
+            # GPU each conditional copies its predicate to the host and waits, once per control
+            # step, and absorbing a chunk costs less than that wait.
             landing = (pos == absorb_at) & (b * k + pos >= latency)
-            pcarry = jax.lax.cond(landing, lambda pc: absorb(pc, fifo[0]), lambda pc: pc, pcarry)
-            states, pcarry, track = jax.lax.cond(
-                t < steps, lambda a: control_step(params, *a, t), lambda a: a,
-                (states, pcarry, track))
+            pcarry = jax.tree_util.tree_map(lambda new, old: jnp.where(landing, new, old),
+                                            absorb(pcarry, fifo[0]), pcarry)
+            # Steps past the timeout (the last block's tail when k does not divide `steps`)
+            # need no guard: every world ended at t + 1 == steps (`_advance`) and stays frozen.
+            states, pcarry, track = control_step(params, states, pcarry, track, t)
             return (states, pcarry, track, fifo, snap(snaps, states, t)), states.data.qpos[rec]
 
         (states, pcarry, track, fifo, snaps), qpos = jax.lax.scan(
