@@ -80,8 +80,9 @@ item() {  # one benchmark entry; D is its output folder
   train_resnet_bf16) run train_resnet_bf16 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision bf16 --steps 10 --warmup 2 --breakdown --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_bf16.json" ;;
   train_resnet_fp32) run train_resnet_fp32 420 python3 benchmarks/train_throughput.py --config paper --variant resnet18 --precision fp32 --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_resnet_fp32.json" ;;
   train_vit)    run train_vit 420 python3 benchmarks/train_throughput.py --config paper --variant vit --steps 10 --warmup 2 --profile /tmp/prof_$PHASE/train $PEAKS --json "$D/train_vit.json" ;;
-  # Issue 15: t15_{base,fast}_{resnet,vit,sim}_{bf16,tf32,fp32}: one train_throughput variant
-  # per process, base = the pre-issue-15 paths (--baseline), fast = the new ones; in the warm
+  # Issue 15: t15_{base,fast,pool}_{resnet,vit,sim}_{bf16,tf32,fp32}: one train_throughput
+  # variant per process, base = the pre-issue-15 paths (--baseline), fast = the new ones, pool =
+  # fast with the stem's max-pool as shifted slices (JAXACT_MAX_POOL=slices); in the warm
   # phase they only compile (--compile-only). t15_prof_*: the same step profiled, with CUDA
   # command buffers off so every kernel names its HLO op (a different compile: its timing is
   # not the figure). t15_micro: attention and dropout paths alone.
@@ -107,10 +108,12 @@ item() {  # one benchmark entry; D is its output folder
             else a+=(--steps ${T15_STEPS:-20} --warmup 3); fi
             local extra="T15_ARGS_${w#t15_}"; a+=(${!extra:-})  # e.g. T15_ARGS_fast_vit_bf16=--no-cache
             [ "$PHASE" = warm ] && a+=(--compile-only)
+            local envs=()  # tag "pool": the fast paths with the slices max-pool (JAXACT_MAX_POOL)
+            [ "$tag" = pool ] && envs+=(JAXACT_MAX_POOL=slices)
             # Never a blank XLA_FLAGS: XLA reads " " as a flag-file name and aborts (2026-12-24).
-            if [ -n "${XLA_FLAGS:-}$xla" ]; then
-              XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }$xla" run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}"
-            else run "$w" 300 python3 benchmarks/train_throughput.py "${a[@]}"; fi ;;
+            local flags; flags=$(echo ${XLA_FLAGS:-} $xla)
+            [ -n "$flags" ] && envs+=("XLA_FLAGS=$flags")
+            run "$w" 300 env "${envs[@]}" python3 benchmarks/train_throughput.py "${a[@]}" ;;
   # The pilot's dataset, in the warm phase beside the compilations (a later study_job.sh call
   # on this still-warm machine finds it in data/study).
   collect_study) study_data ;;

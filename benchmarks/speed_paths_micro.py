@@ -1,6 +1,7 @@
-"""Issue 15's speed paths alone, on the GPU: attention (XLA vs cuDNN fused) and dropout masks
-(flax per-element threefry vs the packed mask vs an rbg key), forward + backward, at the paper
-step's shapes. Also checks cuDNN's result against XLA's in fp32 (relative L2 error).
+"""Issue 15's speed paths alone, on the GPU: attention (XLA vs cuDNN fused), dropout masks
+(flax per-element threefry vs the packed mask vs an rbg key) and the ResNet18 stem's max-pool
+(reduce_window vs shifted slices), forward + backward, at the paper step's shapes. Also checks
+cuDNN's result against XLA's in fp32 (relative L2 error) and the two max-pools' gradients.
 
     python benchmarks/speed_paths_micro.py --json micro.json
 """
@@ -107,13 +108,44 @@ def dropout_rows(quick: bool):
     return rows
 
 
+def max_pool_rows(quick: bool):
+    """The ResNet18 stem's 3x3/2 max-pool, forward + backward, on both paths, at the paper
+    step's shape (128 samples x 3 cameras of 112x112x64 after the stem), in bf16 as trained."""
+    from jaxact.models import pooling
+    from jaxact.models.layers import speed_paths
+
+    shape = (2 if quick else 384, 112, 112, 64)
+    r = np.random.default_rng(0)
+    x = jnp.asarray(np.maximum(r.standard_normal(shape), 0), jnp.bfloat16)  # after the ReLU
+    g = jnp.asarray(r.standard_normal((shape[0], 56, 56, 64)), jnp.bfloat16)
+    rows, grads = [], {}
+    for path in ("reduce_window", "slices"):
+        with speed_paths(max_pool=path):  # read at trace time: the first call below traces
+            fn = jax.jit(jax.value_and_grad(lambda x: jnp.sum(
+                pooling.max_pool(x, (3, 3), (2, 2)).astype(jnp.float32) * g.astype(jnp.float32))))
+            ms = _ms(fn, x)
+        grads[path] = np.asarray(fn(x)[1], np.float32)
+        rows.append({"max_pool": path, "shape": list(shape), "dtype": "bfloat16", "fwd_bwd_ms": ms})
+    diff = np.abs(grads["slices"] - grads["reduce_window"])
+    with speed_paths(max_pool="reduce_window"):  # the exact gradient: the same ties, in fp32
+        ref = jax.jit(jax.grad(lambda x: jnp.sum(pooling.max_pool(x, (3, 3), (2, 2)) * g.astype(
+            jnp.float32))))(x.astype(jnp.float32))
+    for row in rows:
+        row["grad_max_abs_diff"] = float(diff.max())
+        row["grad_elements_differing"] = int(np.count_nonzero(diff))
+        row["grad_rel_err_vs_fp32"] = _rel(grads[row["max_pool"]], ref)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = OneLineParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", default=None)
     ap.add_argument("--quick", action="store_true", help="batch 2 (a CPU check of the script)")
     args = ap.parse_args(argv)
     out = {"device": jax.devices()[0].device_kind, "jax": jax.__version__,
-           "attention": attention_rows(args.quick), "dropout": dropout_rows(args.quick)}
+           "attention": attention_rows(args.quick), "dropout": dropout_rows(args.quick),
+           "max_pool": max_pool_rows(args.quick)}
     if args.json:
         atomic_write_json(args.json, out)
     print("\nattention fwd+bwd ms: xla | cudnn | speedup | cudnn grad rel err (vs fp32 XLA)")
@@ -125,6 +157,11 @@ def main(argv=None) -> int:
     print("dropout fwd+bwd ms:")
     for r in out["dropout"]:
         print(f"  {r['dropout']}: {r['fwd_bwd_ms']:.3f} (keep {r['keep']:.4f})")
+    print("stem max-pool fwd+bwd ms (bf16):")
+    for r in out["max_pool"]:
+        print(f"  {r['max_pool']}: {r['fwd_bwd_ms']:.3f} (grad rel err vs fp32 "
+              f"{r['grad_rel_err_vs_fp32']:.2e}; the paths differ in {r['grad_elements_differing']}"
+              f" elements, by at most {r['grad_max_abs_diff']:.3g})")
     return 0
 
 

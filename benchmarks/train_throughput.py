@@ -56,7 +56,9 @@ from jaxact.models import layers
 from jaxact.models.act import backbone_features, init_params
 from jaxact.train import Feeder, make_loss_fn, make_train_step, resize_images, step_key
 
-BASELINE_ENV = {"JAXACT_ATTENTION": "xla", "JAXACT_DROPOUT": "flax"}  # the pre-issue-15 step
+# The pre-issue-15 step (JAXACT_MAX_POOL=slices is a candidate fast path, off by default).
+BASELINE_ENV = {"JAXACT_ATTENTION": "xla", "JAXACT_DROPOUT": "flax",
+                "JAXACT_MAX_POOL": "reduce_window"}
 
 
 def variants(quick: bool, which: str):
@@ -295,10 +297,13 @@ def _compiled_temp_gib(compiled) -> float | None:
 
 
 def paths_of(act_cfg) -> dict:
-    """The attention/dropout paths a step of this config traces on now (per attention width)."""
+    """The attention/dropout/max-pool paths a step of this config traces on now (attention per
+    width; the max-pool where the backbone has one)."""
     dt = act_cfg.compute_dtype
     out = {"transformer_attention": layers.attention_path(dt, act_cfg.hidden // act_cfg.heads),
            "dropout": layers.dropout_path()}
+    if act_cfg.backbone == "resnet18":
+        out["max_pool"] = layers.max_pool_path()
     if act_cfg.backbone == "vit_s14":
         out["vit_attention"] = layers.attention_path(dt, 384 // 6)
     return out

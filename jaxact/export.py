@@ -83,8 +83,9 @@ def export_config(cfg: ACTConfig) -> ACTConfig:
 @contextlib.contextmanager
 def _onnx_tracing():
     """What tracing for jax2onnx needs:
-    - XLA's attention (no cuDNN kernel: ONNX has no such op), through the model's speed-path
-      switch where this jaxact has one;
+    - XLA's attention (no cuDNN kernel: ONNX has no such op) and flax's max-pool (ONNX's
+      MaxPool, not the slices path's custom gradient), through the model's speed-path switch
+      where this jaxact has one;
     - jax2onnx 0.17's flax.linen max_pool patch takes window_shape/strides as keywords only,
       while flax's own signature (and backbones.ResNet18) passes them positionally: the
       ResNet18 trace failed with "patched_max_pool() takes 1 positional argument but 3
@@ -96,7 +97,7 @@ def _onnx_tracing():
     with contextlib.ExitStack() as stack:
         speed_paths = getattr(layers, "speed_paths", None)
         if speed_paths is not None:
-            stack.enter_context(speed_paths(attention="xla"))
+            stack.enter_context(speed_paths(attention="xla", max_pool="reduce_window"))
         try:
             from jax2onnx.plugins.flax.linen.max_pool import MaxPoolPlugin
         except ImportError:

@@ -35,6 +35,29 @@ def test_resnet18_s16_takes_resnet18_weights_and_keeps_twice_the_grid():
     assert jax.eval_shape(full.apply, variables, x).shape == (1, 2, 2, 512)
 
 
+def test_resnet18_on_the_slices_max_pool_computes_the_same_forward_and_gradient():
+    """The stem's max-pool path (models.pooling) changes no value: the forward is bit-identical
+    and the parameter gradients agree to float32 rounding (a pixel's shares of overlapping
+    windows are summed in another order)."""
+    from jaxact.models.layers import speed_paths
+
+    model = B.ResNet18()
+    x = jax.random.normal(jax.random.PRNGKey(2), (2, 32, 32, 3))
+    variables = jax.jit(model.init)(jax.random.key(0, impl="rbg"), x)
+    # Non-zero final norms (their zero init makes every block the identity).
+    variables = jax.tree_util.tree_map_with_path(
+        lambda path, v: v + 0.5 if "norm2" in jax.tree_util.keystr(path) else v, variables)
+    out = {}
+    for path in ("reduce_window", "slices"):
+        with speed_paths(max_pool=path):
+            out[path] = jax.jit(jax.value_and_grad(
+                lambda v: jnp.sum(model.apply(v, x) ** 2)))(variables)
+    assert out["slices"][0] == out["reduce_window"][0]
+    for a, b in zip(jax.tree_util.tree_leaves(out["slices"][1]),
+                    jax.tree_util.tree_leaves(out["reduce_window"][1])):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6 * float(jnp.abs(b).max()))
+
+
 @pytest.mark.parametrize("hw", [28, 224])
 def test_vit_s14_shape(hw):
     assert _shape(B.DinoV2(), hw) == (2, hw // 14, hw // 14, 384)

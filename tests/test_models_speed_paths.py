@@ -8,7 +8,8 @@
   model's training loss under dropout has the same distribution on both;
 - `--precision` means what it says (fp32 = matmul precision "highest" in every dot/conv of the
   step, backward included; tf32 = XLA's default; bf16 = bf16 compute);
-- the benchmark's model-FLOP count (a jaxpr count) against hand formulas and XLA's own count.
+- the benchmark's model-FLOP count (a jaxpr count) against hand formulas and XLA's own count;
+- the max-pool's slices path equals flax's reduce_window max-pool, gradient ties included.
 """
 
 import sys
@@ -337,3 +338,49 @@ def test_train_throughput_variant_selection():
     assert names(select_variants(rows, "s16")) == ["sim-s16-resnet18"]
     with pytest.raises(ValueError, match=r"--variant 'resnet50' matches none of \['paper-vit"):
         select_variants(rows, "resnet50")
+
+
+@pytest.mark.parametrize("shape, window, strides", [
+    ((2, 7, 7, 3), (3, 3), (2, 2)),       # odd: SAME pads one pixel high
+    ((2, 8, 8, 3), (3, 3), (2, 2)),       # even
+    ((1, 2, 5, 6, 4), (3, 3), (2, 2)),    # extra leading axes (cameras), non-square
+    ((2, 6, 6, 2), (2, 2), (2, 2)),       # windows that do not overlap
+    ((1, 5, 5, 2), (3, 3), (1, 1)),       # stride 1: a pixel in up to 9 windows
+])
+def test_max_pool_slices_path_equals_flax_values_and_gradient_ties_included(shape, window, strides):
+    """Small integers make ties common (max-pool's gradient goes to the window's first maximum
+    in row-major order) and keep every sum exact, so the two paths must agree bit for bit."""
+    from jaxact.models import pooling
+
+    r = np.random.default_rng(sum(shape))
+    x = jnp.asarray(r.integers(-2, 3, shape).astype(np.float32))
+
+    def pool(path, x):
+        with speed_paths(max_pool=path):
+            return pooling.max_pool(x, window, strides)
+
+    ref = nn.max_pool(x, window, strides=strides, padding="SAME")
+    np.testing.assert_array_equal(pool("reduce_window", x), ref)
+    np.testing.assert_array_equal(pool("slices", x), ref)
+    g = jnp.asarray(r.integers(-4, 5, ref.shape).astype(np.float32))
+    grads = [jax.grad(lambda x: jnp.sum(pool(path, x) * g))(x) for path in ("reduce_window", "slices")]
+    np.testing.assert_array_equal(grads[1], grads[0])
+    assert float(jnp.abs(grads[0]).sum()) > 0
+    vmapped = jax.vmap(lambda x: pool("slices", x))(x[None])[0]  # as inside a vmapped policy
+    np.testing.assert_array_equal(vmapped, ref)
+
+
+def test_max_pool_path_setting(monkeypatch):
+    from jaxact.models import pooling
+
+    assert layers.max_pool_path() == "reduce_window"
+    monkeypatch.setenv("JAXACT_MAX_POOL", "slices")
+    assert layers.max_pool_path() == "slices"
+    with speed_paths(max_pool="reduce_window"):
+        assert layers.max_pool_path() == "reduce_window"
+    monkeypatch.setenv("JAXACT_MAX_POOL", "strided")
+    with pytest.raises(ValueError, match=r"JAXACT_MAX_POOL='strided': expected one of"):
+        pooling.max_pool(jnp.zeros((1, 4, 4, 1)), (3, 3), (2, 2))
+    with pytest.raises(ValueError, match=r"speed_paths\(max_pool='fast'\)"):
+        with speed_paths(max_pool="fast"):
+            pass

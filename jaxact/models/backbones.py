@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxact.models.layers import Attention
+from jaxact.models.pooling import max_pool
 
 from jaxact.transforms import IMAGENET_MEAN, IMAGENET_STD, imagenet_normalize  # noqa: E402,F401
 BACKBONES = ("small_cnn", "resnet18", "resnet18_s16", "vit_s14")
@@ -75,7 +76,7 @@ class ResNet18(nn.Module):
         x = nn.Conv(64, (7, 7), (2, 2), padding=3, use_bias=False, dtype=self.dtype, name="stem")(x)
         x = nn.relu(nn.GroupNorm(num_groups=32, dtype=self.dtype, name="stem_norm")(x))
         if self.max_pool:
-            x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding="SAME")
+            x = max_pool(x, (3, 3), (2, 2))  # SAME padding; the path: models.pooling
         for stage, width in enumerate((64, 128, 256, 512)):
             for block in range(2):
                 stride = 2 if stage > 0 and block == 0 else 1

@@ -20,6 +20,9 @@ computes (parameters, layer order, norms, epsilons) is the same on every path:
   sharded: `python -m jaxact.train` at dropout 0.1 on 8 CPU devices gave the 1-device losses
   to 2e-7 over 6 steps (benchmarks/RESULTS.md, 2026-12-15 evening).
   `JAXACT_DROPOUT=packed|flax` or `speed_paths(dropout=...)`.
+- max-pool (the ResNet18 stem's): "reduce_window" (default: flax's `nn.max_pool`) or "slices"
+  (shifted strided slices, the same values and gradient; `jaxact.models.pooling`).
+  `JAXACT_MAX_POOL=reduce_window|slices` or `speed_paths(max_pool=...)`.
 
 The choice is read when a function is traced: set it before the first call of a jitted step
 (`jax.jit` caches traces; a changed setting needs a fresh jitted function).
@@ -39,6 +42,7 @@ import numpy as np
 
 ATTENTION_CHOICES = ("auto", "xla", "cudnn", "xla_seqlen")
 DROPOUT_CHOICES = ("packed", "flax")
+MAX_POOL_CHOICES = ("reduce_window", "slices")
 _OVERRIDES: dict[str, str] = {}
 
 
@@ -50,15 +54,17 @@ def _setting(name: str, env: str, choices: tuple[str, ...], default: str) -> str
 
 
 @contextlib.contextmanager
-def speed_paths(attention: str | None = None, dropout: str | None = None):
-    """Force the attention / dropout paths for the functions traced inside (tests, FLOP
-    counting, export): e.g. `with speed_paths(attention="xla"): jax.make_jaxpr(f)(...)`."""
-    for name, value, choices in (("attention", attention, ATTENTION_CHOICES),
-                                 ("dropout", dropout, DROPOUT_CHOICES)):
+def speed_paths(attention: str | None = None, dropout: str | None = None,
+                max_pool: str | None = None):
+    """Force the attention / dropout / max-pool paths for the functions traced inside (tests,
+    FLOP counting, export): e.g. `with speed_paths(attention="xla"): jax.make_jaxpr(f)(...)`."""
+    wanted = (("attention", attention, ATTENTION_CHOICES), ("dropout", dropout, DROPOUT_CHOICES),
+              ("max_pool", max_pool, MAX_POOL_CHOICES))
+    for name, value, choices in wanted:
         if value is not None and value not in choices:
             raise ValueError(f"speed_paths({name}={value!r}): expected one of {list(choices)}")
     saved = dict(_OVERRIDES)
-    _OVERRIDES.update({k: v for k, v in (("attention", attention), ("dropout", dropout)) if v})
+    _OVERRIDES.update({name: value for name, value, _ in wanted if value})
     try:
         yield
     finally:
@@ -68,6 +74,10 @@ def speed_paths(attention: str | None = None, dropout: str | None = None):
 
 def dropout_path() -> str:
     return _setting("dropout", "JAXACT_DROPOUT", DROPOUT_CHOICES, "packed")
+
+
+def max_pool_path() -> str:
+    return _setting("max_pool", "JAXACT_MAX_POOL", MAX_POOL_CHOICES, "reduce_window")
 
 
 def _cuda_compute_capability(backend: str | None) -> tuple[int, int] | None:
