@@ -284,6 +284,30 @@ def test_pipeline_batch_key_is_fold_in_of_seed_and_step(dataset, split, eps_pipe
     assert not np.array_equal(np.asarray(got["images"]), np.asarray(aug.batch(step + 1)["images"]))
 
 
+def test_every_encoding_compiles_one_device_program_and_matches_its_static_encoding(
+        dataset, split):
+    """The encoding reaches the jitted device part as traced flags (as in the policy), so the
+    four encodings lower to the same program -- one compilation, shared by a study's processes
+    through the persistent cache -- and each batch equals the named (static) encoding's."""
+    from jaxact.datasets.pipeline import device_batch
+
+    step, programs = 5, set()
+    for name in ("abs", "eps", "chunk", "statefree"):
+        pipe = _pipe(dataset, split[0], name, seed=2, augment={"shift": 1})
+        host = pipe.host_batch(step)
+        args = (host, np.uint32(step), pipe._stats_arrays, pipe._encoding_flags)
+        programs.add(pipe._device_fn.lower(*args).as_text())
+        got = pipe.batch(step)
+        key = jax.random.fold_in(jax.random.PRNGKey(2), step)
+        static = jax.jit(lambda h, k, st: device_batch(pipe.chain, pipe.augment, None,
+                                                       (0, BATCH), 0.0, h, k, st))(
+            host, key, pipe.chain.stats_arrays())
+        assert sorted(got) == sorted(static)
+        for k in got:
+            np.testing.assert_array_equal(np.asarray(got[k]), np.asarray(static[k]), err_msg=k)
+    assert len(programs) == 1
+
+
 # ---------------------------------------------------------------------------------------------
 # on-device rendering from stored sim state
 

@@ -31,7 +31,7 @@ import jaxact  # noqa: F401  (XLA flags before jax)
 import jax
 import jax.numpy as jnp
 
-from jaxact import execution, normalize, transforms
+from jaxact import encodings, execution, normalize, transforms
 from jaxact.datasets import statistics
 from jaxact.datasets import validate as V
 from jaxact.datasets.format import Dataset
@@ -43,14 +43,20 @@ from jaxact.datasets.statistics import STATS_KEYS, stats_from_meta  # noqa: F401
 
 def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
                  render_fn: Callable | None, rows: tuple[int, int], s0_noise: float, h: dict,
-                 key, stats: dict) -> dict:
+                 key, stats: dict, flags: Mapping[str, Any] | None = None) -> dict:
     """The device part of a batch (jitted): the chain's encode -> zero F/T -> normalize with
     the statistics as traced arrays (as in the policy), the rendering and the augmentation.
+    `flags` (`Encoding.flag_arrays()`, traced) make the encoding an argument of the program
+    too, as in the policy: pipelines of every encoding then compile one program, which the
+    persistent compilation cache shares between a study's processes.
     `rows` = (first, global batch size) of the rows in `h` (augmentation draws per global row).
     `s0_noise` > 0: the s0 that state and targets are encoded against is moved on the rail dims
     by N(0, s0_noise^2) per sample (one draw per global row, shared by the state and the whole
     chunk, so the target relative to the state is unchanged)."""
     chain = chain.with_stats_arrays(stats)
+    if flags is not None:
+        chain = dataclasses.replace(
+            chain, encoding=encodings.TracedEncoding(chain.encoding.rail_dims, flags))
     s, s0 = h["state"], h["state0"]
     s0_enc = s0
     if s0_noise:
@@ -80,10 +86,11 @@ def device_batch(chain: transforms.Chain, augment: AugmentConfig | None,
     return out
 
 
-def _device_batch_of_step(seed: int, fn: Callable, h: dict, step, stats: dict) -> dict:
+def _device_batch_of_step(seed: int, fn: Callable, h: dict, step, stats: dict,
+                          flags: Mapping[str, Any]) -> dict:
     """`fn` with the batch's key derived inside the jitted program from `step` (a uint32
     array): deriving it on the host took two eager device ops per step."""
-    return fn(h, jax.random.fold_in(jax.random.PRNGKey(seed), step), stats)
+    return fn(h, jax.random.fold_in(jax.random.PRNGKey(seed), step), stats, flags)
 
 
 class BatchPipeline:
@@ -193,6 +200,7 @@ class BatchPipeline:
             raise ValueError(f"{where}: {e}") from None
         self.envelope = statistics.envelope(ds, self.frames)
         self._stats_arrays = self.chain.stats_arrays()
+        self._encoding_flags = self.chain.encoding.flag_arrays()
         self.sharding = sharding
         self.s0_noise = float(s0_noise)
         if not (np.isfinite(self.s0_noise) and self.s0_noise >= 0):
@@ -224,7 +232,7 @@ class BatchPipeline:
     def _to_device(self, host: dict, step: int) -> dict:
         if self.sharding is not None:
             host = jax.device_put(host, self.sharding)
-        return self._device_fn(host, np.uint32(step), self._stats_arrays)
+        return self._device_fn(host, np.uint32(step), self._stats_arrays, self._encoding_flags)
 
     def batch(self, step: int) -> dict[str, jnp.ndarray]:
         """The batch of `step` (device arrays; this pipeline's rows of it); see the module
