@@ -92,7 +92,7 @@ item() {  # one benchmark entry; D is its output folder
             local a=(--config sim --variant $v --precision bf16 --image 64 --batch-sizes ${T15_BATCHES:-128 256 512} --steps 20 --warmup 3 --no-cache $PEAKS --json "$D/$w.json")
             [ "$PHASE" = warm ] && a+=(--compile-only)
             run $w 300 python3 benchmarks/train_throughput.py "${a[@]}" ;;
-  t15_micro) [ "$PHASE" = warm ] || run t15_micro 90 python3 benchmarks/speed_paths_micro.py --json "$D/t15_micro.json" ;;
+  t15_micro) [ "$PHASE" = warm ] || run t15_micro 150 python3 benchmarks/speed_paths_micro.py --json "$D/t15_micro.json" ;;
   t15_*)    local spec=${w#t15_} prof= xla=
             [ "${spec#prof_}" != "$spec" ] && { prof=1; spec=${spec#prof_}; xla=--xla_gpu_enable_command_buffer=; }
             local tag=${spec%%_*} rest=${spec#*_}; local model=${rest%%_*} prec=${rest#*_}
