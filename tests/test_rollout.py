@@ -28,7 +28,7 @@ def setup(tiny_checkpoint):
     return pol, env, layouts, jax.device_get(ep)
 
 
-def _one_world_in_a_python_loop(pol, env, layouts, i):
+def _one_world_in_a_python_loop(pol, env, layouts, i, steps=STEPS):
     """World i of a rollout with PRNGKey(7), stepped one control step at a time by Policy.act."""
     key = jax.random.split(jax.random.PRNGKey(7), N)[i]
     lay = jax.tree_util.tree_map(lambda x: x[i], layouts)
@@ -36,7 +36,7 @@ def _one_world_in_a_python_loop(pol, env, layouts, i):
     observe = jax.jit(lambda s: env.observe_as_trained(s, pol.core.input_image_shape, pol.cameras))
     step = jax.jit(env.step)
     pol.reset()
-    for _ in range(STEPS):
+    for _ in range(steps):
         state = step(state, pol.act(jax.device_get(observe(state))))
     return state
 
@@ -53,6 +53,19 @@ def test_one_world_in_a_python_loop_equals_the_batched_rollout(setup):
     np.testing.assert_array_equal(pol.clamp_counts, ep.clamps[i])
     assert ep.queries[i] == -(-STEPS // 4)  # chunk:4 -> a query every 4 steps
     assert np.all(ep.steps == STEPS)  # nobody succeeds in 12 steps: the cut-off ends them
+
+
+def test_a_timeout_inside_a_query_block_stops_every_world_there(setup):
+    """10 control steps at chunk:4: the third block's last two steps lie past the timeout. The
+    rollout runs them without a guard (every world has ended at t + 1 == steps and is frozen),
+    so each world must end exactly as 10 steps of the one-world loop do."""
+    pol, env, layouts, _ = setup
+    steps, i = 10, 1
+    ep = jax.device_get(rollout.run(pol, env, layouts, jax.random.PRNGKey(7), steps=steps))
+    assert np.all(ep.steps == steps) and np.all(ep.queries == 3)
+    state = _one_world_in_a_python_loop(pol, env, layouts, i, steps)
+    np.testing.assert_allclose(np.asarray(state.data.qpos), ep.final_qpos[i], atol=1e-4)
+    np.testing.assert_array_equal(pol.clamp_counts, ep.clamps[i])
 
 
 def test_an_abs_checkpoint_runs_in_the_eps_checkpoints_compiled_rollout(setup, tiny_checkpoint):
