@@ -129,9 +129,6 @@ item() {  # one benchmark entry; D is its output folder
   rollout_ens)   run rollout_ens 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:ensemble --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_ens.json" ;;
   rollout_more)  run rollout_more 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs quickstart:chunk:10 sim:chunk:50 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_more.json" ;;
   rollout_scale) run rollout_scale 300 python3 benchmarks/rollout_throughput.py --worlds 1024 16384 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_scale.json" ;;
-  # The study's evaluation cost (issue 13's target): 3 encodings x 2000 worlds to the
-  # episode's end. The warm phase compiles them (cold: its log holds each compile time); the
-  # timed run loads them from the cache.
   # Issue 13: XLA's CUDA-graph while loops and conditionals against its defaults, one process
   # each in the same call (XLA_FLAGS are per process and part of the compilation cache's key).
   # By default every trip of a data-dependent loop (MJX's solver and line search) and every
@@ -140,6 +137,9 @@ item() {  # one benchmark entry; D is its output folder
             run rollout_cb_default 280 "${r[@]}" --json "$D/rollout_cb_default.json"
             XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
               run rollout_cb_while 280 "${r[@]}" --json "$D/rollout_cb_while.json" ;;
+  # The study's evaluation cost (issue 13's target): 3 encodings x 2000 worlds to the
+  # episode's end. The warm phase compiles them (cold: its log holds each compile time); the
+  # timed run loads them from the cache.
   rollout_full) local a=(--full-episodes ${FULL_WORLDS:-2000} --encodings abs,eps,chunk --json "$D/rollout_full.json")
             [ "$PHASE" = warm ] && a+=(--compile-only)
             run rollout_full 300 python3 benchmarks/rollout_throughput.py "${a[@]}" ;;

@@ -104,9 +104,8 @@ def bench(name, cfg, frames, episode_len, n, tmp):
                                 render_fn=toy_render(cfg["hw"]) if cfg["render"] else None)
     stats_s = time.perf_counter() - t0
     host = pipe.host_batch(0)
-    step0 = np.uint32(0)
     t0 = time.perf_counter()
-    jax.block_until_ready(pipe._device_fn(host, step0, pipe._stats_arrays, pipe._encoding_flags))
+    jax.block_until_ready(pipe._to_device(host, 0))
     compile_s = time.perf_counter() - t0
     r = {
         "config": name, "cameras": 3, "image": list(cfg["hw"]), "batch": cfg["batch"],
@@ -120,7 +119,7 @@ def bench(name, cfg, frames, episode_len, n, tmp):
     blob = np.ones(sum(np.asarray(v).nbytes for v in jax.tree.leaves(host)), np.uint8)
     r["memcpy_bps"] = timed(lambda i: blob.copy(), n)
     r["host_bps"] = timed(pipe.host_batch, n)
-    r["device_bps"] = timed(lambda i: pipe._device_fn(host, step0, pipe._stats_arrays, pipe._encoding_flags), n)
+    r["device_bps"] = timed(lambda i: pipe._to_device(host, 0), n)
     r["batch_bps"] = timed(pipe.batch, n)
     it = pipe.iterate(start=0, prefetch=3)
     next(it)

@@ -10,9 +10,10 @@ the weights learned; statistics and envelope come from a synthetic dataset's pip
 Episodes never end early (untrained), so every world runs every step. Beside them, the same
 run times the env alone (no policy, no cameras) and the renderer alone at the same world
 count, and each config's own pieces alone (`parts`: one policy query, one `emit`, one contact
-check), so that the rollout's time can be attributed by measurement, not subtraction. The inference precision is the preset's (`--precision` overrides; PRESET:EXEC@PRECISION
-sets one config's, e.g. `sim:chunk:10 sim:chunk:10@bf16` times both in one run, the way the
-study's bf16-trained policies act). A rollout compiles once per (config, world count); its
+check), so that the rollout's time can be attributed by measurement, not subtraction. The
+inference precision is the preset's (`--precision` overrides; PRESET:EXEC@PRECISION sets one
+config's, e.g. `sim:chunk:10 sim:chunk:10@bf16` times both in one run, the way the study's
+bf16-trained policies act). A rollout compiles once per (config, world count); its
 compile time is reported separately.
 """
 
@@ -199,8 +200,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=100, help="control steps per rollout")
     p.add_argument("--precision", default=None, help="override the presets' precision")
     p.add_argument("--no-contacts", action="store_true", help="skip the arm-shelf contact checks")
-    p.add_argument("--baselines", action="store_true", help="also time env-only and render-only, and each config's policy query, emit and "
-                   "contact check alone (`parts`, ms per call)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also time env-only and render-only, and each config's policy query, "
+                        "emit and contact check alone (`parts`, ms per call)")
     p.add_argument("--full-episodes", type=int, default=0, metavar="N",
                    help="instead: N worlds of --preset to the episode's end for each of "
                         "--encodings, wall time including compilation")

@@ -188,7 +188,7 @@ def _build(core: PolicyCore, env, steps: int, record: tuple[int, ...], latency: 
             # The chunk queried latency steps ago lands now. A select, not a `lax.cond`: on a
             # GPU each conditional copies its predicate to the host and waits, once per control
             # step, and absorbing a chunk costs less than that wait.
-            landing = (pos == absorb_at) & (b * k + pos >= latency)
+            landing = (pos == absorb_at) & (t >= latency)
             pcarry = jax.tree_util.tree_map(lambda new, old: jnp.where(landing, new, old),
                                             absorb(pcarry, fifo[0]), pcarry)
             # Steps past the timeout (the last block's tail when k does not divide `steps`)
