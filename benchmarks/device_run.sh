@@ -32,7 +32,16 @@ python3 -c "import jax, flax, optax, orbax.checkpoint; print('jax', jax.__versio
 python3 -c "import mujoco; print('mujoco', mujoco.__version__)" 2>/dev/null | tee -a "$WORK/gpu.txt"  # sims only
 what=${*:-sim render pipeline train}
 PEAKS="--peak-fp32 67 --peak-tf32 494 --peak-bf16 989"  # H100 dense TFLOP/s for the MFU columns
-what=${what//render_ab/render_new render_base}  # the renderer and its baseline (same call)
+expand() {  # whole-word aliases: render_ab = the renderer and its baseline (same call), rollout_cb
+  local w out=
+  for w in $*; do case ${w%%:*} in
+    render_ab) out+=" render_new render_base" ;;
+    rollout_cb) out+=" rollout_cb_default rollout_cb_while" ;;
+    *) out+=" $w" ;;
+  esac; done
+  echo $out
+}
+what=$(expand $what)
 
 run() {  # name default_limit_s cmd...   (in $D, the phase's output folder)
   local name=$1 limit=${limit_override:-$2}; shift 2
@@ -129,14 +138,27 @@ item() {  # one benchmark entry; D is its output folder
   rollout_ens)   run rollout_ens 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:ensemble --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_ens.json" ;;
   rollout_more)  run rollout_more 300 python3 benchmarks/rollout_throughput.py --worlds 4096 --configs quickstart:chunk:10 sim:chunk:50 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_more.json" ;;
   rollout_scale) run rollout_scale 300 python3 benchmarks/rollout_throughput.py --worlds 1024 16384 --configs sim:chunk:10 --steps ${ROLLOUT_STEPS:-100} --json "$D/rollout_scale.json" ;;
-  # Issue 13: XLA's CUDA-graph while loops and conditionals against its defaults, one process
-  # each in the same call (XLA_FLAGS are per process and part of the compilation cache's key).
-  # By default every trip of a data-dependent loop (MJX's solver and line search) and every
-  # `lax.cond` copies its predicate to the host and waits; +WHILE,+CONDITIONAL keeps them on the GPU.
-  rollout_cb) local r=(python3 benchmarks/rollout_throughput.py --worlds 4096 --configs sim:chunk:10@bf16 --steps ${ROLLOUT_STEPS:-100} --baselines)
-            run rollout_cb_default 280 "${r[@]}" --json "$D/rollout_cb_default.json"
-            XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" \
-              run rollout_cb_while 280 "${r[@]}" --json "$D/rollout_cb_while.json" ;;
+  # One rollout program per process (so a warm phase compiles them side by side, `--compile-only`:
+  # nothing runs there), at the study's inference precision (bf16):
+  #   rollout_cb = rollout_cb_default + rollout_cb_while: sim:chunk:10 at 4096 worlds with the
+  #     env-only, render-only and `parts` rows, with XLA's defaults and with CUDA-graph while
+  #     loops and conditionals (XLA_FLAGS are per process and part of the cache's key). By
+  #     default every trip of a data-dependent loop (MJX's solver and line search) and every
+  #     `lax.cond` copies its predicate to the host and waits; +WHILE,+CONDITIONAL keeps them on
+  #     the GPU.
+  #   rollout_s16k: 16384 worlds; rollout_quick: the quickstart preset; rollout_c50: chunk:50.
+  rollout_cb_default|rollout_cb_while|rollout_s16k|rollout_quick|rollout_c50)
+            local r=(python3 benchmarks/rollout_throughput.py --steps ${ROLLOUT_STEPS:-100} --json "$D/$w.json")
+            case $w in
+              rollout_cb_*) r+=(--worlds 4096 --configs sim:chunk:10@bf16 --baselines) ;;
+              rollout_s16k) r+=(--worlds 16384 --configs sim:chunk:10@bf16) ;;
+              rollout_quick) r+=(--worlds 4096 --configs quickstart:chunk:10@bf16) ;;
+              rollout_c50) r+=(--worlds 4096 --configs sim:chunk:50@bf16) ;;
+            esac
+            [ "$PHASE" = warm ] && r+=(--compile-only)
+            if [ "$w" = rollout_cb_while ]; then
+              XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" run $w 280 "${r[@]}"
+            else run $w 280 "${r[@]}"; fi ;;
   # The study's evaluation cost (issue 13's target): 3 encodings x 2000 worlds to the
   # episode's end. The warm phase compiles them (cold: its log holds each compile time); the
   # timed run loads them from the cache.
@@ -164,7 +186,7 @@ if [ "$WARM_S" -gt 0 ]; then
 fi
 PHASE=timed; D="$WORK"
 timed=${TIMED:-$what}  # TIMED="a b": time only these (the rest were only compiled into the cache)
-timed=${timed//render_ab/render_new render_base}
+timed=$(expand $timed)
 for it in $timed; do w=${it%%:*}; limit_override=; [ "$w" != "$it" ] && limit_override=${it#*:}
   item "$w"; pack  # after each: a call cut at its limit still returns what finished
 done

@@ -72,10 +72,14 @@ def _layouts(env, n: int):
     return env.eval_layouts(0, n, split="id")
 
 
-def time_rollout(pol, env, n: int, steps: int, contacts: bool) -> dict:
+def time_rollout(pol, env, n: int, steps: int, contacts: bool, compile_only: bool = False) -> dict:
     from jaxact import rollout
 
     lay = _layouts(env, n)
+    if compile_only:  # fill the persistent compilation cache only (a warm phase)
+        t0 = time.perf_counter()
+        rollout.precompile(pol, env, lay, steps=steps, contacts=contacts)
+        return {"compile_s": time.perf_counter() - t0}
     key = jax.random.PRNGKey(0)
     t0 = time.perf_counter()
     ep = jax.block_until_ready(rollout.run(pol, env, lay, key, steps=steps, contacts=contacts))
@@ -126,7 +130,7 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
             "env_steps_per_s_overall": sum(v["env_steps"] for v in per.values()) / total}
 
 
-def time_env_only(env, n: int, steps: int) -> dict:
+def time_env_only(env, n: int, steps: int, compile_only: bool = False) -> dict:
     lay = _layouts(env, n)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
 
@@ -141,6 +145,9 @@ def time_env_only(env, n: int, steps: int) -> dict:
         return jax.lax.scan(body, s, None, length=steps)[0].data.qpos
 
     t0 = time.perf_counter()
+    if compile_only:
+        run.lower(keys, lay).compile()
+        return {"compile_s": time.perf_counter() - t0}
     jax.block_until_ready(run(keys, lay))
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -149,8 +156,12 @@ def time_env_only(env, n: int, steps: int) -> dict:
     return {"compile_and_first_s": first, "run_s": dt, "control_steps_per_s": n * steps / dt}
 
 
-def _ms_per_call(fn, *args, repeats: int = 5) -> float:
-    """Milliseconds per call of the jitted `fn`, after one call that compiles it."""
+def _ms_per_call(fn, *args, repeats: int = 5, compile_only: bool = False) -> float | None:
+    """Milliseconds per call of the jitted `fn`, after one call that compiles it (with
+    `compile_only`, only the compilation: None)."""
+    if compile_only:
+        fn.lower(*args).compile()
+        return None
     jax.block_until_ready(fn(*args))
     t0 = time.perf_counter()
     for _ in range(repeats):
@@ -163,14 +174,17 @@ def _reset_states(env, n: int):
     return jax.jit(jax.vmap(env.reset))(keys, _layouts(env, n))
 
 
-def time_render_only(env, n: int, repeats: int, cameras) -> dict:
+def time_render_only(env, n: int, repeats: int, cameras, compile_only: bool = False) -> dict:
     s = _reset_states(env, n)
     fn = jax.jit(jax.vmap(lambda st: env.observe_as_trained(st, (IMAGE, IMAGE), cameras)["images"]))
-    dt = _ms_per_call(fn, s, repeats=repeats) / 1e3
+    ms = _ms_per_call(fn, s, repeats=repeats, compile_only=compile_only)
+    if ms is None:
+        return {}
+    dt = ms / 1e3
     return {"frames_per_s": n * len(cameras) / dt, "observations_per_s": n / dt}
 
 
-def time_policy_parts(pol, env, n: int, repeats: int = 5) -> dict:
+def time_policy_parts(pol, env, n: int, repeats: int = 5, compile_only: bool = False) -> dict:
     """Where a rollout's time goes beside the env and the cameras: each per-world piece of
     `rollout.run`'s step, jitted and vmapped alone over `n` worlds (ms per call): one policy
     query (`PolicyCore.predict` on rendered observations), one control step's `emit` (pop and
@@ -184,9 +198,10 @@ def time_policy_parts(pol, env, n: int, repeats: int = 5) -> dict:
     predict = jax.jit(jax.vmap(core.predict, in_axes=(None, 0, 0)))
     emit = jax.jit(jax.vmap(core.emit, in_axes=(None, 0, 0)))
     contacts = jax.jit(jax.vmap(env.shelf_contacts))
-    return {"query_ms": _ms_per_call(predict, params, carry, obs, repeats=repeats),
-            "emit_ms": _ms_per_call(emit, params, carry, lowdim, repeats=repeats),
-            "contacts_ms": _ms_per_call(contacts, s, repeats=repeats)}
+    kw = {"repeats": repeats, "compile_only": compile_only}
+    return {"query_ms": _ms_per_call(predict, params, carry, obs, **kw),
+            "emit_ms": _ms_per_call(emit, params, carry, lowdim, **kw),
+            "contacts_ms": _ms_per_call(contacts, s, **kw)}
 
 
 def main(argv=None) -> int:
@@ -213,7 +228,8 @@ def main(argv=None) -> int:
                    help="with --full-episodes: cut the episodes at T control steps (default: "
                         "the episode's length; a CPU smoke)")
     p.add_argument("--compile-only", action="store_true",
-                   help="with --full-episodes: only compile (fills the compilation cache)")
+                   help="only compile every program the run would time (fills the persistent "
+                        "compilation cache for a later run; a benchmark's warm phase)")
     p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -245,29 +261,31 @@ def main(argv=None) -> int:
     rows = []
     info = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
             "jax": jax.__version__, "python": platform.python_version(), "image": IMAGE,
-            "steps": a.steps, "contacts": not a.no_contacts}
+            "steps": a.steps, "contacts": not a.no_contacts, "compile_only": a.compile_only,
+            "xla_flags": os.environ.get("XLA_FLAGS", "")}
     print(json.dumps(info))
+    co = a.compile_only
+
+    def add(row):  # printed and written after every row: a run cut at its limit keeps them
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        if a.json:
+            atomic_write_json(a.json, {"info": info, "rows": rows})
+
     for n in a.worlds:
-        if a.baselines:
-            r = {"config": "env only", "worlds": n, **time_env_only(env, n, a.steps)}
-            print(json.dumps(r), flush=True)
-            rows.append(r)
-            r = {"config": "render only (3 cameras, training path)", "worlds": n,
-                 **time_render_only(env, n, 5, sims.env.GHOST.cameras)}
-            print(json.dumps(r), flush=True)
-            rows.append(r)
-        for c in a.configs:
+        for c in a.configs:  # the configs first: a run cut at its limit keeps the rollout rates
             spec, _, own_precision = c.partition("@")
             preset, exec_mode = spec.split(":", 1)
             pol = make_policy(preset, exec_mode, own_precision or a.precision)
             r = {"config": c, "worlds": n, "precision": pol.meta["config"]["precision"],
-                 **time_rollout(pol, env, n, a.steps, not a.no_contacts)}
+                 **time_rollout(pol, env, n, a.steps, not a.no_contacts, co)}
             if a.baselines:
-                r["parts"] = time_policy_parts(pol, env, n)
-            print(json.dumps(r), flush=True)
-            rows.append(r)
-    if a.json:
-        atomic_write_json(a.json, {"info": info, "rows": rows})
+                r["parts"] = time_policy_parts(pol, env, n, compile_only=co)
+            add(r)
+        if a.baselines:
+            add({"config": "env only", "worlds": n, **time_env_only(env, n, a.steps, co)})
+            add({"config": "render only (3 cameras, training path)", "worlds": n,
+                 **time_render_only(env, n, 5, sims.env.GHOST.cameras, co)})
     return 0
 
 
