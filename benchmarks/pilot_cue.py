@@ -16,10 +16,17 @@ splits) and compared paired by layout.
 counts instead, on the same layouts' first frames, how many pixels the cap covers in each
 camera at each image size (the pixels that change when it is drawn in the body's colour), split
 by the neck's direction: the size of the cue a policy at that resolution can read.
+
+    python benchmarks/pilot_cue.py --compare benchmarks/pilot_cue_d5000r96_w17460_cpu.json \
+        benchmarks/pilot_cue_d5000_w20000_cpu.json
+
+compares two finished runs of this script on the same layouts (two policies, e.g. two image
+sizes), A minus B, paired by layout, per neck direction, as drawn and capless; nothing rolls.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from pathlib import Path
@@ -125,16 +132,75 @@ def summarize(with_cap: dict, without: dict) -> dict:
     return out
 
 
+def compare(a: dict, b: dict) -> dict:
+    """Run `a` minus run `b` (two of this script's JSONs), paired by layout, per neck row: the
+    success difference as drawn and capless, and McNemar's counts (`a_only`: layouts only `a`
+    solved)."""
+    from jaxact import intervals
+
+    ya, yb = np.asarray(a["bottle_yaw"], float), np.asarray(b["bottle_yaw"], float)
+    if ya.shape != yb.shape or not np.allclose(ya, yb, atol=1e-6):
+        raise ValueError(f"not the same layouts ({ya.size} and {yb.size} episodes, bottle_yaw "
+                         "differs): a paired comparison needs the same layouts")
+    out = {}
+    for name, m in neck_rows(ya):
+        row = {"layouts": int(m.sum())}
+        for key, label in (("score_with_cap", "with_cap"), ("score_capless", "capless")):
+            sa = (np.asarray(a[key])[m] == 4).astype(float)
+            sb = (np.asarray(b[key])[m] == 4).astype(float)
+            row[f"{label}_a"] = intervals.cluster_bootstrap(sa).to_dict()
+            row[f"{label}_b"] = intervals.cluster_bootstrap(sb).to_dict()
+            row[f"{label}_a_minus_b"] = intervals.paired_difference(sa, sb).to_dict()
+            row[f"mcnemar_{label}"] = intervals.mcnemar(sa, sb)
+        out[name] = row
+    return out
+
+
+def _read_run(path: str) -> dict:
+    p = Path(path)
+    if not p.exists():
+        raise ValueError(f"{path}: no such file")
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+    missing = [k for k in ("score_with_cap", "score_capless", "bottle_yaw") if k not in doc]
+    if missing:
+        raise ValueError(f"{path}: expected a pilot_cue.py --weights run's JSON (no {missing[0]!r})")
+    return doc
+
+
 def main(argv=None) -> int:
     p = OneLineParser(prog="python benchmarks/pilot_cue.py")
     p.add_argument("--weights", help="a checkpoint or weights .npz")
     p.add_argument("--cap-pixels", default="", metavar="SIZES",
                    help="count the cap's pixels at these image sizes (e.g. 64,96) instead of rolling")
+    p.add_argument("--compare", nargs=2, metavar=("A", "B"),
+                   help="two finished runs' JSONs: A minus B, paired by layout (nothing rolls)")
     p.add_argument("--episodes", type=int, default=128)
     p.add_argument("--json", default="", help="write the result here")
     a = p.parse_args(argv)
     if a.episodes < 2:
         p.error(f"--episodes {a.episodes}: expected at least 2")
+    if a.compare:
+        try:
+            docs = [_read_run(f) for f in a.compare]
+            rows = compare(*docs)
+        except ValueError as e:
+            p.error(f"--compare: {e}")
+        for name, r in rows.items():
+            print(f"{name:<8} n={r['layouts']:<4} " + "; ".join(
+                f"{label.replace('_', ' ')}: {100 * r[label + '_a']['value']:.1f}% - "
+                f"{100 * r[label + '_b']['value']:.1f}% = "
+                f"{100 * r[label + '_a_minus_b']['value']:+.1f} "
+                f"[{100 * r[label + '_a_minus_b']['lo']:+.1f}, "
+                f"{100 * r[label + '_a_minus_b']['hi']:+.1f}] points, McNemar "
+                f"{r['mcnemar_' + label]['a_only']} / {r['mcnemar_' + label]['b_only']}, "
+                f"p = {r['mcnemar_' + label]['p_value']:.2g}"
+                for label in ("with_cap", "capless")))
+        if a.json:
+            atomic_write_json(a.json, {"a": a.compare[0], "b": a.compare[1], "rows": rows})
+        return 0
     if a.cap_pixels:
         try:
             sizes = [int(x) for x in a.cap_pixels.split(",")]

@@ -65,3 +65,54 @@ def test_bad_arguments_are_one_line_errors(argv, words, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err.strip()
     assert words in err and len(err.splitlines()) == 1
+
+
+def _run_doc(rng, yaw):
+    n = len(yaw)
+    return {"score_with_cap": rng.choice([0, 1, 4], n).tolist(),
+            "score_capless": rng.choice([0, 2, 4], n).tolist(), "bottle_yaw": list(yaw)}
+
+
+def test_compare_pairs_two_runs_by_layout_and_refuses_other_layouts(tmp_path, capsys):
+    import json
+
+    rng = np.random.default_rng(1)
+    yaw = rng.uniform(-np.pi, np.pi, 200)
+    a, b = _run_doc(rng, yaw), _run_doc(rng, yaw)
+    rows = pilot_cue.compare(a, b)
+    plus = np.array([np.real(np.exp(1j * y)) >= 0 for y in yaw])  # the heading's x, another way
+    for name, m in (("all", np.ones(200, bool)), ("neck +X", plus), ("neck -X", ~plus)):
+        r = rows[name]
+        assert r["layouts"] == m.sum()
+        for key, label in (("score_with_cap", "with_cap"), ("score_capless", "capless")):
+            sa, sb = np.asarray(a[key])[m] == 4, np.asarray(b[key])[m] == 4
+            assert abs(r[f"{label}_a_minus_b"]["value"] - (sa.mean() - sb.mean())) < 1e-12
+            assert r[f"mcnemar_{label}"]["a_only"] == int(np.sum(sa & ~sb))
+            assert r[f"mcnemar_{label}"]["b_only"] == int(np.sum(sb & ~sa))
+    # the CLI: the same rows written; another set of layouts is a one-line error
+    fa, fb, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "cmp.json"
+    fa.write_text(json.dumps(a))
+    fb.write_text(json.dumps(b))
+    assert pilot_cue.main(["--compare", str(fa), str(fb), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["rows"]["neck -X"]["layouts"] == int((~plus).sum())
+    capsys.readouterr()
+    fb.write_text(json.dumps({**b, "bottle_yaw": list(yaw + 0.1)}))
+    with pytest.raises(SystemExit) as e:
+        pilot_cue.main(["--compare", str(fa), str(fb)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "not the same layouts" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("content,words", [(None, "no such file"), ("{", "not JSON"),
+                                           ('{"rows": {}}', "score_with_cap")])
+def test_compare_bad_files_are_one_line_errors(tmp_path, capsys, content, words):
+    bad, good = tmp_path / "bad.json", tmp_path / "good.json"
+    if content is not None:
+        bad.write_text(content)
+    good.write_text('{"score_with_cap": [4], "score_capless": [0], "bottle_yaw": [0.0]}')
+    with pytest.raises(SystemExit) as e:
+        pilot_cue.main(["--compare", str(bad), str(good)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and str(bad) in err and len(err.splitlines()) == 1
