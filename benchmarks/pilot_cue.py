@@ -40,8 +40,15 @@ from jaxact._files import atomic_write_json  # noqa: E402
 from compare_evals import groups  # noqa: E402  (the neck split, one definition)
 
 
-def capless(env) -> None:
-    """Draw every bottle variant's cap in its body's colour (in place, before any rollout)."""
+def capless(env):
+    """A copy of `env` with every bottle variant's cap drawn in its body's colour.
+
+    A new object, never an edit of `env`: a compiled rollout closes over its env's tables and
+    is cached by the env (`rollout._build`), so recolouring an env in place after one rollout
+    would silently reuse the drawn program (it did on 2026-12-25: the in-process capless row
+    came out equal to the drawn one, episode for episode)."""
+    import copy
+
     import mujoco
 
     def geom(name):
@@ -49,7 +56,9 @@ def capless(env) -> None:
 
     cap, body = geom("bottle_cap_vis"), geom("bottle_body_vis")
     rgba = env._tables["geom_rgba"]
-    env._tables["geom_rgba"] = rgba.at[:, cap].set(rgba[:, body])
+    new = copy.copy(env)
+    new._tables = {**env._tables, "geom_rgba": rgba.at[:, cap].set(rgba[:, body])}
+    return new
 
 
 def first_id_layouts(env, episodes: int):
@@ -74,7 +83,7 @@ def roll(pol, episodes: int, cap: bool) -> dict:
 
     env = sims.make("bottle_recovery", image_size=None)
     if not cap:
-        capless(env)
+        env = capless(env)
     lay, keys = first_id_layouts(env, episodes)
     t0 = time.perf_counter()
     res = rollout.run(pol, env, lay, jax.random.PRNGKey(0), env.episode_length, keys=keys)
@@ -90,15 +99,14 @@ def cap_pixels(episodes: int, sizes: list[int]) -> dict:
 
     import sims
 
-    env = sims.make("bottle_recovery", image_size=None)  # cached: the env capless() edits
+    env = sims.make("bottle_recovery", image_size=None)
     lay, keys = first_id_layouts(env, episodes)
     frames = {}
-    for drawn in (True, False):  # drawn first: capless() recolours the cached env in place
-        if not drawn:
-            capless(env)
+    for drawn in (True, False):
+        e = env if drawn else capless(env)
         for size in sizes:
-            first = jax.vmap(lambda k, l, s=size: env.render_qpos(env.reset(k, l).data.qpos, l,
-                                                                  image_size=s))
+            first = jax.vmap(lambda k, l, s=size, e=e: e.render_qpos(e.reset(k, l).data.qpos, l,
+                                                                     image_size=s))
             frames[drawn, size] = np.asarray(jax.jit(first)(keys, lay))
     yaw = np.asarray(lay.bottle_yaw)
     out = {"cameras": list(env.cameras), "bottle_yaw": yaw.tolist(), "sizes": {}}

@@ -17,10 +17,11 @@ import sims  # noqa: E402
 def test_capless_recolours_the_cap_alone():
     env = sims.make("bottle_recovery", image_size=None)
     before = {k: np.asarray(v) for k, v in env._tables.items()}
-    pilot_cue.capless(env)
-    after = {k: np.asarray(v) for k, v in env._tables.items()}
-    assert before.keys() == after.keys()
+    bare = pilot_cue.capless(env)
+    after = {k: np.asarray(v) for k, v in bare._tables.items()}
+    assert bare is not env and before.keys() == after.keys()
     for k in before:
+        np.testing.assert_array_equal(np.asarray(env._tables[k]), before[k], err_msg=k)  # untouched
         if k != "geom_rgba":
             np.testing.assert_array_equal(before[k], after[k], err_msg=k)
     cap = mujoco.mj_name2id(env.mj_model, mujoco.mjtObj.mjOBJ_GEOM, "bottle_cap_vis")
@@ -29,6 +30,27 @@ def test_capless_recolours_the_cap_alone():
     assert set(changed[:, 1].tolist()) == {cap}  # every variant's cap, nothing else
     np.testing.assert_array_equal(after["geom_rgba"][:, cap], before["geom_rgba"][:, body])
     assert (before["geom_rgba"][:, cap] != before["geom_rgba"][:, body]).any(-1).all()
+
+
+def test_capless_after_a_compiled_program_of_the_drawn_env_still_changes_the_pixels():
+    """The 2026-12-25 fault: programs are built once per env and close over its tables (as
+    `jaxact.rollout._build` is, an lru_cache keyed by the env), so the capless world has to be
+    another env, not the drawn one recoloured after its program was built."""
+    import functools
+
+    import jax
+
+    @functools.lru_cache(maxsize=None)
+    def first_frames(env):
+        return jax.jit(jax.vmap(lambda k, l: env.render_qpos(env.reset(k, l).data.qpos, l,
+                                                             image_size=32)))
+
+    env = sims.make("bottle_recovery", image_size=None)
+    lay, keys = pilot_cue.first_id_layouts(env, 2)
+    drawn = np.asarray(first_frames(env)(keys, lay))
+    bare = np.asarray(first_frames(pilot_cue.capless(env))(keys, lay))
+    assert (drawn != bare).any(axis=-1).sum() > 0  # the cap's pixels changed
+    np.testing.assert_array_equal(np.asarray(first_frames(env)(keys, lay)), drawn)
 
 
 def test_summary_splits_by_neck_and_pairs_by_layout():
