@@ -32,16 +32,21 @@ OFFSET_BANDS_M = (-0.03, 0.0, 0.03)  # the bands' inner edges: < -3, -3..0, 0..+
 GROUPINGS = ("offset", "bottle", "cabinet", "level", "neck")
 
 
-def load_side(spec: str, split: str) -> dict:
-    """{"name", "episodes": {field: array}, "layouts": {field: array}} of one side."""
-    path, _, key = spec.partition(":")
+def read_json(path: str) -> dict:
+    """A JSON file's content, or a ValueError that names the file and what is wrong."""
     p = Path(path)
     if not p.exists():
         raise ValueError(f"{path}: no such file")
     try:
-        doc = json.loads(p.read_text())
+        return json.loads(p.read_text())
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+
+
+def load_side(spec: str, split: str) -> dict:
+    """{"name", "episodes": {field: array}, "layouts": {field: array}} of one side."""
+    path, _, key = spec.partition(":")
+    doc = read_json(path)
     if key:
         evals = doc.get("evaluations", {})
         if key not in evals:

@@ -26,7 +26,6 @@ sizes), A minus B, paired by layout, per neck direction, as drawn and capless; n
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
-from compare_evals import groups  # noqa: E402  (the neck split, one definition)
+from compare_evals import groups, read_json  # noqa: E402  (the neck split, one definition)
 
 
 def capless(env):
@@ -165,13 +164,7 @@ def compare(a: dict, b: dict) -> dict:
 
 
 def _read_run(path: str) -> dict:
-    p = Path(path)
-    if not p.exists():
-        raise ValueError(f"{path}: no such file")
-    try:
-        doc = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not JSON ({e.msg}, line {e.lineno})") from None
+    doc = read_json(path)
     missing = [k for k in ("score_with_cap", "score_capless", "bottle_yaw") if k not in doc]
     if missing:
         raise ValueError(f"{path}: expected a pilot_cue.py --weights run's JSON (no {missing[0]!r})")
