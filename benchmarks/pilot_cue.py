@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
+import compare_evals  # noqa: E402
 from compare_evals import groups, read_json  # noqa: E402  (the neck split, one definition)
 
 
@@ -140,27 +141,21 @@ def summarize(with_cap: dict, without: dict) -> dict:
 
 
 def compare(a: dict, b: dict) -> dict:
-    """Run `a` minus run `b` (two of this script's JSONs), paired by layout, per neck row: the
-    success difference as drawn and capless, and McNemar's counts (`a_only`: layouts only `a`
-    solved)."""
-    from jaxact import intervals
-
+    """Run `a` minus run `b` (two of this script's JSONs), paired by layout, per neck row and
+    world (as drawn, capless): compare_evals' paired comparison of each (success and score,
+    their differences, McNemar's counts: `a_only`, layouts only `a` solved)."""
     ya, yb = np.asarray(a["bottle_yaw"], float), np.asarray(b["bottle_yaw"], float)
     if ya.shape != yb.shape or not np.allclose(ya, yb, atol=1e-6):
         raise ValueError(f"not the same layouts ({ya.size} and {yb.size} episodes, bottle_yaw "
                          "differs): a paired comparison needs the same layouts")
-    out = {}
-    for name, m in neck_rows(ya):
-        row = {"layouts": int(m.sum())}
-        for key, label in (("score_with_cap", "with_cap"), ("score_capless", "capless")):
-            sa = (np.asarray(a[key])[m] == 4).astype(float)
-            sb = (np.asarray(b[key])[m] == 4).astype(float)
-            row[f"{label}_a"] = intervals.cluster_bootstrap(sa).to_dict()
-            row[f"{label}_b"] = intervals.cluster_bootstrap(sb).to_dict()
-            row[f"{label}_a_minus_b"] = intervals.paired_difference(sa, sb).to_dict()
-            row[f"mcnemar_{label}"] = intervals.mcnemar(sa, sb)
-        out[name] = row
-    return out
+
+    def side(doc, key):  # the shape compare_evals.compare reads
+        score = np.asarray(doc[key])
+        return {"episodes": {"score": score, "success": score == 4}}
+
+    return {name: {world: compare_evals.compare(side(a, key), side(b, key), m)
+                   for world, key in (("with_cap", "score_with_cap"), ("capless", "score_capless"))}
+            for name, m in neck_rows(ya)}
 
 
 def _read_run(path: str) -> dict:
@@ -190,15 +185,8 @@ def main(argv=None) -> int:
         except ValueError as e:
             p.error(f"--compare: {e}")
         for name, r in rows.items():
-            print(f"{name:<8} n={r['layouts']:<4} " + "; ".join(
-                f"{label.replace('_', ' ')}: {100 * r[label + '_a']['value']:.1f}% - "
-                f"{100 * r[label + '_b']['value']:.1f}% = "
-                f"{100 * r[label + '_a_minus_b']['value']:+.1f} "
-                f"[{100 * r[label + '_a_minus_b']['lo']:+.1f}, "
-                f"{100 * r[label + '_a_minus_b']['hi']:+.1f}] points, McNemar "
-                f"{r['mcnemar_' + label]['a_only']} / {r['mcnemar_' + label]['b_only']}, "
-                f"p = {r['mcnemar_' + label]['p_value']:.2g}"
-                for label in ("with_cap", "capless")))
+            for world, row in r.items():
+                print(compare_evals.format_row(f"{name}, {world.replace('_', ' ')}", row))
         if a.json:
             atomic_write_json(a.json, {"a": a.compare[0], "b": a.compare[1], "rows": rows})
         return 0

@@ -104,19 +104,19 @@ def test_compare_pairs_two_runs_by_layout_and_refuses_other_layouts(tmp_path, ca
     rows = pilot_cue.compare(a, b)
     plus = np.array([np.real(np.exp(1j * y)) >= 0 for y in yaw])  # the heading's x, another way
     for name, m in (("all", np.ones(200, bool)), ("neck +X", plus), ("neck -X", ~plus)):
-        r = rows[name]
-        assert r["layouts"] == m.sum()
         for key, label in (("score_with_cap", "with_cap"), ("score_capless", "capless")):
+            r = rows[name][label]
+            assert r["layouts"] == m.sum()
             sa, sb = np.asarray(a[key])[m] == 4, np.asarray(b[key])[m] == 4
-            assert abs(r[f"{label}_a_minus_b"]["value"] - (sa.mean() - sb.mean())) < 1e-12
-            assert r[f"mcnemar_{label}"]["a_only"] == int(np.sum(sa & ~sb))
-            assert r[f"mcnemar_{label}"]["b_only"] == int(np.sum(sb & ~sa))
+            assert abs(r["success_difference"]["value"] - (sa.mean() - sb.mean())) < 1e-12
+            assert r["mcnemar"]["a_only"] == int(np.sum(sa & ~sb))
+            assert r["mcnemar"]["b_only"] == int(np.sum(sb & ~sa))
     # the CLI: the same rows written; another set of layouts is a one-line error
     fa, fb, out = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "cmp.json"
     fa.write_text(json.dumps(a))
     fb.write_text(json.dumps(b))
     assert pilot_cue.main(["--compare", str(fa), str(fb), "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["rows"]["neck -X"]["layouts"] == int((~plus).sum())
+    assert json.loads(out.read_text())["rows"]["neck -X"]["capless"]["layouts"] == int((~plus).sum())
     capsys.readouterr()
     fb.write_text(json.dumps({**b, "bottle_yaw": list(yaw + 0.1)}))
     with pytest.raises(SystemExit) as e:
