@@ -156,9 +156,9 @@ item() {  # one benchmark entry; D is its output folder
               rollout_c50) r+=(--worlds 4096 --configs sim:chunk:50@bf16) ;;
             esac
             [ "$PHASE" = warm ] && r+=(--compile-only)
-            if [ "$w" = rollout_cb_while ]; then
-              XLA_FLAGS="${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL" run $w 280 "${r[@]}"
-            else run $w 280 "${r[@]}"; fi ;;
+            local envs=()
+            [ "$w" = rollout_cb_while ] && envs+=("XLA_FLAGS=${XLA_FLAGS:+$XLA_FLAGS }--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL")
+            run $w 280 env "${envs[@]}" "${r[@]}" ;;
   # The study's evaluation cost (issue 13's target): 3 encodings x 2000 worlds to the
   # episode's end. The warm phase compiles them (cold: its log holds each compile time); the
   # timed run loads them from the cache.
