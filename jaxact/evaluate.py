@@ -26,6 +26,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -245,10 +246,31 @@ def _worlds_per_call(batch: int, n: int) -> int:
     return min(sims.max_worlds(batch), n)
 
 
+# Flags that change no finished batch: how many worlds roll at once, which reference rows and
+# videos are added (each row has parts of its own), where the files go, the progress bar.
+_NOT_IN_RESULTS = ("batch", "expert", "hold", "replay", "videos", "video_size", "out", "progress")
+
+
+def _rollout_key(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in _NOT_IN_RESULTS}
+
+
+def _saved_parts(parts: Path, name: str) -> dict[int, tuple[int, Path]]:
+    """The finished batches of `name` in parts/, {first episode: (end, path)}. A part names the
+    episodes it holds (<name>_<lo>-<hi>.npz), so a rerun with another batch size (the GPU's
+    512 worlds, then a CPU's 128) still finds them."""
+    found = {}
+    for path in parts.glob(f"{name}_*.npz"):
+        m = re.fullmatch(rf"{re.escape(name)}_(\d+)-(\d+)\.npz", path.name)
+        if m:
+            found[int(m[1])] = (int(m[2]), path)
+    return found
+
+
 def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc: str,
                  progress: bool, log) -> dict[str, np.ndarray]:
     """fn(layouts, keys) -> dict of per-world arrays, over batches, each saved as it finishes
-    (parts/<name>_<i>.npz) and reused on a rerun."""
+    (parts/<name>_<lo>-<hi>.npz) and reused on a rerun."""
     from tqdm import tqdm
 
     import sims
@@ -258,19 +280,21 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
     if per_call < min(batch, n):
         log(f"{bar_desc}: {per_call} worlds per batch, not {batch} (CPU: sims.CPU_MAX_WORLDS)")
     batch = _worlds_per_call(batch, n)
+    saved = _saved_parts(parts, name)
     chunks = []
-    starts = list(range(0, n, batch))
     bar = tqdm(total=n, desc=bar_desc, unit="ep", disable=not progress, dynamic_ncols=True)
     # The compile is its own phase: shown once per rollout function (splits of the same size
     # share it), and not counted in the progress bar's rate.
     compiled = getattr(fn, "compiled", False)
-    for i, lo in enumerate(starts):
-        path = parts / f"{name}_{i:04d}.npz"
-        hi = min(lo + batch, n)
-        if path.exists():
+    lo = 0
+    while lo < n:
+        hi, path = saved.get(lo, (0, None))
+        if path is not None and hi <= n:
             with np.load(path) as z:
                 chunks.append({k: z[k] for k in z.files})
         else:
+            # a batch stops where a saved one starts, so every episode is rolled once
+            hi = min([lo + batch, n, *(s for s in saved if s > lo)])
             t0 = time.perf_counter()
             if not compiled:
                 log(f"{bar_desc}: compiling the rollout ({batch} worlds) ...")
@@ -280,10 +304,11 @@ def _run_batches(name: str, fn, layouts, keys, batch: int, parts: Path, bar_desc
                 log(f"{bar_desc}: compiled and ran the first batch in {time.perf_counter() - t0:.1f} s")
                 bar.reset(total=n)
                 bar.update(lo)
-            _atomic_save(path, out)
+            _atomic_save(parts / f"{name}_{lo:06d}-{hi:06d}.npz", out)
             chunks.append(out)
-        compiled = fn.compiled = True
+            compiled = fn.compiled = True
         bar.update(hi - lo)
+        lo = hi
     bar.close()
     return {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
 
@@ -764,7 +789,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     parts.mkdir(parents=True, exist_ok=True)
     saved = out / "config.json"
     resolved = json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
-    if saved.exists() and saved.read_text() != resolved:
+    if saved.exists() and _rollout_key(json.loads(saved.read_text())) != _rollout_key(cfg.to_dict()):
         # Results in parts/ belong to another configuration: start afresh.
         for f in parts.glob("*.npz"):
             f.unlink()

@@ -282,10 +282,16 @@ def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     assert doc["summaries"][label]["total"]["episodes"] == 2 * N
     # resumable: a rerun reuses the finished batches
     parts = sorted(p.name for p in (out / "parts").glob("*.npz"))
-    assert parts == ["p0_id_0000.npz", "p0_ood_0000.npz"]
+    assert parts == [f"p0_id_000000-{N:06d}.npz", f"p0_ood_000000-{N:06d}.npz"]
     mtimes = [(out / "parts" / p).stat().st_mtime_ns for p in parts]
     assert evaluate.main(args) == 0
     assert [(out / "parts" / p).stat().st_mtime_ns for p in parts] == mtimes
+    # ... also with another batch size (a GPU's finished batches summarized on a CPU)
+    summary = doc["summaries"][label]
+    again = [*args[:args.index("--batch")], "--batch", "2", *args[args.index("--batch") + 2:]]
+    assert evaluate.main(again) == 0
+    assert [(out / "parts" / p).stat().st_mtime_ns for p in parts] == mtimes
+    assert json.loads((out / "eval.json").read_text())["summaries"][label] == summary
     # --compare with a copy of the run (the same directory name, the same weights; same layouts
     # and keys): two rows, the paired difference exactly 0 and no discordant pair (CPU rollouts
     # are deterministic)
@@ -313,6 +319,43 @@ def test_evaluate_cli_end_to_end(setup, tmp_path, capsys):
     assert len(err) == 1 and "no such run" in err[0]
     assert evaluate.main(["--checkpoint", pol.source, "--exec", "sometimes"]) == 2
     assert evaluate.main(["--checkpoint", pol.source, "--episodes", "0"]) == 2
+
+
+def test_finished_batches_are_reused_whatever_the_batch_size(tmp_path):
+    """Parts name the episodes they hold: a rerun with another batch size rolls only the
+    episodes no part has, and the result equals one pass over all of them."""
+    n = 10
+    layouts = np.arange(n, dtype=np.float32)
+    keys = np.arange(n)
+    calls = []
+
+    def fn(lay, k):  # padded to the batch: the result depends on the episode only
+        calls.append(len(lay))
+        return {"score": np.asarray(lay) * 2 + 1, "key": np.asarray(k)}
+
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    run = lambda batch: evaluate._run_batches("p0_id", fn, layouts, keys, batch, parts, "t",
+                                              False, lambda *_: None)
+    first = run(4)
+    assert sorted(p.name for p in parts.iterdir()) == [
+        "p0_id_000000-000004.npz", "p0_id_000004-000008.npz", "p0_id_000008-000010.npz"]
+    (parts / "p0_id_000004-000008.npz").unlink()  # as if cut there
+    calls.clear()
+    second = run(3)  # 4..7 again, in batches of 3 that stop where the next saved part starts
+    assert calls == [3, 3]
+    assert sorted(p.name for p in parts.iterdir()) == [
+        "p0_id_000000-000004.npz", "p0_id_000004-000007.npz", "p0_id_000007-000008.npz",
+        "p0_id_000008-000010.npz"]
+    for out in (first, second):
+        np.testing.assert_array_equal(out["score"], layouts * 2 + 1)
+        np.testing.assert_array_equal(out["key"], keys)
+    # what decides whether parts/ is kept: not the batch, the reference rows or the videos
+    # (a GPU run cut during the expert's row, resumed with --no-expert), but the layouts' seed
+    base = evaluate.EvalConfig(checkpoint="run", seed=0).to_dict()
+    key = evaluate._rollout_key
+    assert key({**base, "batch": 7, "expert": False, "videos": 2}) == key(base)
+    assert key({**base, "seed": 1}) != key(base)
 
 
 @pytest.fixture(scope="module")
