@@ -783,7 +783,9 @@ def run_all(a) -> int:
         raise ValueError(f"--encodings: unknown {bad}; expected some of {list(ENCODINGS)}")
     devices = _parse_devices(a.devices)
     ds = ROOT / a.dataset if not Path(a.dataset).is_absolute() else Path(a.dataset)
-    if not (ds / "CURRENT").exists():
+    if (ds / "CURRENT").exists():
+        _check_study_dataset(ds, a)
+    else:
         cmd = [sys.executable, "-m", "sims.collect", "--episodes", str(a.demos),
                "--environments", "A,B", "--seed", str(a.data_seed), "--image-size", "0",
                "--render-size", str(a.image_size), "--batch", str(a.collect_batch),
@@ -810,6 +812,26 @@ def run_all(a) -> int:
         _log(f"unfinished stages: {failed}; rerun the same command to resume them")
     report(argparse.Namespace(out=a.out, exec=None))
     return 1 if failed else 0
+
+
+def _check_study_dataset(ds: Path, a) -> None:
+    """A dataset already at --dataset is reused only if it is the one this run would collect:
+    data/study left by another recipe (2500 demonstrations at 64x64) would otherwise be trained
+    on silently, its frames resized to --image-size."""
+    from jaxact.datasets.format import read_meta  # jax-free
+
+    name, meta = read_meta(ds)
+    got = (meta.get("extra") or {}).get("collect")
+    if not isinstance(got, dict):
+        raise ValueError(f"{ds / name / 'meta.json'}: no 'extra.collect' key: not a sims.collect "
+                         f"dataset, so not one `run` would make (pass another --dataset)")
+    want = {"episodes": (a.demos, "--demos"), "seed": (a.data_seed, "--data-seed"),
+            "render_size": (a.image_size, "--image-size")}
+    wrong = [f"{key} {got.get(key)!r} (this run: {flag} {value})"
+             for key, (value, flag) in want.items() if got.get(key) != value]
+    if wrong:
+        raise ValueError(f"{ds}: collected with {', '.join(wrong)}; pass another --dataset "
+                         f"or the flags it was made with")
 
 
 def _parse_devices(text: str) -> list[str]:
@@ -938,7 +960,9 @@ def main(argv=None) -> int:
     pa = sub.add_parser("run", help="the whole study: collect, every stage, report (resumes)")
     pa.add_argument("--encodings", default="abs,eps,chunk,statefree")
     pa.add_argument("--seeds", type=int, default=3, help="training seeds per encoding")
-    pa.add_argument("--demos", type=int, default=2500, help="expert demonstrations to collect")
+    # The recipe that passed the pilot's gate (benchmarks/RESULTS.md, 2026-12-25): eps on 5000
+    # demonstrations drawn at 96x96 reached 58.6% [54.3, 62.7] ID success; at 64x64 46.5%.
+    pa.add_argument("--demos", type=int, default=5000, help="expert demonstrations to collect")
     pa.add_argument("--data-seed", type=int, default=0)
     pa.add_argument("--collect-batch", type=int, default=512)
     pa.add_argument("--s0-noise-ablation", type=float, nargs="*", default=[],
@@ -949,7 +973,7 @@ def main(argv=None) -> int:
                          "of its subprocesses): 0,1,...,7 on an 8-GPU host; a repeated index "
                          "shares that accelerator (default: one stage after another)")
     _add_stage_flags(pa)
-    pa.set_defaults(func=run_all)
+    pa.set_defaults(func=run_all, image_size=96, dataset="data/study5000r96")
     pr = sub.add_parser("report", help="Tables I/II, plots and report.md from finished stages")
     pr.add_argument("--out", default="runs/paper_study")
     pr.add_argument("--exec", default=None, help="which final evaluation (default: the first)")

@@ -16,6 +16,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import paper_study as ps  # noqa: E402
+from conftest import refused_by  # noqa: E402
 
 
 def _split_row(scores: np.ndarray) -> dict:
@@ -198,6 +199,31 @@ def test_a_refused_run_collects_nothing(tmp_path, capsys, flags, match):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(match, err)
     assert not data.exists() and not out.exists()
+
+
+def test_run_reuses_a_dataset_only_if_it_is_the_recipes(tmp_path, capsys):
+    """data/study left by another recipe is refused (one line, nothing written), never trained
+    on with its frames resized; the defaults are the recipe that passed the pilot's gate."""
+    import jaxact.datasets as jd
+    from jaxact.datasets.synthetic import make_episodes
+    from jaxact.spec import GHOST
+
+    def dataset(path, **collect):
+        jd.write_dataset(path, make_episodes(1, length=(5, 5), image_shape=(8, 8), seed=0), GHOST,
+                         source="test", extra_meta={"collect": collect} if collect else None)
+        return path
+
+    old = dataset(tmp_path / "old", episodes=2500, seed=0, render_size=64)
+    out = tmp_path / "out"
+    refused_by(capsys, ps.main, ["run", "--dataset", str(old), "--out", str(out)],
+               r"old: collected with episodes 2500 \(this run: --demos 5000\), render_size 64 "
+               r"\(this run: --image-size 96\); pass another --dataset")
+    imported = dataset(tmp_path / "imported")
+    refused_by(capsys, ps.main, ["run", "--dataset", str(imported), "--out", str(out)],
+               r"no 'extra.collect' key: not a sims.collect dataset")
+    assert not out.exists()
+    same = dataset(tmp_path / "same", episodes=5000, seed=0, render_size=96)
+    ps._check_study_dataset(same, argparse.Namespace(demos=5000, data_seed=0, image_size=96))
 
 
 def test_a_flag_mistake_is_one_line(capsys):
