@@ -84,7 +84,9 @@ DAGGER_SEED = 9_500_017  # + 1000 * seed + round: the branches' expert keys
 
 @dataclasses.dataclass(frozen=True)
 class FeedbackConfig:
-    run: str = _f("runs/quickstart", "the trained run to improve (python -m jaxact.train --out)")
+    run: str = _f("runs/quickstart", "the trained run to improve (python -m jaxact.train --out), "
+                  "or a weights file of one (python -m jaxact.checkpoint weights: what a GPU job "
+                  "brings back; pass --dataset where its recorded dataset is not on this machine)")
     rounds: int = _f(1, "feedback rounds: probe -> select -> demonstrate -> append -> train -> "
                      "monitor")
     episodes: int = _f(8, "new demonstrations per round")
@@ -174,10 +176,10 @@ def _check_before_writing(cfg: FeedbackConfig) -> None:
     if cfg.dataset and not Path(cfg.dataset).is_dir():
         raise ValueError(f"--dataset {cfg.dataset}: no such dataset directory")
     run_dir = Path(cfg.run)
-    if not (run_dir / "checkpoints").is_dir():
+    if not (run_dir / "checkpoints").is_dir() and not run_dir.is_file():
         return
     try:
-        chunk = read_meta(_latest_step_dir(run_dir))["act_config"]["chunk"]
+        chunk = read_meta(base_checkpoint(run_dir))["act_config"]["chunk"]
     except Exception:  # noqa: BLE001 — unreadable or no step: run() reports it
         return
     try:
@@ -558,11 +560,26 @@ def _latest_step_dir(run_dir: Path) -> str:
     return str(run_dir.absolute() / "checkpoints" / str(steps[-1]))
 
 
+def base_checkpoint(run: Path) -> str:
+    """Round 0's policy: the run's newest checkpoint, or the weights file given as --run."""
+    from jaxact import checkpoint
+
+    if checkpoint.is_weights_file(run):
+        return str(run.absolute())
+    return _latest_step_dir(run)
+
+
+def default_out(run: str) -> Path:
+    """RUN/feedback; beside a weights file, <stem>_feedback (as evaluate's <stem>_eval)."""
+    run = Path(run)
+    return (run.with_name(run.stem + "_feedback") if run.is_file() else run / "feedback").absolute()
+
+
 def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
     """The config with every default filled from the run (what config.json records)."""
     run_dir = Path(cfg.run)
-    if not run_dir.is_dir():
-        raise ValueError(f"--run {run_dir}: no such run directory")
+    if not run_dir.exists():
+        raise ValueError(f"--run {run_dir}: no such run directory or weights file")
     saved = out / "config.json"
     if saved.exists():  # a continued feedback run keeps what it resolved at its start
         old = json.loads(saved.read_text())
@@ -573,7 +590,7 @@ def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
                              + ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items())
                              + "); pass another --out, or the same flags")
         return {**old["resolved"], "rounds": cfg.rounds}
-    base = _latest_step_dir(run_dir)
+    base = base_checkpoint(run_dir)
     meta = read_meta(base)
     tcfg = meta["config"]
     dataset = cfg.dataset or meta["data"]["dataset"].get("abs_path") or tcfg["dataset"]
@@ -688,7 +705,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     import jaxact.datasets as jd
     import sims
 
-    out = Path(cfg.out or Path(cfg.run) / "feedback").absolute()
+    out = Path(cfg.out).absolute() if cfg.out else default_out(cfg.run)
     res = _resolve(cfg, out)
     ds = jd.open_dataset(res["dataset"])
     _check_sim_dataset(ds)
@@ -858,10 +875,17 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
 
 
 def read_meta(step_dir: str) -> dict:
-    """The metadata of RUN/checkpoints/STEP (without restoring its arrays)."""
+    """The metadata of RUN/checkpoints/STEP or of a weights file (without their arrays)."""
+    from jaxact import checkpoint
     from jaxact.checkpoint import Checkpointer
 
     p = Path(step_dir)
+    if checkpoint.is_weights_file(p):
+        meta = checkpoint.read_weights_meta(p)
+        if meta is None:
+            raise ValueError(f"--run {p}: not a weights file of python -m jaxact.checkpoint "
+                             f"weights (no readable metadata in it)")
+        return meta
     ck = Checkpointer(p.parent.parent)
     try:
         return ck.read_meta(int(p.name))

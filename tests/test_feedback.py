@@ -107,7 +107,7 @@ def test_a_round_killed_midway_leaves_the_dataset_at_its_previous_version(scenar
     k = scenario["killed"]
     assert k["digest"] == scenario["v1"]  # not a byte changed, nothing left inside
     assert k["siblings"] == ["data", "run"]  # nothing left beside it
-    assert not k["round_json"] and k["probe_parts"] == ["probe_0000.npz"]
+    assert not k["round_json"] and k["probe_parts"] == ["probe_000000-000004.npz"]
     # the round's append is one atomic step: after it, the next version; a rerun never adds twice
     assert scenario["after_append"] == 2
     assert any("already in" in m and "not collected or appended again" in m
@@ -118,7 +118,7 @@ def test_a_round_killed_midway_leaves_the_dataset_at_its_previous_version(scenar
 def test_a_round_adds_demonstrations_only_at_failing_layouts(scenario):
     ds = jd.validate_dataset(scenario["data"])
     out = scenario["out"]
-    probe = np.load(out / "round_01" / "probe" / "probe_0000.npz")
+    probe = np.load(out / "round_01" / "probe" / "probe_000000-000004.npz")
     layouts = feedback.probe_layouts(scenario["cfg"], 1)
     new = list(range(2, ds.num_episodes))
     assert new, "the round added no episode"
@@ -194,6 +194,39 @@ def test_each_round_logs_scores_with_intervals_and_the_spread(scenario):
 
 
 # ------------------------------------------------------------------ no simulator needed
+
+def test_a_weights_file_is_a_run_to_start_from(scenario, tmp_path):
+    """What a GPU job brings back (python -m jaxact.checkpoint weights) starts a feedback run as
+    the run's newest checkpoint would: the same schedule, chunk and dataset record, round 0 the
+    file itself; its mistakes are refused before anything is written."""
+    import dataclasses
+
+    from jaxact import checkpoint
+
+    weights = tmp_path / "w.npz"
+    checkpoint.save_weights(scenario["run"], weights)
+    cfg = feedback.FeedbackConfig(run=str(weights), dataset=str(scenario["data"]), **FLAGS)
+    feedback._check_before_writing(cfg)
+    assert feedback.default_out(str(weights)) == tmp_path / "w_feedback"
+    res = feedback._resolve(cfg, tmp_path / "w_feedback")
+    assert res["base_checkpoint"] == str(weights.absolute())
+    assert res["dataset"] == str(Path(scenario["data"]).absolute())
+    from_run = feedback._resolve(feedback.FeedbackConfig(run=str(scenario["run"]), **FLAGS),
+                                 tmp_path / "run_feedback")
+    schedule = ("steps_per_round", "round_lr", "round_warmup", "round_decay_steps", "lr_end")
+    assert {k: res[k] for k in schedule} == {k: from_run[k] for k in schedule}
+    ck = feedback.read_meta(from_run["base_checkpoint"])
+    meta = feedback.read_meta(str(weights))
+    assert meta["act_config"] == ck["act_config"] and meta["step"] == ck["step"]
+    assert meta["data"]["dataset"]["episodes"] == ck["data"]["dataset"]["episodes"]  # the split
+    with pytest.raises(ValueError, match=r"--exec chunk:99 for .*w\.npz"):
+        feedback._check_before_writing(dataclasses.replace(cfg, exec="chunk:99"))
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match=r"bad\.npz: not a weights file"):
+        feedback._resolve(dataclasses.replace(cfg, run=str(bad)), tmp_path / "bad_feedback")
+    assert not (tmp_path / "w_feedback").exists() and not (tmp_path / "bad_feedback").exists()
+
 
 def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
     scores = np.array([4, 0, 2, 3, 4, 4])
