@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# One arm of issue 16's feedback experiment in device calls (the device tool: carry [".whl",
+# "<the starting weights>.npz"]), back to back on one warm machine until it reports done:
+#   FB_WEIGHTS=.carry/eps5000r96_s0_w17460.npz FB_CALL_S=570 bash benchmarks/feedback_job.sh \
+#       --strategy expert --rounds 1 --episodes 256 ...     (the flags of python -m jaxact.feedback)
+# The dataset the weights were trained on is collected here once (FB_COLLECT: sims.collect's
+# flags, default the 96x96 pilot's, whose run re-rendered it at 96x96; the same seed and flags
+# give the same bytes, so the weights' split and statistics still apply), then copied per
+# strategy: each arm grows its own copy (data/fb_<strategy>), never the other's. feedback
+# resumes step by step (probe parts, the append, training checkpoints, monitor parts), so a call
+# cut by FB_CALL_S (SIGTERM: training checkpoints) is continued by the same command. Everything
+# but checkpoints and parts is packed into $OUT/feedback.tgz.
+set -u
+JOB_T0=$(date +%s)
+OUT=${OUT:-/tmp/feedback_out}; mkdir -p "$OUT"
+. benchmarks/device_setup.sh || exit 1
+: "${FB_WEIGHTS:?FB_WEIGHTS=<weights .npz> (python -m jaxact.checkpoint weights)}"
+strategy=expert
+prev=; for a in "$@"; do
+  case $a in --strategy=*) strategy=${a#*=} ;; esac
+  [ "$prev" = --strategy ] && strategy=$a; prev=$a
+done
+FB_COLLECT=${FB_COLLECT:---episodes 5000 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 2752}
+base=${FB_DATASET:-data/study5000}
+if [ ! -f "$base/CURRENT" ]; then
+  t0=$(date +%s); rm -rf "$base"
+  python3 -m sims.collect $FB_COLLECT --no-progress --out "$base" > "$OUT/collect.log" 2>&1
+  [ -f "$base/CURRENT" ] || { tail -n 5 "$OUT/collect.log"; echo "feedback_job: collect failed"; exit 1; }
+  echo "feedback_job: collected $base in $(( $(date +%s) - t0 )) s"
+fi
+ds=data/fb_$strategy
+[ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
+fb_out=${FB_OUT:-/tmp/feedback_$strategy}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+pack() { tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null; }
+trap pack EXIT
+left=$(( ${FB_CALL_S:-570} - ($(date +%s) - JOB_T0) ))
+[ "$left" -gt 60 ] || { echo "feedback_job: only ${left} s of FB_CALL_S left"; exit 1; }
+echo "feedback_job: jaxact.feedback on $ds for at most $left s"
+timeout -s TERM -k 20 "$left" python3 -m jaxact.feedback --run "$FB_WEIGHTS" --dataset "$ds" \
+  --out "$fb_out" --no-progress "$@" 2>&1 | tee -a "$OUT/feedback.log" | grep -v "^W[0-9]"
+echo "feedback_job: rc ${PIPESTATUS[0]} after $(( $(date +%s) - JOB_T0 )) s"
