@@ -539,6 +539,17 @@ def dagger_branches(env, policy_dir: str, cfg: FeedbackConfig, layouts, probe_ke
     return episodes, failed
 
 
+def provenance_records(run_id: str, round_: int, strategy: str, seed: int, targets, policy: str,
+                       scores, cells) -> list[dict[str, Any]]:
+    """The `feedback` meta of each new episode: where it came from and how the policy (a
+    checkpoint directory or a weights file) scored there."""
+    step = int(read_meta(policy)["step"])
+    return [{"run": run_id, "round": round_, "strategy": strategy, "probe_seed": seed,
+             "probe_index": int(i), "policy": policy, "policy_step": step,
+             "policy_score": None if scores is None else int(scores[i]), "cell": str(cells[i])}
+            for i in targets]
+
+
 def round_episodes(ds, run_id: str, round_: int) -> list[int]:
     """Episodes of `ds` that feedback run `run_id` added in `round_` (by their provenance)."""
     out = []
@@ -801,11 +812,8 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
         log(f"round {r}: its {len(already)} demonstrations are already in {ds.root} (version "
             f"{ds.version}); not collected or appended again")
     elif targets.size:
-        policy_step = int(Path(prev).name)
-        provenance = [{"run": run_id, "round": r, "strategy": cfg.strategy, "probe_seed": seed,
-                       "probe_index": int(i), "policy": prev, "policy_step": policy_step,
-                       "policy_score": None if scores is None else int(scores[i]),
-                       "cell": str(cells[i])} for i in targets]
+        provenance = provenance_records(run_id, r, cfg.strategy, seed, targets, prev, scores,
+                                        cells)
         image_shape = ds.image_shape if ds.stores_images else None
         if cfg.strategy == "dagger":
             log(f"round {r}: branching the expert from states {prev} visited at "

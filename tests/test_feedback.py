@@ -219,6 +219,15 @@ def test_a_weights_file_is_a_run_to_start_from(scenario, tmp_path):
     meta = feedback.read_meta(str(weights))
     assert meta["act_config"] == ck["act_config"] and meta["step"] == ck["step"]
     assert meta["data"]["dataset"]["episodes"] == ck["data"]["dataset"]["episodes"]  # the split
+    # the new episodes' provenance names the file and its step (not a step parsed from a name)
+    rows = feedback.provenance_records("r", 1, "expert", 7, np.array([1]), str(weights),
+                                       np.array([4, 2]), np.array(["a", "b"]))
+    assert rows == [{"run": "r", "round": 1, "strategy": "expert", "probe_seed": 7,
+                     "probe_index": 1, "policy": str(weights), "policy_step": ck["step"],
+                     "policy_score": 2, "cell": "b"}]
+    assert feedback.provenance_records("r", 1, "uniform", 7, np.array([0]),
+                                       from_run["base_checkpoint"], None,
+                                       np.array(["a"]))[0]["policy_step"] == ck["step"]
     with pytest.raises(ValueError, match=r"--exec chunk:99 for .*w\.npz"):
         feedback._check_before_writing(dataclasses.replace(cfg, exec="chunk:99"))
     bad = tmp_path / "bad.npz"
