@@ -141,13 +141,16 @@ item() {  # one benchmark entry; D is its output folder
   #     `lax.cond` copies its predicate to the host and waits; +WHILE,+CONDITIONAL keeps them on
   #     the GPU.
   #   rollout_s16k: 16384 worlds; rollout_quick: the quickstart preset; rollout_c50: chunk:50.
-  rollout_cb_default|rollout_cb_while|rollout_s16k|rollout_quick|rollout_c50)
+  #   rollout_prof: rollout_cb_default's program traced once after its timed run (the GPU's
+  #     busy time against the wall time, and the top kernels; the trace stays in /tmp).
+  rollout_cb_default|rollout_cb_while|rollout_s16k|rollout_quick|rollout_c50|rollout_prof)
             local r=(python3 benchmarks/rollout_throughput.py --steps ${ROLLOUT_STEPS:-100} --json "$D/$w.json")
             case $w in
               rollout_cb_*) r+=(--worlds 4096 --configs sim:chunk:10@bf16 --baselines) ;;
               rollout_s16k) r+=(--worlds 16384 --configs sim:chunk:10@bf16) ;;
               rollout_quick) r+=(--worlds 4096 --configs quickstart:chunk:10@bf16) ;;
               rollout_c50) r+=(--worlds 4096 --configs sim:chunk:50@bf16) ;;
+              rollout_prof) r+=(--worlds 4096 --configs sim:chunk:10@bf16 --profile /tmp/prof_$PHASE/rollout) ;;
             esac
             [ "$PHASE" = warm ] && r+=(--compile-only)
             local envs=()

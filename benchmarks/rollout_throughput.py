@@ -94,6 +94,25 @@ def time_rollout(pol, env, n: int, steps: int, contacts: bool, compile_only: boo
             "episodes_ended_early": done_early, "diverged": int(np.sum(np.asarray(ep.diverged)))}
 
 
+def profile_rollout(pol, env, n: int, steps: int, contacts: bool, log_dir: str,
+                    top: int = 30) -> dict:
+    """One rollout (its program compiled already) under the profiler: how busy the accelerator
+    was (the kernels' summed time, set beside the row's wall time: the rest is the GPU waiting,
+    e.g. on a loop predicate copied to the host) and the top kernels. On a CPU the summary is
+    of the host's op events, which nest (a while loop holds its body's ops): `busy_s` there
+    counts them twice over and means nothing; the figure is for a GPU's kernel streams."""
+    from profile_summary import profile
+
+    from jaxact import rollout
+
+    run_compiled = rollout.precompile(pol, env, _layouts(env, n), steps=steps, contacts=contacts)
+    t0 = time.perf_counter()
+    s = profile(lambda: run_compiled(jax.random.PRNGKey(2)), log_dir, repeats=1, top=top,
+                title=f"rollout {n} worlds x {steps} steps")
+    return {"traced_wall_s": time.perf_counter() - t0, "busy_s": s["total_us"] / 1e6,
+            **{k: s[k] for k in ("where", "kernels", "by_primitive", "by_scope", "rows")}}
+
+
 def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | None,
                        preset: str = "sim", compile_only: bool = False,
                        steps: int | None = None) -> dict:
@@ -230,6 +249,10 @@ def main(argv=None) -> int:
     p.add_argument("--compile-only", action="store_true",
                    help="only compile every program the run would time (fills the persistent "
                         "compilation cache for a later run; a benchmark's warm phase)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="also trace one rollout per config (after its timed run) into DIR/<row> "
+                        "and add its kernel summary and busy time to the row")
+    p.add_argument("--profile-top", type=int, default=30, help="kernels kept in a profile")
     p.add_argument("--quick", action="store_true", help="CPU smoke: 8 worlds, 10 steps")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -281,6 +304,11 @@ def main(argv=None) -> int:
                  **time_rollout(pol, env, n, a.steps, not a.no_contacts, co)}
             if a.baselines:
                 r["parts"] = time_policy_parts(pol, env, n, compile_only=co)
+            if a.profile and not co:
+                r["profile"] = profile_rollout(
+                    pol, env, n, a.steps, not a.no_contacts,
+                    os.path.join(a.profile, f"{c.replace(':', '_').replace('@', '_')}_{n}"),
+                    a.profile_top)
             add(r)
         if a.baselines:
             add({"config": "env only", "worlds": n, **time_env_only(env, n, a.steps, co)})
