@@ -31,6 +31,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 import jaxact  # noqa: E402,F401  (XLA flags before jax)
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
@@ -149,19 +150,31 @@ def time_full_episodes(env, n: int, encodings, exec_mode: str, precision: str | 
             "env_steps_per_s_overall": sum(v["env_steps"] for v in per.values()) / total}
 
 
-def time_env_only(env, n: int, steps: int, compile_only: bool = False) -> dict:
+# The "swept" env-only row: every rail and arm joint's target moves +-SWEEP_AMP (m or rad)
+# around the start pose with a SWEEP_PERIOD-step sinusoid, as a policy's targets move the arm:
+# a held pose may be cheaper physics (fewer contacts, quicker solves) than a rollout's.
+SWEEP_AMP, SWEEP_PERIOD = 0.3, 50
+
+
+def time_env_only(env, n: int, steps: int, compile_only: bool = False,
+                  sweep: bool = False) -> dict:
+    from sims.facts import JOINTS
+
     lay = _layouts(env, n)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
+    amp = SWEEP_AMP if sweep else 0.0
 
     @jax.jit
     def run(keys, lay):
         s = jax.vmap(env.reset)(keys, lay)
         hold = jax.vmap(env.joint_state)(s)
 
-        def body(s, _):
-            return jax.vmap(env.step)(s, hold), None
+        def body(s, t):
+            wave = amp * jnp.sin(2 * jnp.pi * t / SWEEP_PERIOD)
+            moved = hold.at[:, np.asarray(JOINTS.rails_and_arm)].add(wave)
+            return jax.vmap(env.step)(s, moved), None
 
-        return jax.lax.scan(body, s, None, length=steps)[0].data.qpos
+        return jax.lax.scan(body, s, jnp.arange(steps))[0].data.qpos
 
     t0 = time.perf_counter()
     if compile_only:
@@ -312,6 +325,8 @@ def main(argv=None) -> int:
             add(r)
         if a.baselines:
             add({"config": "env only", "worlds": n, **time_env_only(env, n, a.steps, co)})
+            add({"config": f"env only, joints swept +-{SWEEP_AMP} over {SWEEP_PERIOD} steps",
+                 "worlds": n, **time_env_only(env, n, a.steps, co, sweep=True)})
             add({"config": "render only (3 cameras, training path)", "worlds": n,
                  **time_render_only(env, n, 5, sims.env.GHOST.cameras, co)})
     return 0
