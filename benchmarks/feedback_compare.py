@@ -26,6 +26,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import compare_evals  # noqa: E402
+from jaxact import intervals  # noqa: E402
 from jaxact._cli import OneLineParser  # noqa: E402
 from jaxact._files import atomic_write_json  # noqa: E402
 
@@ -55,22 +56,29 @@ def compare_arms(outs: list[Path]) -> dict:
     rounds = [arm_rounds(o) for o in outs]
     common = sorted(set.intersection(*(set(r) for r in rounds)))
     names = [str(o) for o in outs]
+    # every monitor read once: side[split][arm][round]
+    side = {split: [{r: compare_evals.load_side(str(arm[r]), split) for r in common}
+                    for arm in rounds] for split in SPLITS}
+    for split in SPLITS:
+        ref = side[split][0][0]
+        for arm in side[split]:
+            for r in common:
+                compare_evals.check_same_layouts(ref, arm[r])
     doc = {"arms": names, "rounds": {}}
     for r in common:
         by_split = {}
         for split in SPLITS:
-            sides = [compare_evals.load_side(str(arm[r]), split) for arm in rounds]
-            firsts = [compare_evals.load_side(str(arm[0]), split) for arm in rounds]
-            for other in sides[1:] + firsts:
-                compare_evals.check_same_layouts(sides[0], other)
+            arms = side[split]
             row = {"arms": {}, "first_minus": {}, "minus_round0": {}}
-            for name, side, first in zip(names, sides, firsts):
-                s = compare_evals.compare(side, first)
-                row["arms"][name] = {"success": s["success_a"], "score": s["score_a"]}
+            for name, arm in zip(names, arms):
+                ep = arm[r]["episodes"]
+                row["arms"][name] = {
+                    "success": intervals.cluster_bootstrap(ep["success"].astype(float)).to_dict(),
+                    "score": float(ep["score"].astype(float).mean())}
                 if r:
-                    row["minus_round0"][name] = s
-            for name, side in zip(names[1:], sides[1:]):
-                row["first_minus"][name] = compare_evals.compare(sides[0], side)
+                    row["minus_round0"][name] = compare_evals.compare(arm[r], arm[0])
+            for name, arm in zip(names[1:], arms[1:]):
+                row["first_minus"][name] = compare_evals.compare(arms[0][r], arm[r])
             by_split[split] = row
         by_split["added"] = {n: added(o, r) for n, o in zip(names, outs)} if r else None
         doc["rounds"][str(r)] = by_split

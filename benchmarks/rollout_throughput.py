@@ -106,10 +106,11 @@ def profile_rollout(pol, env, n: int, steps: int, contacts: bool, log_dir: str,
 
     from jaxact import rollout
 
-    run_compiled = rollout.precompile(pol, env, _layouts(env, n), steps=steps, contacts=contacts)
+    lay = _layouts(env, n)  # the timed run's shapes: its jitted program, no new compile
     t0 = time.perf_counter()
-    s = profile(lambda: run_compiled(jax.random.PRNGKey(2)), log_dir, repeats=1, top=top,
-                title=f"rollout {n} worlds x {steps} steps")
+    s = profile(lambda: rollout.run(pol, env, lay, jax.random.PRNGKey(2), steps=steps,
+                                    contacts=contacts),
+                log_dir, repeats=1, top=top, title=f"rollout {n} worlds x {steps} steps")
     return {"traced_wall_s": time.perf_counter() - t0, "busy_s": s["total_us"] / 1e6,
             **{k: s[k] for k in ("where", "kernels", "by_primitive", "by_scope", "rows")}}
 
@@ -162,7 +163,7 @@ def time_env_only(env, n: int, steps: int, compile_only: bool = False,
 
     lay = _layouts(env, n)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    amp = SWEEP_AMP if sweep else 0.0
+    joints = np.asarray(JOINTS.rails_and_arm)
 
     @jax.jit
     def run(keys, lay):
@@ -170,11 +171,13 @@ def time_env_only(env, n: int, steps: int, compile_only: bool = False,
         hold = jax.vmap(env.joint_state)(s)
 
         def body(s, t):
-            wave = amp * jnp.sin(2 * jnp.pi * t / SWEEP_PERIOD)
-            moved = hold.at[:, np.asarray(JOINTS.rails_and_arm)].add(wave)
-            return jax.vmap(env.step)(s, moved), None
+            if not sweep:  # the held row's program as before the swept row existed
+                return jax.vmap(env.step)(s, hold), None
+            wave = SWEEP_AMP * jnp.sin(2 * jnp.pi * t / SWEEP_PERIOD)
+            return jax.vmap(env.step)(s, hold.at[:, joints].add(wave)), None
 
-        return jax.lax.scan(body, s, jnp.arange(steps))[0].data.qpos
+        xs = jnp.arange(steps) if sweep else None
+        return jax.lax.scan(body, s, xs, length=steps)[0].data.qpos
 
     t0 = time.perf_counter()
     if compile_only:

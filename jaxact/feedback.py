@@ -885,7 +885,6 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
 def read_meta(step_dir: str) -> dict:
     """The metadata of RUN/checkpoints/STEP or of a weights file (without their arrays)."""
     from jaxact import checkpoint
-    from jaxact.checkpoint import Checkpointer
 
     p = Path(step_dir)
     if checkpoint.is_weights_file(p):
@@ -894,7 +893,7 @@ def read_meta(step_dir: str) -> dict:
             raise ValueError(f"--run {p}: not a weights file of python -m jaxact.checkpoint "
                              f"weights (no readable metadata in it)")
         return meta
-    ck = Checkpointer(p.parent.parent)
+    ck = checkpoint.Checkpointer(p.parent.parent)
     try:
         return ck.read_meta(int(p.name))
     finally:
