@@ -31,6 +31,16 @@ fi
 ds=data/fb_$strategy
 [ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
 fb_out=${FB_OUT:-/tmp/feedback_$strategy}
+# Round 0 (the starting weights on the monitor's layouts) is the same in every arm: the second
+# arm starts from the first one's finished monitor batches. evaluate keeps them only where its
+# configuration (the weights, the layouts' seed, episodes, execution) is the same, else reruns.
+if [ ! -e "$fb_out/round_00" ]; then
+  for m in /tmp/feedback_*/round_00/monitor; do
+    [ -d "$m/parts" ] || continue
+    mkdir -p "$fb_out/round_00" && cp -r "$m" "$fb_out/round_00/monitor" || exit 1
+    echo "feedback_job: round 0's monitor batches copied from $m"; break
+  done
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null; }
 trap pack EXIT

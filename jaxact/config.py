@@ -122,6 +122,9 @@ class TrainConfig:
     # data
     norm_mode: str = _f("mean_std", "normalization of state/F-T/actions", choices=normalize.MODES)
     val_fraction: float = _f(0.1, "episodes held out for validation")
+    split_base: int = _f(0, "a split made afresh covers the first N episodes only and the ones "
+                         "after them train (0 = all): the split of the dataset before they were "
+                         "appended (a checkpoint's own split, when it applies, always wins)")
     augment_shift: int = _f(0, "random image shift augmentation, pixels (0 = off)")
     render_size: int = _f(0, "datasets that keep simulator state: draw their camera frames at "
                           "N x N instead of the size the dataset records (0 = the dataset's)")
@@ -144,7 +147,8 @@ class TrainConfig:
         for name in ("hidden", "ff", "heads", "enc_layers", "dec_layers", "cvae_layers"):
             _need(getattr(self, name) >= 1,
                   f"{_flag(name)} {getattr(self, name)}: expected an integer >= 1")
-        for name in ("image_size", "augment_shift", "render_size", "seed", "val_every"):
+        for name in ("image_size", "augment_shift", "render_size", "seed", "val_every",
+                     "split_base"):
             _need(getattr(self, name) >= 0,
                   f"{_flag(name)} {getattr(self, name)}: expected an integer >= 0")
         _need(math.isfinite(self.lr) and self.lr > 0, f"--lr {self.lr}: expected a number > 0")

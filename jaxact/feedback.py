@@ -31,7 +31,10 @@ run began) and runs, each step resumable:
    their provenance and never appends them twice. Older versions stay readable.
 5. **Train.** A new run OUT/round_RR/train on the grown dataset, initialised from policy r-1's
    weights (`--init-from`: a fresh AdamW state). Its split is the old one with the appended
-   episodes on the training side, its statistics are recomputed. Schedule of the continuation: a
+   episodes on the training side, its statistics are recomputed. Where the starting weights'
+   dataset is not this one byte for byte (the same recipe collected on another GPU), the split
+   is made afresh over the episodes this run did not append (`--split-base`), so the new
+   episodes still all train. Schedule of the continuation: a
    linear warm-up over `round_warmup` steps to `round_lr` (default: the run's warm-up and peak),
    then cosine to the run's lr_end over the rest of the round's `steps_per_round` steps.
 6. **Monitor.** `jaxact.evaluate` of policy r on `eval_episodes` ID and OOD layouts of
@@ -560,6 +563,15 @@ def round_episodes(ds, run_id: str, round_: int) -> list[int]:
     return out
 
 
+def episodes_before_run(ds, run_id: str) -> int:
+    """How many of `ds`'s episodes precede the first one feedback run `run_id` appended (all of
+    them when it appended none): the data a split made afresh for its training covers."""
+    for i, e in enumerate(ds.meta["episodes"]):
+        if ((e.get("meta") or {}).get("feedback") or {}).get("run") == run_id:
+            return i
+    return ds.num_episodes
+
+
 # ------------------------------------------------------------------------------ bookkeeping
 
 def _latest_step_dir(run_dir: Path) -> str:
@@ -862,7 +874,8 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
         base, out=str(train_dir), dataset=res["dataset"], steps=steps,
         warmup=res["round_warmup"], decay_steps=res["round_decay_steps"], lr=res["round_lr"],
         lr_end=res["lr_end"], init_from=prev, resume=has_ckpt, feedback_rounds=0,
-        ckpt_every=min(base.ckpt_every, steps), progress=cfg.progress)
+        ckpt_every=min(base.ckpt_every, steps), progress=cfg.progress,
+        split_base=episodes_before_run(ds, run_id))
     log(f"round {r}: training {steps} steps from {prev}'s weights on version {ds.version} "
         f"(warm-up {tcfg.warmup} steps to lr {tcfg.lr:g}, cosine to {tcfg.lr_end:g} over "
         f"{tcfg.decay_steps})" + (" - resuming" if has_ckpt else ""))

@@ -309,7 +309,11 @@ def from_checkpoint(params_model, meta: Mapping[str, Any], exec: str = "ensemble
         input_image_shape=tuple(int(v) for v in data["image_shape"]),
         mode=mode)
     stats = jax.tree_util.tree_map(jnp.asarray, chain.stats_arrays())
-    params = {"model": jax.tree_util.tree_map(jnp.asarray, params_model), "stats": stats,
+    # Through the host: an Orbax restore gives arrays committed to the training run's mesh, a
+    # weights file plain ones, and the sharding is part of every compiled program -- so each
+    # kind would compile its own rollout (minutes on a GPU, per feedback round).
+    model = jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)), params_model)
+    params = {"model": model, "stats": stats,
               "envelope": {k: jnp.asarray(v) for k, v in envelope.arrays().items()},
               "encoding": {k: jnp.asarray(v) for k, v in chain.encoding.flag_arrays().items()}}
     return Policy(core, params, dict(meta), step, source)

@@ -165,6 +165,8 @@ def test_the_round_trains_from_the_checkpoint_on_the_new_version(scenario):
     assert d["split"]["val_episodes"] == b["split"]["val_episodes"]  # old ones keep their side
     assert meta["data"]["stats"] != base["data"]["stats"]  # recomputed over the grown split
     assert any("statistics recomputed" in m for m in scenario["messages"])
+    # Had the checkpoint's split not applied, a fresh one would cover the 2 old episodes only.
+    assert meta["config"]["split_base"] == 2 == min(added)
 
 
 def test_each_round_logs_scores_with_intervals_and_the_spread(scenario):

@@ -442,6 +442,12 @@ def test_a_weights_file_acts_as_its_checkpoint(eps_policy, tiny_checkpoint, trai
         _rollout_targets(from_bf16.with_exec("ensemble"), from_bf16.params, observations),
         _rollout_targets(eps_policy, {**eps_policy.params, "model": rounded["model"]},
                          observations), atol=1e-6)
+    # ... and both are the same compiled program as the checkpoint (the restore's mesh does not
+    # follow the params into the policy).
+    carry = eps_policy.init(observations[0])
+    texts = {jax.jit(p.core.predict).lower(p.params, carry, observations[0]).as_text()
+             for p in (eps_policy, from_f32, from_bf16.with_exec("ensemble"))}
+    assert len(texts) == 1
     meta = evaluate._read_meta(bf16, None)
     assert meta["step"] == eps_policy.step_number and meta["weights_file"]["dtype"] == "bfloat16"
     with pytest.raises(ValueError, match=r"w16.npz: a weights file of step 2, but step=7"):

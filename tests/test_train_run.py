@@ -316,6 +316,14 @@ def test_split_is_stable_under_appends(train_dataset, tmp_path):
     assert va2.tolist() == va.tolist() and tr2.tolist() == tr.tolist() + [8, 9, 10]
     with pytest.raises(ValueError, match="covered 12 episodes but .* has 11"):
         jd.split_episodes(ds, previous={"num_episodes": 12, "train": tr.tolist()})
+    # base=8: a fresh split of the first 8 (the same permutation), the 3 after them train
+    tr3, va3 = jd.split_episodes(ds, 0.3, seed=4, base=8)
+    assert (tr3.tolist(), va3.tolist()) == (tr2.tolist(), va2.tolist())
+    assert jd.split_episodes(ds, 0.3, seed=4, base=11)[1].tolist() == jd.split_episodes(
+        ds, 0.3, seed=4)[1].tolist()
+    for bad in (0, 12):
+        with pytest.raises(ValueError, match=f"base {bad} episodes, but .* has 11"):
+            jd.split_episodes(ds, 0.3, seed=4, base=bad)
 
 
 @pytest.fixture(scope="module")
@@ -433,6 +441,37 @@ def test_init_from_takes_the_weights_only_and_keeps_the_split(grown, tmp_path):
     with pytest.raises(ValueError, match="its model does not match this configuration"):
         run(dataclasses.replace(cfg, out=str(tmp_path / "wide"), hidden=64, init_from=cfg.out))
     assert not (tmp_path / "wide").exists()
+
+
+def test_init_from_a_recollected_copy_splits_its_first_episodes_afresh(grown, tmp_path):
+    """The same recipe collected elsewhere (other bytes) and then grown by 2 episodes: the
+    checkpoint's split cannot apply, and --split-base 8 splits the first 8 afresh (here the
+    checkpoint's validation ids: the same seed, fraction and count) while both new ones train;
+    without it the fresh split covers all 10, and a new one may land in validation."""
+    from jaxact.datasets.synthetic import make_episodes
+
+    cfg, meta3 = grown
+    data = tmp_path / "recollected"
+    jd.write_dataset(data, make_episodes(8, length=(20, 30), image_shape=(32, 32), seed=11),
+                     GHOST)
+    jd.append_episodes(data, make_episodes(2, length=(20, 30), image_shape=(32, 32), seed=7))
+    messages = []
+    out = tmp_path / "init"
+    result = run(dataclasses.replace(cfg, dataset=str(data), out=str(out), steps=1,
+                                     init_from=cfg.out, split_base=8), log=messages.append)
+    assert result.status == "done"
+    text = "\n".join(messages)
+    assert "its split does not apply" in text and "over its first 8 episodes" in text, text
+    assert "the checkpoint's validation episodes by id" in text, text
+    _, meta1 = checkpoint.load(out)
+    d, old = meta1["data"]["dataset"], meta3["data"]["dataset"]
+    assert d["episodes"] == sorted(old["episodes"] + [8, 9])
+    assert d["split"]["val_episodes"] == old["split"]["val_episodes"]
+    assert d["split"]["base_episodes"] == 8
+    with pytest.raises(ValueError, match=r"--split-base 11: .* has only 10 episodes"):
+        run(dataclasses.replace(cfg, dataset=str(data), out=str(tmp_path / "x"), steps=1,
+                                split_base=11))
+    assert not (tmp_path / "x").exists()
 
 
 def test_init_from_a_bfloat16_weights_file(grown, tmp_path):

@@ -14,11 +14,16 @@ SPLIT_RULE = ("stable-under-appends/1: a seeded permutation (seed, val_fraction)
               "present when the split was first made; episodes appended since go to training")
 
 
-def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previous=None):
+def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previous=None,
+                   base: int | None = None):
     """Episode-wise split: (train_ids, val_ids), sorted int arrays; no episode is in both.
 
     At least one episode goes to validation when val_fraction > 0 and there are two or more
-    episodes, and at least one always stays in training.
+    episodes (of the first `base`), and at least one always stays in training.
+
+    `base` = N makes a fresh split over the first N episodes only and puts the ones after them
+    in training: the split a run made on the dataset before those were appended (the same
+    permutation, so the same validation ids), for a dataset that was never split before it grew.
 
     Stable under appends (`SPLIT_RULE`): `previous` = {"num_episodes": N, "train": ids} is the
     split made on an earlier version of this dataset (its first N episodes); those episodes
@@ -26,6 +31,13 @@ def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previo
     dataset never turns trained-on data into validation data, nor new data into validation.
     """
     n = ds.num_episodes
+    if previous is None and base is not None:
+        if not 1 <= int(base) <= n:
+            raise ValueError(f"split_episodes: base {base} episodes, but {ds.root} has {n} "
+                             f"(expected 1 <= base <= {n})")
+        if int(base) < n:
+            train, val = split_episodes(_FirstEpisodes(ds, int(base)), val_fraction, seed)
+            return np.concatenate([train, np.arange(int(base), n)]).astype(np.int64), val
     if previous is not None:
         base = int(previous["num_episodes"])
         train = np.asarray(previous["train"], np.int64).reshape(-1)
@@ -49,6 +61,13 @@ def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previo
     n_val = min(n_val, n - 1)
     perm = np.random.default_rng(seed).permutation(n)
     return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
+
+
+class _FirstEpisodes:
+    """What `split_episodes` reads of a dataset (its size and name), cut to its first n."""
+
+    def __init__(self, ds, n: int):
+        self.num_episodes, self.root = n, ds.root
 
 
 class FrameSampler:

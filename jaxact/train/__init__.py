@@ -306,7 +306,10 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
     dataset; --resume keeps the checkpoint's split, and episodes appended since it was written
     join the training side (the statistics are then recomputed over the grown training split);
     --init-from inherits the split of the checkpoint it starts from when the dataset is that
-    checkpoint's (or an append to it), and splits afresh otherwise.
+    checkpoint's (or an append to it), and splits afresh otherwise. A split made afresh covers
+    the first `split_base` episodes (all when 0), the ones after them train: feedback sets it to
+    the episodes its rounds did not append, so a round-1 continuation on a re-collected copy of
+    the data (the same recipe, other bytes: another GPU) still trains on every new episode.
     """
     import jaxact.datasets as jd
     from jaxact.datasets.pipeline import SPLIT_RULE
@@ -315,9 +318,13 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
     if not path.exists():
         raise ValueError(f"--dataset {path}: no such directory")
     ds = jd.open_dataset(path)
+    if cfg.split_base > ds.num_episodes:
+        raise ValueError(f"--split-base {cfg.split_base}: {path} (version {ds.version}) has "
+                         f"only {ds.num_episodes} episodes")
+    base = cfg.split_base or ds.num_episodes
     stats = None
     split = {"rule": SPLIT_RULE, "seed": cfg.seed, "val_fraction": cfg.val_fraction,
-             "base_episodes": ds.num_episodes}
+             "base_episodes": base}
     origin = None
     if resume_meta is not None:
         rec = resume_meta["data"]["dataset"]
@@ -345,8 +352,13 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
         try:
             appended, note = continuation(rec, ds, "--init-from")
         except ValueError as e:
-            train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
-            log(f"{e}: its split does not apply; {path} is split afresh")
+            train_ids, val = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed, base=base)
+            same = np.array_equal(val, (rec.get("split") or {}).get("val_episodes", []))
+            log(f"{e}: its split does not apply; {path} is split afresh"
+                + (f" over its first {base} episodes (--split-base; the {ds.num_episodes - base}"
+                   f" after them train)" if base < ds.num_episodes else "")
+                + (": the checkpoint's validation episodes by id (the same seed, fraction and "
+                   "count)" if same else ""))
         else:
             train_ids, _ = jd.split_episodes(ds, previous={"num_episodes": rec["total_episodes"],
                                                            "train": rec["episodes"]})
@@ -355,7 +367,7 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
                       f"episodes appended (version {rec['version']} -> {ds.version}): its split "
                       f"is kept, the appended episodes train")
     else:
-        train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed)
+        train_ids, _ = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed, base=base)
     all_ids = np.arange(ds.num_episodes)
     val_ids = np.setdiff1d(all_ids, train_ids)
     augment = {"shift": cfg.augment_shift} if cfg.augment_shift else None
