@@ -4,9 +4,11 @@
 #   FB_WEIGHTS=.carry/eps5000r96_s0_w17460.npz FB_CALL_S=570 bash benchmarks/feedback_job.sh \
 #       --strategy expert --rounds 1 --episodes 256 ...     (the flags of python -m jaxact.feedback)
 # The dataset the weights were trained on is collected here once (FB_COLLECT: sims.collect's
-# flags, default the 96x96 pilot's, whose run re-rendered it at 96x96; the same seed and flags
-# give the same bytes, so the weights' split and statistics still apply), then copied per
-# strategy: each arm grows its own copy (data/fb_<strategy>), never the other's. feedback
+# flags, default the 96x96 pilot's, whose run re-rendered it at 96x96; the same recipe, not the
+# same bytes on another GPU: feedback then splits its first 5000 episodes afresh, --split-base,
+# which with the weights' seed gives their validation ids), then copied per strategy: each arm
+# grows its own copy (data/fb_<strategy>), never the other's. Round 0's monitor runs beside the
+# collection (`jaxact.feedback --monitor-only`), and the second arm reuses it. feedback
 # resumes step by step (probe parts, the append, training checkpoints, monitor parts), so a call
 # cut by FB_CALL_S (SIGTERM: training checkpoints) is continued by the same command. Everything
 # but checkpoints and parts is packed into $OUT/feedback.tgz.
@@ -22,14 +24,6 @@ prev=; for a in "$@"; do
 done
 FB_COLLECT=${FB_COLLECT:---episodes 5000 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 2752}
 base=${FB_DATASET:-data/study5000}
-if [ ! -f "$base/CURRENT" ]; then
-  t0=$(date +%s); rm -rf "$base"
-  python3 -m sims.collect $FB_COLLECT --no-progress --out "$base" > "$OUT/collect.log" 2>&1
-  [ -f "$base/CURRENT" ] || { tail -n 5 "$OUT/collect.log"; echo "feedback_job: collect failed"; exit 1; }
-  echo "feedback_job: collected $base in $(( $(date +%s) - t0 )) s"
-fi
-ds=data/fb_$strategy
-[ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
 fb_out=${FB_OUT:-/tmp/feedback_$strategy}
 # Round 0 (the starting weights on the monitor's layouts) is the same in every arm: the second
 # arm starts from the first one's finished monitor batches. evaluate keeps them only where its
@@ -41,6 +35,26 @@ if [ ! -e "$fb_out/round_00" ]; then
     echo "feedback_job: round 0's monitor batches copied from $m"; break
   done
 fi
+if [ ! -f "$base/CURRENT" ]; then
+  t0=$(date +%s); rm -rf "$base"
+  # The first arm's round-0 monitor (its rollout's compile, then 2 x 512 episodes) needs only
+  # the weights: it runs beside the collection, both allocating GPU memory on demand.
+  mon_pid=""
+  if [ ! -e "$fb_out/round_00" ]; then
+    export XLA_PYTHON_CLIENT_PREALLOCATE=false
+    python3 -m jaxact.feedback --run "$FB_WEIGHTS" --out "$fb_out" --no-progress "$@" \
+      --monitor-only > "$OUT/monitor0.log" 2>&1 &
+    mon_pid=$!
+  fi
+  python3 -m sims.collect $FB_COLLECT --no-progress --out "$base" > "$OUT/collect.log" 2>&1
+  [ -f "$base/CURRENT" ] || { tail -n 5 "$OUT/collect.log"; echo "feedback_job: collect failed"; exit 1; }
+  echo "feedback_job: collected $base in $(( $(date +%s) - t0 )) s"
+  if [ -n "$mon_pid" ]; then
+    wait "$mon_pid"; echo "feedback_job: round 0's monitor beside it: rc $? at $(( $(date +%s) - t0 )) s"
+  fi
+fi
+ds=data/fb_$strategy
+[ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 pack() { tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null; }
 trap pack EXIT

@@ -4,6 +4,7 @@
     python -m jaxact.feedback --run runs/x --rounds 3 --episodes 64 --probe-episodes 1024 \\
         --steps-per-round 5000 --eval-episodes 500 --batch 1024 --eval-steps 0
     python -m jaxact.feedback --run runs/x --rounds 3 --strategy uniform   # the control arm
+    python -m jaxact.feedback --run w.npz --out F --monitor-only   # round 0's monitor alone
 
 Round r (1..K) starts from policy r-1 (round 0: the run's newest checkpoint when the feedback
 run began) and runs, each step resumable:
@@ -125,6 +126,9 @@ class FeedbackConfig:
                       "python -m sims.collect made")
     out: str = _f("", "feedback directory (default: <run>/feedback)")
     progress: bool = _f(True, "progress bars")
+    monitor_only: bool = _f(False, "only round 0's monitor (no dataset needed), into OUT/round_00: "
+                            "e.g. beside the dataset's collection on a GPU; the run then finds "
+                            "its finished batches")
 
     def __post_init__(self):
         from jaxact.execution import ExecMode
@@ -155,7 +159,7 @@ class FeedbackConfig:
 
 
 # Fields that may change when a feedback run is continued; the rest must match config.json.
-CONTINUABLE = {"rounds", "progress"}
+CONTINUABLE = {"rounds", "progress", "monitor_only"}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> FeedbackConfig:
@@ -729,6 +733,15 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     import sims
 
     out = Path(cfg.out).absolute() if cfg.out else default_out(cfg.run)
+    if cfg.monitor_only:
+        if not Path(cfg.run).exists():
+            raise ValueError(f"--run {cfg.run}: no such run directory or weights file")
+        base = base_checkpoint(Path(cfg.run))
+        log(f"jaxact.feedback: round 0's monitor only: {base} on {cfg.eval_episodes} ID + "
+            f"{cfg.eval_episodes} OOD episodes (env B, seed {cfg.monitor_seed}) -> "
+            f"{out / 'round_00' / 'monitor'}")
+        _monitor(base, out / "round_00" / "monitor", cfg, log)
+        return FeedbackResult(out, 0, [], 0)
     res = _resolve(cfg, out)
     ds = jd.open_dataset(res["dataset"])
     _check_sim_dataset(ds)

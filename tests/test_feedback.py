@@ -239,6 +239,28 @@ def test_a_weights_file_is_a_run_to_start_from(scenario, tmp_path):
     assert not (tmp_path / "w_feedback").exists() and not (tmp_path / "bad_feedback").exists()
 
 
+def test_monitor_only_runs_round_0_without_the_dataset_and_the_run_reuses_it(scenario,
+                                                                             tmp_path):
+    """--monitor-only (beside a GPU's collection): round 0's monitor from the weights alone, no
+    dataset and no config.json; the run on the same flags then rolls no episode of round 0, and
+    its record is the scenario's round 0 (the same checkpoint and layouts)."""
+    import dataclasses
+
+    out = tmp_path / "fb"
+    cfg = feedback.FeedbackConfig(run=str(scenario["run"]), out=str(out),
+                                  dataset=str(tmp_path / "not_yet_collected"), **FLAGS)
+    feedback.run(dataclasses.replace(cfg, monitor_only=True), log=lambda *a, **k: None)
+    assert (out / "round_00" / "monitor" / "eval.json").exists()
+    assert not (out / "config.json").exists() and not (out / "round_00" / "round.json").exists()
+    messages = []
+    feedback.run(dataclasses.replace(cfg, rounds=0, dataset=str(scenario["data"])),
+                 log=lambda m="", *a, **k: messages.append(str(m)))
+    assert not any("compiling the rollout" in m for m in messages), messages
+    got = json.loads((out / "round_00" / "round.json").read_text())
+    want = json.loads((scenario["out"] / "round_00" / "round.json").read_text())
+    assert {k: got[k] for k in ("id", "ood", "total")} == {k: want[k] for k in ("id", "ood", "total")}
+
+
 def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
     scores = np.array([4, 0, 2, 3, 4, 4])
     cells = np.array(["a", "b", "c", "d", "a", "b"])
