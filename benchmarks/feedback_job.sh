@@ -55,12 +55,25 @@ if [ ! -f "$base/CURRENT" ]; then
 fi
 ds=data/fb_$strategy
 [ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-pack() { tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null; }
+# (into feedback.log: at most 8 files come back, and the weights' parts are 3 of them)
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT/feedback.log"
+# FB_WEIGHTS_BACK=1: each round writes its weights before its monitor (--weights-out), and the
+# newest come back as 15 MB parts (a returned file is at most 16 MiB, 64 MiB in all), even when
+# the call is cut during the monitor: `cat round_RR_weights.npz.part* > w.npz` here.
+weights_flag=(); [ -n "${FB_WEIGHTS_BACK:-}" ] && weights_flag=(--weights-out)
+pack() {
+  tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' --exclude='weights.npz' \
+    -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null
+  w=$(ls "$fb_out"/round_*/weights.npz 2>/dev/null | tail -n 1)
+  if [ -n "$w" ]; then
+    r=$(basename "$(dirname "$w")")
+    split -b 15M -d "$w" "$OUT/${r}_weights.npz.part" && sha256sum "$w" | tee -a "$OUT/feedback.log"
+  fi
+}
 trap pack EXIT
 left=$(( ${FB_CALL_S:-570} - ($(date +%s) - JOB_T0) ))
 [ "$left" -gt 60 ] || { echo "feedback_job: only ${left} s of FB_CALL_S left"; exit 1; }
 echo "feedback_job: jaxact.feedback on $ds for at most $left s"
 timeout -s TERM -k 20 "$left" python3 -m jaxact.feedback --run "$FB_WEIGHTS" --dataset "$ds" \
-  --out "$fb_out" --no-progress "$@" 2>&1 | tee -a "$OUT/feedback.log" | grep -v "^W[0-9]"
+  --out "$fb_out" --no-progress ${weights_flag[@]+"${weights_flag[@]}"} "$@" 2>&1 | tee -a "$OUT/feedback.log" | grep -v "^W[0-9]"
 echo "feedback_job: rc ${PIPESTATUS[0]} after $(( $(date +%s) - JOB_T0 )) s"

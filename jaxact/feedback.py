@@ -126,6 +126,9 @@ class FeedbackConfig:
                       "python -m sims.collect made")
     out: str = _f("", "feedback directory (default: <run>/feedback)")
     progress: bool = _f(True, "progress bars")
+    weights_out: bool = _f(False, "after each round's training, before its monitor, also write "
+                           "its weights (bfloat16, no optimizer state) to OUT/round_RR/"
+                           "weights.npz: what a GPU job cut afterwards can still bring back")
     monitor_only: bool = _f(False, "only round 0's monitor (no dataset needed), into OUT/round_00: "
                             "e.g. beside the dataset's collection on a GPU; the run then finds "
                             "its finished batches")
@@ -159,7 +162,7 @@ class FeedbackConfig:
 
 
 # Fields that may change when a feedback run is continued; the rest must match config.json.
-CONTINUABLE = {"rounds", "progress", "monitor_only"}
+CONTINUABLE = {"rounds", "progress", "monitor_only", "weights_out"}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> FeedbackConfig:
@@ -897,6 +900,12 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
         log(f"round {r}: training stopped ({result.status}); rerun to continue")
         return {}, result.exit_code or 1
     policy = str(train_dir.absolute() / "checkpoints" / str(result.end_step))
+    weights = rdir / "weights.npz"
+    if cfg.weights_out and not weights.exists():
+        from jaxact import checkpoint
+
+        got = checkpoint.save_weights(train_dir, weights, result.end_step)
+        log(f"round {r}: wrote {weights} (step {got['step']}, {got['bytes'] / 1e6:.1f} MB)")
     log(f"round {r}: monitoring {policy}")
     rec = {"round": r, "strategy": cfg.strategy, "policy": policy, "init_from": prev,
            "dataset_version_before": version_before, "dataset_version": ds.version,

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 COLLECT = dict(episodes=2, environments=("A", "B"), seed=5, batch=4, image_size=32,
                progress=False)
 FLAGS = dict(rounds=1, episodes=2, probe_episodes=4, eval_episodes=4, batch=4, expert_batch=4,
-             exec="chunk:4", eval_steps=12, progress=False)
+             exec="chunk:4", eval_steps=12, progress=False, weights_out=True)
 
 
 
@@ -167,6 +167,13 @@ def test_the_round_trains_from_the_checkpoint_on_the_new_version(scenario):
     assert any("statistics recomputed" in m for m in scenario["messages"])
     # Had the checkpoint's split not applied, a fresh one would cover the 2 old episodes only.
     assert meta["config"]["split_base"] == 2 == min(added)
+    # --weights-out: the round's last step as a weights file, written before the monitor ran
+    w = feedback.read_meta(str(scenario["out"] / "round_01" / "weights.npz"))
+    assert w["step"] == meta["step"] and w["weights_file"]["dtype"] == "bfloat16"
+    assert w["data"]["dataset"]["episodes"] == d["episodes"]
+    said = scenario["messages"]
+    wrote = next(i for i, m in enumerate(said) if m.startswith("round 1: wrote"))
+    assert wrote < next(i for i, m in enumerate(said) if m.startswith("round 1: monitoring"))
 
 
 def test_each_round_logs_scores_with_intervals_and_the_spread(scenario):
