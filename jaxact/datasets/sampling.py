@@ -31,13 +31,6 @@ def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previo
     dataset never turns trained-on data into validation data, nor new data into validation.
     """
     n = ds.num_episodes
-    if previous is None and base is not None:
-        if not 1 <= int(base) <= n:
-            raise ValueError(f"split_episodes: base {base} episodes, but {ds.root} has {n} "
-                             f"(expected 1 <= base <= {n})")
-        if int(base) < n:
-            train, val = split_episodes(_FirstEpisodes(ds, int(base)), val_fraction, seed)
-            return np.concatenate([train, np.arange(int(base), n)]).astype(np.int64), val
     if previous is not None:
         base = int(previous["num_episodes"])
         train = np.asarray(previous["train"], np.int64).reshape(-1)
@@ -55,19 +48,17 @@ def split_episodes(ds: Dataset, val_fraction: float = 0.1, seed: int = 0, previo
         raise ValueError(f"split_episodes: val_fraction must be in [0, 1), got {val_fraction}")
     if n == 0:
         raise ValueError(f"split_episodes: {ds.root} is an empty dataset (no episodes to split)")
-    n_val = int(round(n * val_fraction))
-    if val_fraction > 0 and n >= 2:
+    m = n if base is None else int(base)
+    if not 1 <= m <= n:
+        raise ValueError(f"split_episodes: base {base} episodes, but {ds.root} has {n} "
+                         f"(expected 1 <= base <= {n})")
+    n_val = int(round(m * val_fraction))
+    if val_fraction > 0 and m >= 2:
         n_val = max(n_val, 1)
-    n_val = min(n_val, n - 1)
-    perm = np.random.default_rng(seed).permutation(n)
-    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
-
-
-class _FirstEpisodes:
-    """What `split_episodes` reads of a dataset (its size and name), cut to its first n."""
-
-    def __init__(self, ds, n: int):
-        self.num_episodes, self.root = n, ds.root
+    n_val = min(n_val, m - 1)
+    perm = np.random.default_rng(seed).permutation(m)
+    train = np.concatenate([np.sort(perm[n_val:]), np.arange(m, n)])
+    return train.astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)
 
 
 class FrameSampler:
