@@ -52,6 +52,7 @@ if [ ! -f "$base/CURRENT" ]; then
   if [ -n "$mon_pid" ]; then
     wait "$mon_pid"; echo "feedback_job: round 0's monitor beside it: rc $? at $(( $(date +%s) - t0 )) s"
   fi
+  unset XLA_PYTHON_CLIENT_PREALLOCATE  # the rounds run alone, as before
 fi
 ds=data/fb_$strategy
 [ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
