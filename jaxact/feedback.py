@@ -562,21 +562,22 @@ def provenance_records(run_id: str, round_: int, strategy: str, seed: int, targe
 
 def round_episodes(ds, run_id: str, round_: int) -> list[int]:
     """Episodes of `ds` that feedback run `run_id` added in `round_` (by their provenance)."""
-    out = []
-    for i, e in enumerate(ds.meta["episodes"]):
-        fb = (e.get("meta") or {}).get("feedback") or {}
-        if fb.get("run") == run_id and fb.get("round") == round_:
-            out.append(i)
-    return out
+    return [i for i, e in enumerate(ds.meta["episodes"])
+            if _provenance(e).get("run") == run_id and _provenance(e).get("round") == round_]
 
 
 def episodes_before_run(ds, run_id: str) -> int:
     """How many of `ds`'s episodes precede the first one feedback run `run_id` appended (all of
     them when it appended none): the data a split made afresh for its training covers."""
     for i, e in enumerate(ds.meta["episodes"]):
-        if ((e.get("meta") or {}).get("feedback") or {}).get("run") == run_id:
+        if _provenance(e).get("run") == run_id:
             return i
     return ds.num_episodes
+
+
+def _provenance(episode_record: dict) -> dict:
+    """The `feedback` provenance in a dataset episode record's meta ({} for other episodes)."""
+    return (episode_record.get("meta") or {}).get("feedback") or {}
 
 
 # ------------------------------------------------------------------------------ bookkeeping
@@ -605,11 +606,16 @@ def default_out(run: str) -> Path:
     return (run.with_name(run.stem + "_feedback") if run.is_file() else run / "feedback").absolute()
 
 
-def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
-    """The config with every default filled from the run (what config.json records)."""
+def _existing_run(cfg: FeedbackConfig) -> Path:
     run_dir = Path(cfg.run)
     if not run_dir.exists():
         raise ValueError(f"--run {run_dir}: no such run directory or weights file")
+    return run_dir
+
+
+def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
+    """The config with every default filled from the run (what config.json records)."""
+    run_dir = _existing_run(cfg)
     saved = out / "config.json"
     if saved.exists():  # a continued feedback run keeps what it resolved at its start
         old = json.loads(saved.read_text())
@@ -737,9 +743,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
 
     out = Path(cfg.out).absolute() if cfg.out else default_out(cfg.run)
     if cfg.monitor_only:
-        if not Path(cfg.run).exists():
-            raise ValueError(f"--run {cfg.run}: no such run directory or weights file")
-        base = base_checkpoint(Path(cfg.run))
+        base = base_checkpoint(_existing_run(cfg))
         log(f"jaxact.feedback: round 0's monitor only: {base} on {cfg.eval_episodes} ID + "
             f"{cfg.eval_episodes} OOD episodes (env B, seed {cfg.monitor_seed}) -> "
             f"{out / 'round_00' / 'monitor'}")
