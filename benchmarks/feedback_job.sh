@@ -75,6 +75,9 @@ trap pack EXIT
 left=$(( ${FB_CALL_S:-570} - ($(date +%s) - JOB_T0) ))
 [ "$left" -gt 60 ] || { echo "feedback_job: only ${left} s of FB_CALL_S left"; exit 1; }
 echo "feedback_job: jaxact.feedback on $ds for at most $left s"
-timeout -s TERM -k 20 "$left" python3 -m jaxact.feedback --run "$FB_WEIGHTS" --dataset "$ds" \
+# --foreground: the SIGTERM goes to python alone. Sent to the process group (timeout's
+# default) it also stops XLA's ptxas subprocesses, and a compilation running then fails
+# ("No candidates could be compiled", 2026-12-25) instead of finishing into the cache.
+timeout --foreground -s TERM -k 20 "$left" python3 -m jaxact.feedback --run "$FB_WEIGHTS" --dataset "$ds" \
   --out "$fb_out" --no-progress ${weights_flag[@]+"${weights_flag[@]}"} "$@" 2>&1 | tee -a "$OUT/feedback.log" | grep -v "^W[0-9]"
 echo "feedback_job: rc ${PIPESTATUS[0]} after $(( $(date +%s) - JOB_T0 )) s"

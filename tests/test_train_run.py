@@ -211,6 +211,53 @@ def test_sigterm_saves_then_resume_is_exact(uninterrupted, base_cfg, tmp_path):
         assert got[step] == one[step], step
 
 
+def _step_that_fails_on_call(n, sigterm, monkeypatch):
+    """The train step, failing on its n-th call as XLA's GPU compiler does when a SIGTERM to
+    the process group has stopped its ptxas subprocesses (seen on an H200, 2026-12-25)."""
+    import jaxact.train as train_module
+
+    real = train_module.make_train_step
+    calls = []
+
+    def make(*key):
+        step_fn, rest = real(*key)
+
+        def step(*args):
+            calls.append(1)
+            if len(calls) == n:
+                if sigterm:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                raise jax.errors.JaxRuntimeError("INTERNAL: No candidates could be compiled.")
+            return step_fn(*args)
+        return step, rest
+    monkeypatch.setattr(train_module, "make_train_step", make)
+
+
+def test_a_step_failing_after_sigterm_is_a_stop_that_resume_continues(
+        uninterrupted, base_cfg, tmp_path, monkeypatch):
+    run_dir = tmp_path / "term_in_step"
+    cfg = dataclasses.replace(base_cfg, out=str(run_dir), steps=8, ckpt_every=3)
+    _step_that_fails_on_call(5, True, monkeypatch)
+    messages = []
+    result = run(cfg, log=messages.append)
+    assert result.status == "sigterm" and result.exit_code == 143
+    assert result.last_checkpoint == result.end_step == 3  # step 5 failed; step 3 was saved
+    text = "\n".join(messages)
+    assert "SIGTERM, and then the step failed" in text and "No candidates" in text, text
+    monkeypatch.undo()
+    resumed = run(dataclasses.replace(cfg, resume=True))
+    assert (resumed.start_step, resumed.end_step, resumed.status) == (3, 8, "done")
+    got, one = _losses(run_dir), _losses(uninterrupted[0])
+    for step in range(1, 9):
+        assert got[step] == one[step], step
+
+
+def test_a_step_failing_without_sigterm_raises(base_cfg, tmp_path, monkeypatch):
+    _step_that_fails_on_call(1, False, monkeypatch)
+    with pytest.raises(jax.errors.JaxRuntimeError, match="No candidates"):
+        run(dataclasses.replace(base_cfg, out=str(tmp_path / "fails")))
+
+
 def test_nonfinite_loss_stops_and_keeps_the_last_good_checkpoint(base_cfg, tmp_path):
     # lr 1e30 after a zero-lr first step: the second update blows the weights up to ~1e30 and
     # the next forward pass overflows.

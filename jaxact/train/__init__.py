@@ -650,7 +650,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     if start < cfg.steps:
         log(f"jaxact.train: compiling the train step and running step {start + 1} ...")
     compile_t0 = time.perf_counter()
-    status, exit_code = "done", 0
+    status, exit_code, step_failed = "done", 0, False
     window_t, window_n = time.perf_counter(), 0
     nonfinite_at = None
     # A step's metrics are read one step late: reading them waits for the step to finish, and
@@ -717,6 +717,19 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                 log(f"\njaxact.train: SIGTERM — saved {ckpt.step_dir(done)}; continue with "
                     f"--resume --out {out}")
                 break
+    except Exception as err:
+        if not stop["sigterm"]:
+            raise
+        # GNU timeout (and a job system stopping a process group) sends SIGTERM to the whole
+        # group: XLA's compiler subprocesses (ptxas) get it too, and the compilation then
+        # fails ("No candidates could be compiled"). That is the stop, not a defect.
+        status, exit_code, step_failed = "sigterm", EXIT_SIGTERM, True
+        first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
+        log(f"\njaxact.train: SIGTERM, and then the step failed ({type(err).__name__}: "
+            f"{first_line[:200]}); a SIGTERM sent to the process group also stops XLA's "
+            f"compiler subprocesses. Nothing was saved after "
+            f"{f'step {last_ckpt}' if last_ckpt else 'the start'}; continue with --resume "
+            f"--out {out}")
     finally:
         if bar is not None:
             bar.close()
@@ -725,7 +738,12 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         if old_handler is not None:
             signal.signal(signal.SIGTERM, old_handler)
     # (after a non-finite step the next one may have run: the run ends at the bad step)
-    end = nonfinite_at + 1 if nonfinite_at is not None else int(jax.device_get(state["step"]))
+    if nonfinite_at is not None:
+        end = nonfinite_at + 1
+    elif step_failed:  # the failed step's state (donated, perhaps half-run) is not valid
+        end = last_ckpt or start
+    else:
+        end = int(jax.device_get(state["step"]))
     if status == "done":
         log(f"jaxact.train: trained steps {start}..{end} -> {out}\n"
             f"  checkpoints: {ckpt.directory} (latest step {last_ckpt})\n"
