@@ -8,7 +8,8 @@
 # same bytes on another GPU: feedback then splits its first 5000 episodes afresh, --split-base,
 # which with the weights' seed gives their validation ids), then copied per strategy: each arm
 # grows its own copy (data/fb_<strategy>), never the other's. Round 0's monitor runs beside the
-# collection (`jaxact.feedback --monitor-only`), and the second arm reuses it. feedback
+# collection (`jaxact.feedback --monitor-only`), and the second arm reuses it (on a fresh
+# machine from the first arm's feedback.tgz: FB_ROUND0=<it>, carried). feedback
 # resumes step by step (probe parts, the append, training checkpoints, monitor parts), so a call
 # cut by FB_CALL_S (SIGTERM: training checkpoints) is continued by the same command. Everything
 # but checkpoints and parts is packed into $OUT/feedback.tgz.
@@ -34,6 +35,17 @@ if [ ! -e "$fb_out/round_00" ]; then
     mkdir -p "$fb_out/round_00" && cp -r "$m" "$fb_out/round_00/monitor" || exit 1
     echo "feedback_job: round 0's monitor batches copied from $m"; break
   done
+fi
+# On a fresh machine, FB_ROUND0=<an earlier arm's feedback.tgz> (carried) gives round 0 itself:
+# its round.json is the record feedback resumes from, if it names the same starting weights.
+if [ ! -e "$fb_out/round_00" ] && [ -n "${FB_ROUND0:-}" ]; then
+  tmp0=$(mktemp -d) && tar -xzf "$FB_ROUND0" -C "$tmp0" --wildcards '*/round_00/*' || exit 1
+  rec=$(ls "$tmp0"/*/round_00/round.json 2>/dev/null | head -n 1)
+  python3 -c 'import json, os, sys; p = json.load(open(sys.argv[1]))["policy"]
+sys.exit(os.path.realpath(p) != os.path.realpath(sys.argv[2]))' "${rec:-/nonexistent}" "$FB_WEIGHTS" \
+    || { echo "feedback_job: $FB_ROUND0 holds no round 0 of $FB_WEIGHTS"; exit 1; }
+  mkdir -p "$fb_out" && mv "$(dirname "$rec")" "$fb_out/round_00" && rm -rf "$tmp0" || exit 1
+  echo "feedback_job: round 0 taken from $FB_ROUND0"
 fi
 if [ ! -f "$base/CURRENT" ]; then
   t0=$(date +%s); rm -rf "$base"
