@@ -17,6 +17,7 @@ set -u
 JOB_T0=$(date +%s)
 OUT=${OUT:-/tmp/feedback_out}; mkdir -p "$OUT"
 . benchmarks/device_setup.sh || exit 1
+cache_mark=$(mktemp)  # (for the programs compiled afresh: see pack)
 : "${FB_WEIGHTS:?FB_WEIGHTS=<weights .npz> (python -m jaxact.checkpoint weights)}"
 strategy=expert
 prev=; for a in "$@"; do
@@ -74,7 +75,13 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 # newest come back as 15 MB parts (a returned file is at most 16 MiB, 64 MiB in all), even when
 # the call is cut during the monitor: `cat round_RR_weights.npz.part* > w.npz` here.
 weights_flag=(); [ -n "${FB_WEIGHTS_BACK:-}" ] && weights_flag=(--weights-out)
+# Which programs this call compiled afresh (new entries of the persistent cache): on the H200
+# a round's monitor after training took 169 s to its first batch in a new process, where the
+# probe's program took 93 s; on CPU every process reuses one entry. The log tells which.
 pack() {
+  find "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}" -newer "$cache_mark" -name 'jit_*' \
+    -printf 'feedback_job: compiled afresh this call: %f (%s bytes)\n' 2>/dev/null \
+    | sed 's/-[0-9a-f]\{64\}-cache/ /' | tee -a "$OUT/feedback.log"
   tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' --exclude='weights.npz' \
     -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null
   w=$(ls "$fb_out"/round_*/weights.npz 2>/dev/null | tail -n 1)
