@@ -429,7 +429,10 @@ def model_image_shape(cfg: TrainConfig, pipe) -> tuple[int, int]:
     return (cfg.image_size, cfg.image_size) if cfg.image_size else tuple(pipe.image_shape)
 
 
-def init_state(cfg: TrainConfig, act_cfg: ACTConfig, image_shape, log=print):
+def init_state(cfg: TrainConfig, act_cfg: ACTConfig, image_shape, log=print, params=None):
+    """The step-0 train state: `params` (e.g. --init-from's weights), else a fresh init."""
+    if params is not None:
+        return _state_of(cfg, act_cfg, params)
     params = init_params(act_cfg, cfg.seed, image_shape)
     # (a frozen vit_s14 without weights was refused by cfg.check_run_inputs())
     if act_cfg.backbone == "vit_s14" and cfg.vit_weights:
@@ -438,6 +441,10 @@ def init_state(cfg: TrainConfig, act_cfg: ACTConfig, image_shape, log=print):
         params = {**params, "backbone": load_dinov2_safetensors(cfg.vit_weights,
                                                                 params["backbone"])}
         log(f"loaded DINOv2-small weights from {cfg.vit_weights}")
+    return _state_of(cfg, act_cfg, params)
+
+
+def _state_of(cfg: TrainConfig, act_cfg: ACTConfig, params) -> dict:
     _, optimizer = make_train_step(*step_key(cfg, act_cfg))
     opt_state = optimizer(params).init(params)
     return {"step": jnp.zeros((), jnp.int32), "params": params, "opt_state": opt_state}
@@ -572,9 +579,15 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     image_shape = model_image_shape(cfg, pipe)
 
     try:
-        state = init_state(cfg, act_cfg, image_shape, log)
         if init is not None:
-            state = {**state, "params": _init_params_from(init, state["params"])}
+            # The checkpoint replaces every parameter, so the fresh init is needed for its
+            # shapes only: traced, not compiled (a fresh H200's init phase took 129 s, 9 s with
+            # the persistent cache: compilation, this init's among it).
+            shapes = jax.eval_shape(lambda: init_params(act_cfg, cfg.seed, image_shape))
+            state = init_state(cfg, act_cfg, image_shape, log,
+                               params=_init_params_from(init, shapes))
+        else:
+            state = init_state(cfg, act_cfg, image_shape, log)
     except ValueError:
         ckpt.close()
         if created and primary:
@@ -780,8 +793,9 @@ def load_init(path: str) -> dict:
 
 
 def _init_params_from(init: dict, fresh) -> Any:
-    """`fresh` (this config's initial params) with every array replaced by the checkpoint's;
-    a clear error if the two models differ in any parameter's name or shape."""
+    """`fresh` (this config's initial params, or only their shapes) with every array replaced
+    by the checkpoint's; a clear error if the two models differ in any parameter's name or
+    shape."""
     def flat(tree):
         return {"/".join(str(getattr(k, "key", k)) for k in path): leaf
                 for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
