@@ -578,34 +578,45 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
     image_shape = model_image_shape(cfg, pipe)
 
-    try:
-        if init is not None:
-            # The checkpoint replaces every parameter, so the fresh init is needed for its
-            # shapes only: traced, not compiled (a fresh H200's init phase took 129 s, 9 s with
-            # the persistent cache: compilation, this init's among it).
-            shapes = jax.eval_shape(lambda: init_params(act_cfg, cfg.seed, image_shape))
-            state = init_state(cfg, act_cfg, image_shape, log,
-                               params=_init_params_from(init, shapes))
-        else:
-            state = init_state(cfg, act_cfg, image_shape, log)
-    except ValueError:
-        ckpt.close()
-        if created and primary:
-            shutil.rmtree(out, ignore_errors=True)
-        raise
-    state = jax.device_put(state, feed.replicated)
-    setup.lap("init")
+    def fresh_state():
+        try:
+            if init is not None:
+                # The checkpoint replaces every parameter, so the fresh init is needed for its
+                # shapes only: traced, not compiled (a fresh H200's init phase took 129 s, 9 s
+                # with the persistent cache: compilation, this init's among it).
+                shapes = jax.eval_shape(lambda: init_params(act_cfg, cfg.seed, image_shape))
+                state = init_state(cfg, act_cfg, image_shape, log,
+                                   params=_init_params_from(init, shapes))
+            else:
+                state = init_state(cfg, act_cfg, image_shape, log)
+        except ValueError:
+            ckpt.close()
+            if created and primary:
+                shutil.rmtree(out, ignore_errors=True)
+            raise
+        return jax.device_put(state, feed.replicated)
+
     start = 0
     if cfg.resume:
+        # The checkpoint's state is restored into the shapes and placement of a fresh one,
+        # traced (as above); a fresh state is made only if no checkpoint is intact.
         target = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), state)
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=feed.replicated),
+            jax.eval_shape(lambda: _state_of(cfg, act_cfg,
+                                             init_params(act_cfg, cfg.seed, image_shape))))
+        setup.lap("init")
         got = ckpt.restore_latest(target, log=log)
+        setup.lap("restore")
         if got is None:
             log(f"--resume: no intact checkpoint in {ckpt.directory}; starting from step 0")
+            state = fresh_state()
+            setup.lap("init")
         else:
             start, state, _ = got
             log(f"resumed from {ckpt.step_dir(start)} (step {start})")
-        setup.lap("restore")
+    else:
+        state = fresh_state()
+        setup.lap("init")
     if init is not None and start == 0:
         log(f"--init-from: weights of {init['path']} (step {init['step']}); fresh optimizer "
             f"state and learning-rate schedule from step 0 (warm-up {cfg.warmup} steps to "
