@@ -68,6 +68,7 @@ import json
 import math
 import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -847,6 +848,7 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
         provenance = provenance_records(run_id, r, cfg.strategy, seed, targets, prev, scores,
                                         cells)
         image_shape = ds.image_shape if ds.stores_images else None
+        made_t0 = time.perf_counter()
         if cfg.strategy == "dagger":
             log(f"round {r}: branching the expert from states {prev} visited at "
                 f"{len(np.unique(targets))} probe layouts ({targets.size} branches)")
@@ -867,11 +869,16 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
             if failed:
                 log(f"round {r}: the expert failed at {len(failed)} of them on every try "
                     f"(dropped)")
+        # (a phase of device time: the log is where a cut call shows where its time went)
+        log(f"round {r}: {len(episodes)} demonstrations made in "
+            f"{time.perf_counter() - made_t0:.1f} s (compilation included)")
         if episodes:
             log(f"round {r}: appending {len(episodes)} episodes to {ds.root} (version "
                 f"{ds.version})")
+            t0 = time.perf_counter()
             ds = jd.append_episodes(res["dataset"], episodes)
-            log(f"round {r}: {ds.root} is at version {ds.version} ({ds.num_episodes} episodes)")
+            log(f"round {r}: {ds.root} is at version {ds.version} ({ds.num_episodes} episodes) "
+                f"in {time.perf_counter() - t0:.1f} s")
     else:
         log(f"round {r}: no probe layout failed: no demonstrations added (the round still "
             f"trains, so every arm gets the same compute)")
