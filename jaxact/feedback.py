@@ -841,9 +841,14 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
     version_before = ds.version
     already = round_episodes(ds, run_id, r)
     failed: list[int] = []
+    # The draws the expert failed on every try leave no episode: written before the append,
+    # so a round resumed after it still reports them.
+    made_record = rdir / "demonstrations.json"
     if already:
         log(f"round {r}: its {len(already)} demonstrations are already in {ds.root} (version "
             f"{ds.version}); not collected or appended again")
+        if made_record.exists():
+            failed = json.loads(made_record.read_text())["failed"]
     elif targets.size:
         provenance = provenance_records(run_id, r, cfg.strategy, seed, targets, prev, scores,
                                         cells)
@@ -870,8 +875,11 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
                 log(f"round {r}: the expert failed at {len(failed)} of them on every try "
                     f"(dropped)")
         # (a phase of device time: the log is where a cut call shows where its time went)
-        log(f"round {r}: {len(episodes)} demonstrations made in "
-            f"{time.perf_counter() - made_t0:.1f} s (compilation included)")
+        made_s = time.perf_counter() - made_t0
+        log(f"round {r}: {len(episodes)} demonstrations made in {made_s:.1f} s (compilation "
+            f"included)")
+        atomic_write_text(made_record, json.dumps({"made": len(episodes), "seconds": made_s,
+                                                   "failed": [int(j) for j in failed]}))
         if episodes:
             log(f"round {r}: appending {len(episodes)} episodes to {ds.root} (version "
                 f"{ds.version})")

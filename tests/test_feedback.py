@@ -94,6 +94,11 @@ def scenario(tmp_path_factory):
     with pytest.raises(Interrupted):
         feedback.run(cfg, log=stop_at_training)
     facts["after_append"] = jd.open_dataset(data).version
+    # The first process's record of its demonstrations; a draw it failed on every try is
+    # written into it here (the tiny expert fails none), which the resumed round must report.
+    made = facts["out"] / "round_01" / "demonstrations.json"
+    facts["made"] = json.loads(made.read_text())
+    made.write_text(json.dumps({**facts["made"], "failed": [0]}))
 
     # (3) the rerun completes the round
     messages = []
@@ -113,6 +118,15 @@ def test_a_round_killed_midway_leaves_the_dataset_at_its_previous_version(scenar
     assert any("already in" in m and "not collected or appended again" in m
                for m in scenario["messages"])
     assert jd.open_dataset(scenario["data"]).version == 2
+
+
+def test_a_resumed_round_reports_the_expert_failures_of_the_process_that_appended(scenario):
+    made, ds = scenario["made"], jd.open_dataset(scenario["data"])
+    assert made["made"] == ds.num_episodes - 2 and made["failed"] == [] and made["seconds"] > 0
+    rec = json.loads((scenario["out"] / "round_01" / "round.json").read_text())
+    (j,) = rec["added"]["expert_failed"]  # targets[0] of the injected record: a failing layout
+    probe = np.load(scenario["out"] / "round_01" / "probe" / "probe_000000-000004.npz")
+    assert probe["score"][j] < 4
 
 
 def test_a_round_adds_demonstrations_only_at_failing_layouts(scenario):
