@@ -45,7 +45,8 @@ run began) and runs, each step resumable:
 Writes into OUT (default RUN/feedback): config.json (the resolved config, atomic),
 metrics.jsonl (one JSON line per round: ID/OOD/probe score and success with intervals, the added
 episodes and their spread), tb/ (TensorBoard scalars, step = round), feedback.png, and per round
-round_RR/{probe, train, monitor, round.json}.
+round_RR/{probe, demonstrations.json (how many were made, in how long, the draws the expert
+failed), train, monitor, round.json}.
 
 `--strategy dagger` replaces step 3: the policy is rolled again on the selected layouts (the
 probe's reset keys, so it revisits the probe's episodes) and its whole simulator state kept at
