@@ -40,11 +40,13 @@ fi
 # On a fresh machine, FB_ROUND0=<an earlier arm's feedback.tgz> (carried) gives round 0 itself:
 # its round.json is the record feedback resumes from, if it names the same starting weights.
 if [ ! -e "$fb_out/round_00" ] && [ -n "${FB_ROUND0:-}" ]; then
-  tmp0=$(mktemp -d) && tar -xzf "$FB_ROUND0" -C "$tmp0" --wildcards '*/round_00/*' || exit 1
+  tmp0=$(mktemp -d) || exit 1
+  tar -xzf "$FB_ROUND0" -C "$tmp0" --wildcards '*/round_00/*' 2>/dev/null
   rec=$(ls "$tmp0"/*/round_00/round.json 2>/dev/null | head -n 1)
-  python3 -c 'import json, os, sys; p = json.load(open(sys.argv[1]))["policy"]
-sys.exit(os.path.realpath(p) != os.path.realpath(sys.argv[2]))' "${rec:-/nonexistent}" "$FB_WEIGHTS" \
-    || { echo "feedback_job: $FB_ROUND0 holds no round 0 of $FB_WEIGHTS"; exit 1; }
+  if [ -z "$rec" ] || ! python3 -c 'import json, os, sys; p = json.load(open(sys.argv[1]))["policy"]
+sys.exit(os.path.realpath(p) != os.path.realpath(sys.argv[2]))' "$rec" "$FB_WEIGHTS"; then
+    rm -rf "$tmp0"; echo "feedback_job: $FB_ROUND0 holds no round 0 of $FB_WEIGHTS"; exit 1
+  fi
   mkdir -p "$fb_out" && mv "$(dirname "$rec")" "$fb_out/round_00" && rm -rf "$tmp0" || exit 1
   echo "feedback_job: round 0 taken from $FB_ROUND0"
 fi
@@ -81,7 +83,7 @@ weights_flag=(); [ -n "${FB_WEIGHTS_BACK:-}" ] && weights_flag=(--weights-out)
 pack() {
   find "${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}" -newer "$cache_mark" -name 'jit_*' \
     -printf 'feedback_job: compiled afresh this call: %f (%s bytes)\n' 2>/dev/null \
-    | sed 's/-[0-9a-f]\{64\}-cache/ /' | tee -a "$OUT/feedback.log"
+    | sed 's/-[0-9a-f]\{64\}-cache//' | tee -a "$OUT/feedback.log"
   tar -czf "$OUT/feedback.tgz" --exclude='checkpoints' --exclude='parts' --exclude='weights.npz' \
     -C "$(dirname "$fb_out")" "$(basename "$fb_out")" 2>/dev/null
   w=$(ls "$fb_out"/round_*/weights.npz 2>/dev/null | tail -n 1)

@@ -124,9 +124,14 @@ def test_a_resumed_round_reports_the_expert_failures_of_the_process_that_appende
     made, ds = scenario["made"], jd.open_dataset(scenario["data"])
     assert made["made"] == ds.num_episodes - 2 and made["failed"] == [] and made["seconds"] > 0
     rec = json.loads((scenario["out"] / "round_01" / "round.json").read_text())
-    (j,) = rec["added"]["expert_failed"]  # targets[0] of the injected record: a failing layout
+    cfg = scenario["cfg"]
     probe = np.load(scenario["out"] / "round_01" / "probe" / "probe_000000-000004.npz")
-    assert probe["score"][j] < 4
+    targets = feedback.select_targets(probe["score"].astype(np.int64),
+                                      feedback.cell_names(feedback.probe_layouts(cfg, 1)),
+                                      cfg.episodes, cfg.cell_cap, feedback.probe_seed(cfg, 1))
+    # the injected draw 0 is reported as its probe layout, a failing one
+    assert rec["added"]["expert_failed"] == [int(targets[0])]
+    assert probe["score"][targets[0]] < 4
 
 
 def test_a_round_adds_demonstrations_only_at_failing_layouts(scenario):

@@ -600,10 +600,14 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     if cfg.resume:
         # The checkpoint's state is restored into the shapes and placement of a fresh one,
         # traced (as above); a fresh state is made only if no checkpoint is intact.
-        target = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=feed.replicated),
-            jax.eval_shape(lambda: _state_of(cfg, act_cfg,
-                                             init_params(act_cfg, cfg.seed, image_shape))))
+        try:
+            target = jax.tree_util.tree_map(
+                lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=feed.replicated),
+                jax.eval_shape(lambda: _state_of(cfg, act_cfg,
+                                                 init_params(act_cfg, cfg.seed, image_shape))))
+        except ValueError:
+            ckpt.close()
+            raise
         setup.lap("init")
         got = ckpt.restore_latest(target, log=log)
         setup.lap("restore")
@@ -741,12 +745,13 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
                 log(f"\njaxact.train: SIGTERM — saved {ckpt.step_dir(done)}; continue with "
                     f"--resume --out {out}")
                 break
-    except Exception as err:
+    except jax.errors.JaxRuntimeError as err:
         if not stop["sigterm"]:
             raise
         # GNU timeout (and a job system stopping a process group) sends SIGTERM to the whole
         # group: XLA's compiler subprocesses (ptxas) get it too, and the compilation then
-        # fails ("No candidates could be compiled"). That is the stop, not a defect.
+        # fails ("No candidates could be compiled"). That is the stop, not a defect; any
+        # other error still raises.
         status, exit_code, step_failed = "sigterm", EXIT_SIGTERM, True
         first_line = (str(err).strip().splitlines() or [type(err).__name__])[0]
         log(f"\njaxact.train: SIGTERM, and then the step failed ({type(err).__name__}: "
