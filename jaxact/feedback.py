@@ -565,7 +565,7 @@ def provenance_records(run_id: str, round_: int, strategy: str, seed: int, targe
 def round_episodes(ds, run_id: str, round_: int) -> list[int]:
     """Episodes of `ds` that feedback run `run_id` added in `round_` (by their provenance)."""
     return [i for i, e in enumerate(ds.meta["episodes"])
-            if _provenance(e).get("run") == run_id and _provenance(e).get("round") == round_]
+            if (fb := _provenance(e)).get("run") == run_id and fb.get("round") == round_]
 
 
 def episodes_before_run(ds, run_id: str) -> int:

@@ -578,48 +578,43 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
     act_cfg = cfg.act_config(len(spec.cameras), spec.state_dim, spec.ft_dim, spec.action_dim)
     image_shape = model_image_shape(cfg, pipe)
 
-    def fresh_state():
+    def set_up(make):
+        """make(), where a refused model configuration (ValueError) leaves nothing behind."""
         try:
-            if init is not None:
-                # The checkpoint replaces every parameter, so the fresh init is needed for its
-                # shapes only: traced, not compiled (a fresh H200's init phase took 129 s, 9 s
-                # with the persistent cache: compilation, this init's among it).
-                shapes = jax.eval_shape(lambda: init_params(act_cfg, cfg.seed, image_shape))
-                state = init_state(cfg, act_cfg, image_shape, log,
-                                   params=_init_params_from(init, shapes))
-            else:
-                state = init_state(cfg, act_cfg, image_shape, log)
+            return make()
         except ValueError:
             ckpt.close()
             if created and primary:
                 shutil.rmtree(out, ignore_errors=True)
             raise
-        return jax.device_put(state, feed.replicated)
 
-    start = 0
+    # A checkpoint's state (--resume) or params (--init-from) replace the fresh ones, which are
+    # then needed for their shapes only: traced, not compiled (a fresh H200's init phase took
+    # 129 s, 9 s with the persistent cache: compilation, this init's among it).
+    def param_shapes():
+        return jax.eval_shape(lambda: init_params(act_cfg, cfg.seed, image_shape))
+
+    def fresh_state():
+        if init is None:
+            return init_state(cfg, act_cfg, image_shape, log)
+        return init_state(cfg, act_cfg, image_shape, log,
+                          params=_init_params_from(init, param_shapes()))
+
+    start, state = 0, None
     if cfg.resume:
-        # The checkpoint's state is restored into the shapes and placement of a fresh one,
-        # traced (as above); a fresh state is made only if no checkpoint is intact.
-        try:
-            target = jax.tree_util.tree_map(
-                lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=feed.replicated),
-                jax.eval_shape(lambda: _state_of(cfg, act_cfg,
-                                                 init_params(act_cfg, cfg.seed, image_shape))))
-        except ValueError:
-            ckpt.close()
-            raise
+        target = set_up(lambda: jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=feed.replicated),
+            jax.eval_shape(lambda p: _state_of(cfg, act_cfg, p), param_shapes())))
         setup.lap("init")
         got = ckpt.restore_latest(target, log=log)
         setup.lap("restore")
-        if got is None:
-            log(f"--resume: no intact checkpoint in {ckpt.directory}; starting from step 0")
-            state = fresh_state()
-            setup.lap("init")
-        else:
+        if got is not None:
             start, state, _ = got
             log(f"resumed from {ckpt.step_dir(start)} (step {start})")
-    else:
-        state = fresh_state()
+        else:
+            log(f"--resume: no intact checkpoint in {ckpt.directory}; starting from step 0")
+    if state is None:
+        state = jax.device_put(set_up(fresh_state), feed.replicated)
         setup.lap("init")
     if init is not None and start == 0:
         log(f"--init-from: weights of {init['path']} (step {init['step']}); fresh optimizer "
