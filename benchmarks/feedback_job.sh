@@ -6,13 +6,13 @@
 # The dataset the weights were trained on is collected here once (FB_COLLECT: sims.collect's
 # flags, default the 96x96 pilot's, whose run re-rendered it at 96x96; the same recipe, not the
 # same bytes on another GPU: feedback then splits its first 5000 episodes afresh, --split-base,
-# which with the weights' seed gives their validation ids), then copied per strategy: each arm
-# grows its own copy (data/fb_<strategy>), never the other's. Round 0's monitor runs beside the
-# collection (`jaxact.feedback --monitor-only`), and the second arm reuses it (on a fresh
-# machine from the first arm's feedback.tgz: FB_ROUND0=<it>, carried). feedback
-# resumes step by step (probe parts, the append, training checkpoints, monitor parts), so a call
-# cut by FB_CALL_S (SIGTERM: training checkpoints) is continued by the same command. Everything
-# but checkpoints and parts is packed into $OUT/feedback.tgz.
+# which with the weights' seed gives their validation ids), then copied per arm: each arm
+# grows its own copy (data/fb_<arm>: FB_ARM, default the strategy), never another's. Round 0's
+# monitor runs beside the collection (`jaxact.feedback --monitor-only`), and the second arm
+# reuses it (on a fresh machine from the first arm's feedback.tgz: FB_ROUND0=<it>, carried).
+# feedback resumes step by step (probe parts, the append, training checkpoints, monitor parts),
+# so a call cut by FB_CALL_S (SIGTERM: training checkpoints) is continued by the same command.
+# Everything but checkpoints and parts is packed into $OUT/feedback.tgz.
 set -u
 JOB_T0=$(date +%s)
 OUT=${OUT:-/tmp/feedback_out}; mkdir -p "$OUT"
@@ -26,7 +26,10 @@ prev=; for a in "$@"; do
 done
 FB_COLLECT=${FB_COLLECT:---episodes 5000 --environments A,B --seed 0 --image-size 0 --render-size 64 --batch 2752}
 base=${FB_DATASET:-data/study5000}
-fb_out=${FB_OUT:-/tmp/feedback_$strategy}
+# FB_ARM names an arm other than its strategy (e.g. FB_ARM=none with --strategy uniform
+# --episodes 0: the rounds' training alone), so that arms on one machine never share files.
+arm=${FB_ARM:-$strategy}
+fb_out=${FB_OUT:-/tmp/feedback_$arm}
 # Round 0 (the starting weights on the monitor's layouts) is the same in every arm: the second
 # arm starts from the first one's finished monitor batches. evaluate keeps them only where its
 # configuration (the weights, the layouts' seed, episodes, execution) is the same, else reruns.
@@ -69,7 +72,7 @@ if [ ! -f "$base/CURRENT" ]; then
   fi
   unset XLA_PYTHON_CLIENT_PREALLOCATE  # the rounds run alone, as before
 fi
-ds=data/fb_$strategy
+ds=data/fb_$arm
 [ -f "$ds/CURRENT" ] || { rm -rf "$ds.tmp" && cp -r "$base" "$ds.tmp" && mv "$ds.tmp" "$ds"; } || exit 1
 # (into feedback.log: at most 8 files come back, and the weights' parts are 3 of them)
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$OUT/feedback.log"

@@ -251,7 +251,7 @@ def _worlds_per_call(batch: int, n: int) -> int:
 _NOT_IN_RESULTS = ("batch", "expert", "hold", "replay", "videos", "video_size", "out", "progress")
 
 
-def _rollout_key(config: dict) -> dict:
+def rollout_key(config: dict) -> dict:
     return {k: v for k, v in config.items() if k not in _NOT_IN_RESULTS}
 
 
@@ -789,7 +789,7 @@ def evaluate(cfg: EvalConfig, log=print) -> dict[str, Any]:
     parts.mkdir(parents=True, exist_ok=True)
     saved = out / "config.json"
     resolved = json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
-    if saved.exists() and _rollout_key(json.loads(saved.read_text())) != _rollout_key(cfg.to_dict()):
+    if saved.exists() and rollout_key(json.loads(saved.read_text())) != rollout_key(cfg.to_dict()):
         # Results in parts/ belong to another configuration: start afresh.
         for f in parts.glob("*.npz"):
             f.unlink()

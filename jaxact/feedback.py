@@ -67,6 +67,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shutil
 import sys
 import time
@@ -647,15 +648,36 @@ def _summary(est: dict) -> dict:
     return {k: est[k] for k in ("value", "lo", "hi", "n")}
 
 
+def _monitor_config(policy_dir: str, out: Path, cfg: FeedbackConfig):
+    from jaxact import evaluate
+
+    return evaluate.EvalConfig(
+        checkpoint=policy_dir, split="all", episodes=cfg.eval_episodes, environment="B",
+        batch=cfg.batch, exec=cfg.exec, steps=cfg.eval_steps, seed=cfg.monitor_seed,
+        out=str(out), expert=False, progress=cfg.progress)
+
+
+def monitor_differs(rdir: Path, policy: str, cfg: FeedbackConfig) -> list[str]:
+    """The evaluate settings in which rdir's saved monitor differs from the one `cfg` asks of
+    `policy` ([]: its results stand). A round 0 can come from elsewhere (--monitor-only, or
+    an earlier arm's record copied in) with other episodes, seed, execution or steps."""
+    from jaxact import evaluate
+
+    saved = rdir / "monitor" / "config.json"
+    if not saved.exists():
+        return ["monitor/config.json missing"]
+    got = evaluate.rollout_key(json.loads(saved.read_text()))
+    want = evaluate.rollout_key(_monitor_config(policy, rdir / "monitor", cfg).to_dict())
+    for key in (got, want):  # the same checkpoint by another path is the same policy
+        key["checkpoint"] = os.path.realpath(key.get("checkpoint") or "")
+    return sorted(k for k in got.keys() | want.keys() if got.get(k) != want.get(k))
+
+
 def _monitor(policy_dir: str, out: Path, cfg: FeedbackConfig, log) -> dict:
     """ID and OOD score/success of a policy on the monitor layouts (jaxact.evaluate)."""
     from jaxact import evaluate
 
-    ecfg = evaluate.EvalConfig(
-        checkpoint=policy_dir, split="all", episodes=cfg.eval_episodes, environment="B",
-        batch=cfg.batch, exec=cfg.exec, steps=cfg.eval_steps, seed=cfg.monitor_seed,
-        out=str(out), expert=False, progress=cfg.progress)
-    doc = evaluate.evaluate(ecfg, log=log)
+    doc = evaluate.evaluate(_monitor_config(policy_dir, out, cfg), log=log)
     summ = next(iter(doc["summaries"].values()))
     return {s: {"score": _summary(summ[s]["score"]), "score_sd": summ[s]["score_sd"],
                 "success": _summary(summ[s]["success"]), "histogram": summ[s]["histogram"]}
@@ -763,7 +785,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     records: list[dict] = []
 
     r0 = out / "round_00"
-    rec0 = _load_record(r0)
+    rec0 = _load_record(r0, cfg, log)
     if rec0 is None:
         log(f"jaxact.feedback: round 0 = {res['base_checkpoint']}: monitoring it "
             f"({cfg.eval_episodes} ID + {cfg.eval_episodes} OOD episodes, env B, seed "
@@ -777,7 +799,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     prev = res["base_checkpoint"]
     for r in range(1, res["rounds"] + 1):
         rdir = out / f"round_{r:02d}"
-        rec = _load_record(rdir)
+        rec = _load_record(rdir, cfg, log)
         if rec is not None:
             records.append(rec)
             prev = rec["policy"]
@@ -797,9 +819,20 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     return FeedbackResult(out, done, records, 0)
 
 
-def _load_record(rdir: Path) -> dict | None:
+def _load_record(rdir: Path, cfg: FeedbackConfig, log) -> dict | None:
+    """A finished round's record; its monitor rerun first where it was made with other
+    settings than `cfg`'s (the round's training and data stand)."""
     f = rdir / "round.json"
-    return json.loads(f.read_text()) if f.exists() else None
+    if not f.exists():
+        return None
+    rec = json.loads(f.read_text())
+    differ = monitor_differs(rdir, rec["policy"], cfg)
+    if differ:
+        log(f"round {rec['round']}: its monitor in {rdir / 'monitor'} was made with other "
+            f"settings ({', '.join(differ)}): monitoring {rec['policy']} again")
+        rec = {**rec, **_monitor(rec["policy"], rdir / "monitor", cfg, log)}
+        atomic_write_text(f, json.dumps(rec, indent=1, sort_keys=True))
+    return rec
 
 
 def _round_line(rec: dict) -> str:
@@ -888,6 +921,9 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
             ds = jd.append_episodes(res["dataset"], episodes)
             log(f"round {r}: {ds.root} is at version {ds.version} ({ds.num_episodes} episodes) "
                 f"in {time.perf_counter() - t0:.1f} s")
+    elif cfg.episodes == 0:
+        log(f"round {r}: --episodes 0: no demonstrations added (the control of the round's "
+            f"training alone, on the data as it is)")
     else:
         log(f"round {r}: no probe layout failed: no demonstrations added (the round still "
             f"trains, so every arm gets the same compute)")

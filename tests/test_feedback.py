@@ -287,6 +287,75 @@ def test_monitor_only_runs_round_0_without_the_dataset_and_the_run_reuses_it(sce
     assert {k: got[k] for k in ("id", "ood", "total")} == {k: want[k] for k in ("id", "ood", "total")}
 
 
+def test_a_round_0_made_with_other_monitor_settings_is_monitored_again(scenario, tmp_path):
+    """A round 0 copied in from elsewhere (an earlier arm's record, as feedback_job.sh's
+    FB_ROUND0 does) stands only where its monitor had this run's settings; with another
+    monitor seed it is rerun on that seed's layouts and its record rewritten."""
+    import dataclasses
+    import shutil
+
+    def copied_round_0(name):
+        shutil.copytree(scenario["out"] / "round_00", tmp_path / name / "round_00")
+        return tmp_path / name
+
+    cfg = feedback.FeedbackConfig(run=str(scenario["run"]), out=str(copied_round_0("same")),
+                                  dataset=str(scenario["data"]), **{**FLAGS, "rounds": 0})
+    other = dataclasses.replace(cfg, monitor_seed=cfg.monitor_seed + 1,
+                                out=str(copied_round_0("other")))
+    r0 = Path(other.out) / "round_00"
+    policy = json.loads((r0 / "round.json").read_text())["policy"]
+    assert feedback.monitor_differs(r0, policy, dataclasses.replace(cfg, batch=2)) == []
+    assert feedback.monitor_differs(r0, policy, other) == ["seed"]
+
+    messages = []
+    feedback.run(cfg, log=lambda m="", *a, **k: messages.append(str(m)))
+    assert not any("again" in m or "monitoring" in m for m in messages), messages
+    feedback.run(other, log=lambda m="", *a, **k: messages.append(str(m)))
+    assert any("other settings (seed)" in m and "again" in m for m in messages), messages
+    saved = json.loads((r0 / "monitor" / "config.json").read_text())
+    assert saved["seed"] == other.monitor_seed and feedback.monitor_differs(r0, policy, other) == []
+    got = json.loads((r0 / "round.json").read_text())
+    want = json.loads((scenario["out"] / "round_00" / "round.json").read_text())
+    assert {k: got[k] for k in ("policy", "dataset_version")} == \
+        {k: want[k] for k in ("policy", "dataset_version")}
+    # the rerun rolled the other seed's layouts (drawn here by evaluate itself), not the old ones
+    import sims
+    from jaxact import evaluate
+
+    env = sims.make("bottle_recovery", image_size=None)
+    drawn = evaluate.layout_sets(env, evaluate.EvalConfig(
+        episodes=cfg.eval_episodes, environment="B", seed=other.monitor_seed))
+    rolled = json.loads((r0 / "monitor" / "eval.json").read_text())["layouts"]
+    before = json.loads((scenario["out"] / "round_00" / "monitor" / "eval.json").read_text())
+    for split in ("id", "ood"):
+        np.testing.assert_allclose(rolled[split]["bottle_pos"], np.asarray(drawn[split].bottle_pos),
+                                   atol=1e-6)
+        assert not np.allclose(rolled[split]["bottle_pos"], before["layouts"][split]["bottle_pos"])
+
+
+def test_a_round_of_no_episodes_trains_on_the_data_as_it_is(scenario, tmp_path):
+    """--episodes 0 (the control of a round's training alone, issue 16): nothing is rolled or
+    appended, and the round still trains its steps from the previous policy and monitors."""
+    import shutil
+
+    out = tmp_path / "none"
+    shutil.copytree(scenario["out"] / "round_00", out / "round_00")
+    before = digest(scenario["data"])
+    cfg = feedback.FeedbackConfig(run=str(scenario["run"]), out=str(out), strategy="uniform",
+                                  dataset=str(scenario["data"]), **{**FLAGS, "episodes": 0})
+    messages = []
+    result = feedback.run(cfg, log=lambda m="", *a, **k: messages.append(str(m)))
+    assert result.exit_code == 0 and result.rounds_done == 1
+    assert digest(scenario["data"]) == before  # not a byte changed
+    rec = json.loads((out / "round_01" / "round.json").read_text())
+    assert rec["added"]["added"] == 0 and rec["dataset_version"] == rec["dataset_version_before"]
+    assert any("--episodes 0: no demonstrations added" in m for m in messages), messages
+    assert not any("collecting" in m or "probing" in m for m in messages), messages
+    assert rec["policy"].endswith(f"checkpoints/{TINY_TRAIN['steps']}")
+    assert rec["init_from"] == json.loads((out / "round_00" / "round.json").read_text())["policy"]
+    assert (out / "round_01" / "monitor" / "eval.json").exists()
+
+
 def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
     scores = np.array([4, 0, 2, 3, 4, 4])
     cells = np.array(["a", "b", "c", "d", "a", "b"])

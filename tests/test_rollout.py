@@ -353,7 +353,7 @@ def test_finished_batches_are_reused_whatever_the_batch_size(tmp_path):
     # what decides whether parts/ is kept: not the batch, the reference rows or the videos
     # (a GPU run cut during the expert's row, resumed with --no-expert), but the layouts' seed
     base = evaluate.EvalConfig(checkpoint="run", seed=0).to_dict()
-    key = evaluate._rollout_key
+    key = evaluate.rollout_key
     assert key({**base, "batch": 7, "expert": False, "videos": 2}) == key(base)
     assert key({**base, "seed": 1}) != key(base)
 
