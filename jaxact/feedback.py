@@ -125,6 +125,8 @@ class FeedbackConfig:
     expert_batch: int = _f(8, "expert episodes rolled at once")
     expert_retries: int = _f(1, "more expert tries (other keys) at a layout where it failed")
     seed: int = _f(0, "seed of the probe layouts, the selection and the expert's episodes")
+    train_seed: int = _f(-1, "seed of each round's training: data order and dropout (-1: the "
+                         "run's --seed); another value repeats a round's training for its spread")
     dataset: str = _f("", "the dataset to grow (default: the run's); it must be one "
                       "python -m sims.collect made")
     out: str = _f("", "feedback directory (default: <run>/feedback)")
@@ -154,6 +156,7 @@ class FeedbackConfig:
             (0 < self.cell_cap <= 1, "--cell-cap must be in (0, 1]"),
             (self.probe_dx >= 0 and self.probe_dz >= 0, "--probe-dx and --probe-dz must be >= 0"),
             (self.seed >= 0 and self.monitor_seed >= 0, "--seed and --monitor-seed must be >= 0"),
+            (self.train_seed >= -1, "--train-seed must be >= -1"),
         ]
         for ok, msg in checks:
             if not ok:
@@ -623,7 +626,10 @@ def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
     if saved.exists():  # a continued feedback run keeps what it resolved at its start
         old = json.loads(saved.read_text())
         given = {k: v for k, v in cfg.to_dict().items() if k not in CONTINUABLE}
-        diff = {k: (old["given"].get(k), v) for k, v in given.items() if old["given"].get(k) != v}
+        # (a flag newer than the saved config was at its default then)
+        defaults = {f.name: f.default for f in dataclasses.fields(FeedbackConfig)}
+        diff = {k: (old["given"].get(k, defaults[k]), v) for k, v in given.items()
+                if old["given"].get(k, defaults[k]) != v}
         if diff:
             raise ValueError(f"{saved}: this feedback run was made with another config ("
                              + ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items())
@@ -946,6 +952,7 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
         base, out=str(train_dir), dataset=res["dataset"], steps=steps,
         warmup=res["round_warmup"], decay_steps=res["round_decay_steps"], lr=res["round_lr"],
         lr_end=res["lr_end"], init_from=prev, resume=has_ckpt, feedback_rounds=0,
+        seed=base.seed if cfg.train_seed < 0 else cfg.train_seed,
         ckpt_every=min(base.ckpt_every, steps), progress=cfg.progress,
         split_base=episodes_before_run(ds, run_id))
     log(f"round {r}: training {steps} steps from {prev}'s weights on version {ds.version} "
@@ -967,7 +974,8 @@ def _round(cfg: FeedbackConfig, res: dict, r: int, rdir: Path, prev: str, env, r
            "dataset_version_before": version_before, "dataset_version": ds.version,
            "dataset_episodes": ds.num_episodes, "probe": probe, "added": added,
            "schedule": {"steps": steps, "warmup": tcfg.warmup, "lr": tcfg.lr,
-                        "lr_end": tcfg.lr_end, "decay_steps": tcfg.decay_steps},
+                        "lr_end": tcfg.lr_end, "decay_steps": tcfg.decay_steps,
+                        "seed": tcfg.seed},
            **_monitor(policy, rdir / "monitor", cfg, log)}
     atomic_write_text(rdir / "round.json", json.dumps(rec, indent=1, sort_keys=True))
     return rec, 0

@@ -336,13 +336,15 @@ def test_a_round_0_made_with_other_monitor_settings_is_monitored_again(scenario,
 def test_a_round_of_no_episodes_trains_on_the_data_as_it_is(scenario, tmp_path):
     """--episodes 0 (the control of a round's training alone, issue 16): nothing is rolled or
     appended, and the round still trains its steps from the previous policy and monitors."""
+    import dataclasses
     import shutil
 
     out = tmp_path / "none"
     shutil.copytree(scenario["out"] / "round_00", out / "round_00")
     before = digest(scenario["data"])
     cfg = feedback.FeedbackConfig(run=str(scenario["run"]), out=str(out), strategy="uniform",
-                                  dataset=str(scenario["data"]), **{**FLAGS, "episodes": 0})
+                                  dataset=str(scenario["data"]), train_seed=7,
+                                  **{**FLAGS, "episodes": 0})
     messages = []
     result = feedback.run(cfg, log=lambda m="", *a, **k: messages.append(str(m)))
     assert result.exit_code == 0 and result.rounds_done == 1
@@ -354,6 +356,19 @@ def test_a_round_of_no_episodes_trains_on_the_data_as_it_is(scenario, tmp_path):
     assert rec["policy"].endswith(f"checkpoints/{TINY_TRAIN['steps']}")
     assert rec["init_from"] == json.loads((out / "round_00" / "round.json").read_text())["policy"]
     assert (out / "round_01" / "monitor" / "eval.json").exists()
+    # --train-seed: the round's training ran on seed 7, and another seed trains otherwise
+    assert rec["schedule"]["seed"] == 7
+    assert json.loads((out / "round_01" / "train" / "config.json").read_text())["seed"] == 7
+    again = out.with_name("none_seed0")
+    shutil.copytree(scenario["out"] / "round_00", again / "round_00")
+    feedback.run(dataclasses.replace(cfg, out=str(again), train_seed=-1), log=lambda *a, **k: None)
+    run_seed = json.loads((scenario["run"] / "config.json").read_text())["seed"]
+    assert json.loads((again / "round_01" / "round.json").read_text())["schedule"]["seed"] == run_seed
+
+    def losses(d):
+        return [json.loads(line)["loss"] for line in
+                (d / "round_01" / "train" / "metrics.jsonl").read_text().splitlines()]
+    assert losses(out) != losses(again)
 
 
 def test_selection_weights_failures_by_how_badly_and_caps_each_cell():
