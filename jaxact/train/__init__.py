@@ -547,6 +547,7 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
         raise ValueError(f"--resume: {out} holds no checkpoints to continue (drop --resume to "
                          "start a new run there)")
     created = not out.exists()
+    ckpt = None
     try:
         # Checkpoints are written in the background: the loop goes on once the state is
         # off the device (a SIGTERM or the run's end waits for the write).
@@ -571,6 +572,8 @@ def run(cfg: TrainConfig, log=print) -> RunResult:
             cfg, restored_meta, log, init_meta=None if init is None else init["meta"], feed=feed)
         setup.lap("data")
     except ValueError:
+        if ckpt is not None:  # (its background writer's threads would outlive the refusal)
+            ckpt.close()
         if created and primary:
             shutil.rmtree(out, ignore_errors=True)
         raise
