@@ -252,7 +252,10 @@ _NOT_IN_RESULTS = ("batch", "expert", "hold", "replay", "videos", "video_size", 
 
 
 def rollout_key(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in _NOT_IN_RESULTS}
+    """The settings of a saved config.json that decide its results; a field newer than the
+    file reads at its default (which gives the results the file's code gave)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)}
+    return {k: v for k, v in {**defaults, **config}.items() if k not in _NOT_IN_RESULTS}
 
 
 def _saved_parts(parts: Path, name: str) -> dict[int, tuple[int, Path]]:

@@ -663,31 +663,53 @@ def _monitor_config(policy_dir: str, out: Path, cfg: FeedbackConfig):
         out=str(out), expert=False, progress=cfg.progress)
 
 
-def monitor_differs(rdir: Path, policy: str, cfg: FeedbackConfig) -> list[str]:
-    """The evaluate settings in which rdir's saved monitor differs from the one `cfg` asks of
-    `policy` ([]: its results stand). A round 0 can come from elsewhere (--monitor-only, or
-    an earlier arm's record copied in) with other episodes, seed, execution or steps."""
+# evaluate's settings -> the feedback flags that set them (what a user would change)
+_MONITOR_FLAGS = {"checkpoint": "the policy", "episodes": "--eval-episodes",
+                  "exec": "--exec", "steps": "--eval-steps", "seed": "--monitor-seed"}
+
+
+def _monitor_key(config: dict) -> dict:
     from jaxact import evaluate
 
+    key = evaluate.rollout_key(config)
+    if key.get("checkpoint"):  # the same checkpoint by another path is the same policy
+        key["checkpoint"] = os.path.realpath(key["checkpoint"])
+    return key
+
+
+def _saved_monitor_key(rec: dict, rdir: Path) -> dict | None:
+    if "monitor_config" in rec:  # (None: pinned as unknown)
+        return None if rec["monitor_config"] is None else _monitor_key(rec["monitor_config"])
     saved = rdir / "monitor" / "config.json"
-    if not saved.exists():
-        return ["monitor/config.json missing"]
-    got = evaluate.rollout_key(json.loads(saved.read_text()))
-    want = evaluate.rollout_key(_monitor_config(policy, rdir / "monitor", cfg).to_dict())
-    for key in (got, want):  # the same checkpoint by another path is the same policy
-        key["checkpoint"] = os.path.realpath(key.get("checkpoint") or "")
-    return sorted(k for k in got.keys() | want.keys() if got.get(k) != want.get(k))
+    return _monitor_key(json.loads(saved.read_text())) if saved.exists() else None
+
+
+def monitor_differs(rec: dict, rdir: Path, cfg: FeedbackConfig) -> list[str]:
+    """The settings in which the monitor of round record `rec` (in rdir) differs from the one
+    `cfg` asks of its policy ([]: its results stand), named by feedback's flags. A round 0
+    can come from elsewhere (--monitor-only, or an earlier arm's record copied in) with other
+    episodes, seed, execution or steps. The record's own copy of its monitor's settings
+    decides (written with its results, so a rerun cut midway leaves the old ones); records
+    older than that copy have only monitor/config.json."""
+    got = _saved_monitor_key(rec, rdir)
+    if got is None:
+        return ["(no record of its settings)"]
+    want = _monitor_key(_monitor_config(rec["policy"], rdir / "monitor", cfg).to_dict())
+    return sorted(_MONITOR_FLAGS.get(k, k) for k in got.keys() | want.keys()
+                  if got.get(k) != want.get(k))
 
 
 def _monitor(policy_dir: str, out: Path, cfg: FeedbackConfig, log) -> dict:
     """ID and OOD score/success of a policy on the monitor layouts (jaxact.evaluate)."""
     from jaxact import evaluate
 
-    doc = evaluate.evaluate(_monitor_config(policy_dir, out, cfg), log=log)
+    ecfg = _monitor_config(policy_dir, out, cfg)
+    doc = evaluate.evaluate(ecfg, log=log)
     summ = next(iter(doc["summaries"].values()))
-    return {s: {"score": _summary(summ[s]["score"]), "score_sd": summ[s]["score_sd"],
-                "success": _summary(summ[s]["success"]), "histogram": summ[s]["histogram"]}
-            for s in ("id", "ood", "total")}
+    return {"monitor_config": _monitor_key(ecfg.to_dict()),
+            **{s: {"score": _summary(summ[s]["score"]), "score_sd": summ[s]["score_sd"],
+                   "success": _summary(summ[s]["success"]), "histogram": summ[s]["histogram"]}
+               for s in ("id", "ood", "total")}}
 
 
 def _scalars(rec: dict) -> dict[str, float]:
@@ -791,7 +813,7 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     records: list[dict] = []
 
     r0 = out / "round_00"
-    rec0 = _load_record(r0, cfg, log)
+    rec0 = _load_record(r0, cfg, log, policy=res["base_checkpoint"])
     if rec0 is None:
         log(f"jaxact.feedback: round 0 = {res['base_checkpoint']}: monitoring it "
             f"({cfg.eval_episodes} ID + {cfg.eval_episodes} OOD episodes, env B, seed "
@@ -825,17 +847,31 @@ def run(cfg: FeedbackConfig, log=print) -> FeedbackResult:
     return FeedbackResult(out, done, records, 0)
 
 
-def _load_record(rdir: Path, cfg: FeedbackConfig, log) -> dict | None:
+def _load_record(rdir: Path, cfg: FeedbackConfig, log, policy: str | None = None) -> dict | None:
     """A finished round's record; its monitor rerun first where it was made with other
-    settings than `cfg`'s (the round's training and data stand)."""
+    settings than `cfg`'s (the round's training and data stand). With `policy` (round 0: the
+    run's starting weights), a record of another policy is not this run's: None."""
     f = rdir / "round.json"
     if not f.exists():
         return None
     rec = json.loads(f.read_text())
-    differ = monitor_differs(rdir, rec["policy"], cfg)
+    if policy is not None and os.path.realpath(rec["policy"]) != os.path.realpath(policy):
+        log(f"round {rec['round']}: {f} is of another policy ({rec['policy']}), not {policy}: "
+            f"made again")
+        return None
+    differ = monitor_differs(rec, rdir, cfg)
     if differ:
+        if not Path(rec["policy"]).exists():
+            raise ValueError(f"{f}: its monitor was made with other settings ({', '.join(differ)}) "
+                             f"and its policy {rec['policy']} is gone, so it cannot be "
+                             f"monitored again; pass the flags it was made with, or another --out")
         log(f"round {rec['round']}: its monitor in {rdir / 'monitor'} was made with other "
             f"settings ({', '.join(differ)}): monitoring {rec['policy']} again")
+        # The record keeps its old settings until the new results replace them (evaluate
+        # writes monitor/config.json first): a rerun cut midway is rerun again, never taken
+        # for the new settings' results.
+        pinned = {**rec, "monitor_config": _saved_monitor_key(rec, rdir)}
+        atomic_write_text(f, json.dumps(pinned, indent=1, sort_keys=True))
         rec = {**rec, **_monitor(rec["policy"], rdir / "monitor", cfg, log)}
         atomic_write_text(f, json.dumps(rec, indent=1, sort_keys=True))
     return rec

@@ -289,48 +289,88 @@ def test_monitor_only_runs_round_0_without_the_dataset_and_the_run_reuses_it(sce
 
 def test_a_round_0_made_with_other_monitor_settings_is_monitored_again(scenario, tmp_path):
     """A round 0 copied in from elsewhere (an earlier arm's record, as feedback_job.sh's
-    FB_ROUND0 does) stands only where its monitor had this run's settings; with another
-    monitor seed it is rerun on that seed's layouts and its record rewritten."""
+    FB_ROUND0 does) stands only where its monitor had this run's settings and its policy is
+    this run's starting one; with another monitor seed it is rerun on that seed's layouts and
+    its record rewritten, once; a record of another policy is made again."""
     import dataclasses
     import shutil
+
+    import sims
+    from jaxact import evaluate
 
     def copied_round_0(name):
         shutil.copytree(scenario["out"] / "round_00", tmp_path / name / "round_00")
         return tmp_path / name
+
+    def run(c):
+        said = []
+        feedback.run(c, log=lambda m="", *a, **k: said.append(str(m)))
+        return said
 
     cfg = feedback.FeedbackConfig(run=str(scenario["run"]), out=str(copied_round_0("same")),
                                   dataset=str(scenario["data"]), **{**FLAGS, "rounds": 0})
     other = dataclasses.replace(cfg, monitor_seed=cfg.monitor_seed + 1,
                                 out=str(copied_round_0("other")))
     r0 = Path(other.out) / "round_00"
-    policy = json.loads((r0 / "round.json").read_text())["policy"]
-    assert feedback.monitor_differs(r0, policy, dataclasses.replace(cfg, batch=2)) == []
-    assert feedback.monitor_differs(r0, policy, other) == ["seed"]
+    want = json.loads((r0 / "round.json").read_text())
+    assert feedback.monitor_differs(want, r0, dataclasses.replace(cfg, batch=2)) == []
+    assert feedback.monitor_differs(want, r0, other) == ["--monitor-seed"]
 
-    messages = []
-    feedback.run(cfg, log=lambda m="", *a, **k: messages.append(str(m)))
-    assert not any("again" in m or "monitoring" in m for m in messages), messages
-    feedback.run(other, log=lambda m="", *a, **k: messages.append(str(m)))
-    assert any("other settings (seed)" in m and "again" in m for m in messages), messages
-    saved = json.loads((r0 / "monitor" / "config.json").read_text())
-    assert saved["seed"] == other.monitor_seed and feedback.monitor_differs(r0, policy, other) == []
+    # a record older than its copy of the settings: monitor/config.json decides
+    old_record = Path(cfg.out) / "round_00" / "round.json"
+    rec = json.loads(old_record.read_text())
+    old_record.write_text(json.dumps({k: v for k, v in rec.items() if k != "monitor_config"}))
+    said = run(cfg)
+    assert not any("again" in m or "monitoring" in m for m in said), said
+    said = run(other)
+    assert any("other settings (--monitor-seed)" in m and "again" in m for m in said), said
+    assert not any("again" in m for m in run(other))  # rerun once, then it stands
     got = json.loads((r0 / "round.json").read_text())
-    want = json.loads((scenario["out"] / "round_00" / "round.json").read_text())
+    assert got["monitor_config"]["seed"] == other.monitor_seed
     assert {k: got[k] for k in ("policy", "dataset_version")} == \
         {k: want[k] for k in ("policy", "dataset_version")}
-    # the rerun rolled the other seed's layouts (drawn here by evaluate itself), not the old ones
-    import sims
-    from jaxact import evaluate
-
+    # the record holds the rerun's results, on the other seed's layouts (drawn here by evaluate)
+    doc = json.loads((r0 / "monitor" / "eval.json").read_text())
+    summ = next(iter(doc["summaries"].values()))
+    for split in ("id", "ood"):
+        assert got[split]["success"] == {k: summ[split]["success"][k]
+                                         for k in ("value", "lo", "hi", "n")}
     env = sims.make("bottle_recovery", image_size=None)
     drawn = evaluate.layout_sets(env, evaluate.EvalConfig(
         episodes=cfg.eval_episodes, environment="B", seed=other.monitor_seed))
-    rolled = json.loads((r0 / "monitor" / "eval.json").read_text())["layouts"]
     before = json.loads((scenario["out"] / "round_00" / "monitor" / "eval.json").read_text())
     for split in ("id", "ood"):
-        np.testing.assert_allclose(rolled[split]["bottle_pos"], np.asarray(drawn[split].bottle_pos),
-                                   atol=1e-6)
-        assert not np.allclose(rolled[split]["bottle_pos"], before["layouts"][split]["bottle_pos"])
+        np.testing.assert_allclose(doc["layouts"][split]["bottle_pos"],
+                                   np.asarray(drawn[split].bottle_pos), atol=1e-6)
+        assert not np.allclose(doc["layouts"][split]["bottle_pos"],
+                               before["layouts"][split]["bottle_pos"])
+
+    # a rerun cut midway (evaluate has rewritten monitor/config.json) is rerun again, also
+    # for a record older than its copy of the settings
+    cut = dataclasses.replace(other, out=str(copied_round_0("cut")))
+    cut_record = Path(cut.out) / "round_00" / "round.json"
+    rec = json.loads(cut_record.read_text())
+    cut_record.write_text(json.dumps({k: v for k, v in rec.items() if k != "monitor_config"}))
+    seen = []
+
+    def stop_inside_the_rerun(m="", *a, **k):
+        seen.append(str(m))
+        if any("again" in x for x in seen[:-1]):
+            raise Interrupted(m)
+    with pytest.raises(Interrupted):
+        feedback.run(cut, log=stop_inside_the_rerun)
+    assert json.loads((Path(cut.out) / "round_00" / "monitor" / "config.json").read_text())[
+        "seed"] == cut.monitor_seed
+    assert any("again" in m for m in run(cut))
+
+    # a round 0 of another policy is not this run's round 0
+    foreign = copied_round_0("foreign") / "round_00"
+    rec = json.loads((foreign / "round.json").read_text())
+    elsewhere = str(scenario["out"] / "round_01" / "weights.npz")
+    (foreign / "round.json").write_text(json.dumps({**rec, "policy": elsewhere}))
+    said = run(dataclasses.replace(cfg, out=str(foreign.parent)))
+    assert any("is of another policy" in m and "made again" in m for m in said), said
+    assert json.loads((foreign / "round.json").read_text())["policy"] == want["policy"]
 
 
 def test_a_round_of_no_episodes_trains_on_the_data_as_it_is(scenario, tmp_path):

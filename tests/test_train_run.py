@@ -515,6 +515,15 @@ def test_init_from_a_recollected_copy_splits_its_first_episodes_afresh(grown, tm
     assert d["episodes"] == sorted(old["episodes"] + [8, 9])
     assert d["split"]["val_episodes"] == old["split"]["val_episodes"]
     assert d["split"]["base_episodes"] == 8
+    # another training seed splits with the checkpoint's split seed: the same validation ids
+    seeded = tmp_path / "init_seed"
+    run(dataclasses.replace(cfg, dataset=str(data), out=str(seeded), steps=1, init_from=cfg.out,
+                            split_base=8, seed=cfg.seed + 5), log=lambda *a, **k: None)
+    d5 = checkpoint.load(seeded)[1]["data"]["dataset"]
+    assert d5["split"]["val_episodes"] == old["split"]["val_episodes"]
+    assert d5["split"]["seed"] == old["split"]["seed"] != cfg.seed + 5
+    _, val5 = jd.split_episodes(jd.open_dataset(data), cfg.val_fraction, seed=cfg.seed + 5, base=8)
+    assert sorted(val5.tolist()) != sorted(old["split"]["val_episodes"])  # (--seed's would differ)
     with pytest.raises(ValueError, match=r"--split-base 11: .* has only 10 episodes"):
         run(dataclasses.replace(cfg, dataset=str(data), out=str(tmp_path / "x"), steps=1,
                                 split_base=11))

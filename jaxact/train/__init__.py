@@ -306,7 +306,9 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
     dataset; --resume keeps the checkpoint's split, and episodes appended since it was written
     join the training side (the statistics are then recomputed over the grown training split);
     --init-from inherits the split of the checkpoint it starts from when the dataset is that
-    checkpoint's (or an append to it), and splits afresh otherwise. A split made afresh covers
+    checkpoint's (or an append to it), and splits afresh otherwise (with that checkpoint's split
+    seed, not --seed: a repeat of a round on another training seed keeps the same validation
+    episodes). A split made afresh covers
     the first `split_base` episodes (all when 0), the ones after them train: feedback sets it to
     the episodes its rounds did not append, so a round-1 continuation on a re-collected copy of
     the data (the same recipe, other bytes: another GPU) still trains on every new episode.
@@ -352,7 +354,11 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
         try:
             appended, note = continuation(rec, ds, "--init-from")
         except ValueError as e:
-            train_ids, val = jd.split_episodes(ds, cfg.val_fraction, seed=cfg.seed, base=base)
+            # With the starting checkpoint's split seed, whatever --seed this run trains with:
+            # another training seed must not move the checkpoint's episodes across the split.
+            seed = int((rec.get("split") or {}).get("seed", cfg.seed))
+            split = {**split, "seed": seed}
+            train_ids, val = jd.split_episodes(ds, cfg.val_fraction, seed=seed, base=base)
             same = np.array_equal(val, (rec.get("split") or {}).get("val_episodes", []))
             log(f"{e}: its split does not apply; {path} is split afresh"
                 + (f" over its first {base} episodes (--split-base; the {ds.num_episodes - base}"
