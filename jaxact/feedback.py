@@ -96,7 +96,8 @@ class FeedbackConfig:
                   "brings back; pass --dataset where its recorded dataset is not on this machine)")
     rounds: int = _f(1, "feedback rounds: probe -> select -> demonstrate -> append -> train -> "
                      "monitor")
-    episodes: int = _f(8, "new demonstrations per round")
+    episodes: int = _f(8, "new demonstrations per round (0 with --strategy uniform: the "
+                       "control of a round's training alone, no probe run)")
     strategy: str = _f("expert", "expert: fresh expert episodes at the layouts where the policy "
                        "failed; uniform: at uniformly drawn probe layouts (the control arm); "
                        "dagger: the expert's next chunk of actions from states the policy "
