@@ -10,8 +10,9 @@ at uniformly drawn layouts). Every round's monitor evaluates on the same layouts
 (`--monitor-seed`, environment B), so for each round and split (ID, OOD) this prints each arm's
 success and score with 95% intervals over layouts, the first arm minus each other arm on the
 same layouts (paired difference, McNemar's exact test), and each arm's round r minus its round
-0, with the new demonstrations each round added. Arms whose monitors saw different layouts are
-refused: that comparison would not be paired. The plot: success per round, one line per arm,
+0, with the new demonstrations each round added; with `--by neck` (or offset, bottle, cabinet,
+level: compare_evals.py's groups) each paired difference also per group. Arms whose monitors
+saw different layouts are refused: that comparison would not be paired. The plot: success per round, one line per arm,
 ID and OOD.
 """
 
@@ -20,6 +21,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -51,8 +53,20 @@ def added(out: Path, round_: int) -> dict | None:
                                                  "max_cell_share") if k in a}
 
 
-def compare_arms(outs: list[Path]) -> dict:
-    """The experiment's table: per round and split, each arm, A - other arms, round r - 0."""
+def _paired(a: dict, b: dict, by: Sequence[str]) -> dict:
+    """compare_evals.compare of two monitors, with the same per group of each grouping in `by`
+    (under "by": {grouping: {group: comparison}}; groups without layouts left out)."""
+    out = compare_evals.compare(a, b)
+    if by:
+        out["by"] = {g: {name: compare_evals.compare(a, b, mask)
+                         for name, mask in compare_evals.groups(a["layouts"], g) if mask.any()}
+                     for g in by}
+    return out
+
+
+def compare_arms(outs: list[Path], by: Sequence[str] = ()) -> dict:
+    """The experiment's table: per round and split, each arm, A - other arms, round r - 0
+    (each paired difference also per group of the groupings `by`: compare_evals.GROUPINGS)."""
     rounds = [arm_rounds(o) for o in outs]
     common = sorted(set.intersection(*(set(r) for r in rounds)))
     names = [str(o) for o in outs]
@@ -76,9 +90,9 @@ def compare_arms(outs: list[Path]) -> dict:
                     "success": intervals.cluster_bootstrap(ep["success"].astype(float)).to_dict(),
                     "score": float(ep["score"].astype(float).mean())}
                 if r:
-                    row["minus_round0"][name] = compare_evals.compare(arm[r], arm[0])
+                    row["minus_round0"][name] = _paired(arm[r], arm[0], by)
             for name, arm in zip(names[1:], arms[1:]):
-                row["first_minus"][name] = compare_evals.compare(arms[0][r], arm[r])
+                row["first_minus"][name] = _paired(arms[0][r], arm[r], by)
             by_split[split] = row
         by_split["added"] = {n: added(o, r) for n, o in zip(names, outs)} if r else None
         doc["rounds"][str(r)] = by_split
@@ -100,11 +114,17 @@ def format_doc(doc: dict) -> str:
                              f"score {v['score']:.2f}")
             for name, c in row["first_minus"].items():
                 lines.append(f"  {split:<4} A = {first}, B = {Path(name).name}:")
-                lines.append("    " + compare_evals.format_row("paired", c))
+                lines += _paired_lines(c)
             for name, c in row["minus_round0"].items():
                 lines.append(f"  {split:<4} A = {Path(name).name} round {r}, B = its round 0:")
-                lines.append("    " + compare_evals.format_row("paired", c))
+                lines += _paired_lines(c)
     return "\n".join(lines)
+
+
+def _paired_lines(c: dict) -> list[str]:
+    return ["    " + compare_evals.format_row("paired", c)] + [
+        "      " + compare_evals.format_row(name, g)
+        for groups in c.get("by", {}).values() for name, g in groups.items()]
 
 
 def plot(path: Path, doc: dict) -> None:
@@ -135,9 +155,11 @@ def main(argv=None) -> int:
     p.add_argument("arms", nargs="+", help="jaxact.feedback output directories (the first is A)")
     p.add_argument("--png", default="", help="write the per-round success plot here")
     p.add_argument("--json", default="", help="write the table here")
+    p.add_argument("--by", choices=compare_evals.GROUPINGS, action="append", default=[],
+                   help="also each paired difference per group (repeatable), e.g. neck")
     a = p.parse_args(argv)
     try:
-        doc = compare_arms([Path(x) for x in a.arms])
+        doc = compare_arms([Path(x) for x in a.arms], by=a.by)
     except ValueError as e:
         print(f"feedback_compare: error: {e}", file=sys.stderr)
         return 2

@@ -68,6 +68,20 @@ def test_rounds_are_paired_by_layout_across_arms_and_against_round_0(tmp_path, c
         assert doc["rounds"]["0"][split]["minus_round0"] == {}
     assert png.stat().st_size > 1000
 
+    # --by neck: each paired difference also per neck direction, as computed here from the yaw
+    by = tmp_path / "by.json"
+    assert feedback_compare.main([str(a), str(b), "--by", "neck", "--json", str(by)]) == 0
+    assert "      neck +X" in capsys.readouterr().out
+    for split in ("id", "ood"):
+        plus = np.cos(np.asarray(lay[split]["bottle_yaw"])) >= 0
+        sa, sb = a_rounds[1][split], b_rounds[1][split]
+        groups = json.loads(by.read_text())["rounds"]["1"][split]["first_minus"][str(b)]["by"]["neck"]
+        for name, m in (("neck +X", plus), ("neck -X", ~plus)):
+            assert groups[name]["layouts"] == int(m.sum())
+            assert groups[name]["success_difference"]["value"] == pytest.approx(
+                sa[m].mean() - sb[m].mean())
+            assert groups[name]["mcnemar"]["a_only"] == int(np.sum(sa[m] & ~sb[m]))
+
 
 def test_arms_on_other_layouts_or_without_round_0_are_refused(tmp_path, capsys):
     rng = np.random.default_rng(1)
