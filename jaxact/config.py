@@ -32,6 +32,12 @@ def _f(default, help: str, **kw):
     return dataclasses.field(default=default, metadata={"help": help, **kw})
 
 
+def with_defaults(cls, saved: dict) -> dict:
+    """A config dataclass's saved fields with those newer than the file at their defaults
+    (what the code that wrote the file used for them)."""
+    return {**{f.name: f.default for f in dataclasses.fields(cls)}, **saved}
+
+
 # The ACTConfig fields a TrainConfig sets: all but those the data fixes (dims, cameras) and
 # those --precision sets (PRECISION_TO_ACT).
 _FROM_DATA = ("state_dim", "ft_dim", "action_dim", "n_cameras")

@@ -38,7 +38,7 @@ import numpy as np
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
 from jaxact._files import atomic_target, atomic_write, atomic_write_text
-from jaxact.config import _f, add_dataclass_flags
+from jaxact.config import _f, add_dataclass_flags, with_defaults
 from jaxact.plots import pyplot, save_figure
 
 EVAL_SCHEMA = 1
@@ -254,8 +254,8 @@ _NOT_IN_RESULTS = ("batch", "expert", "hold", "replay", "videos", "video_size", 
 def rollout_key(config: dict) -> dict:
     """The settings of a saved config.json that decide its results; a field newer than the
     file reads at its default (which gives the results the file's code gave)."""
-    defaults = {f.name: f.default for f in dataclasses.fields(EvalConfig)}
-    return {k: v for k, v in {**defaults, **config}.items() if k not in _NOT_IN_RESULTS}
+    return {k: v for k, v in with_defaults(EvalConfig, config).items()
+            if k not in _NOT_IN_RESULTS}
 
 
 def _saved_parts(parts: Path, name: str) -> dict[int, tuple[int, Path]]:

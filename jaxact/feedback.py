@@ -79,7 +79,7 @@ import numpy as np
 import jaxact  # noqa: F401  (XLA flags before jax)
 from jaxact import intervals
 from jaxact._files import atomic_write_text
-from jaxact.config import TrainConfig, _f, add_dataclass_flags
+from jaxact.config import TrainConfig, _f, _flag, add_dataclass_flags, with_defaults
 from jaxact.plots import pyplot, save_figure
 
 STRATEGIES = ("expert", "uniform", "dagger")
@@ -627,10 +627,8 @@ def _resolve(cfg: FeedbackConfig, out: Path) -> dict[str, Any]:
     if saved.exists():  # a continued feedback run keeps what it resolved at its start
         old = json.loads(saved.read_text())
         given = {k: v for k, v in cfg.to_dict().items() if k not in CONTINUABLE}
-        # (a flag newer than the saved config was at its default then)
-        defaults = {f.name: f.default for f in dataclasses.fields(FeedbackConfig)}
-        diff = {k: (old["given"].get(k, defaults[k]), v) for k, v in given.items()
-                if old["given"].get(k, defaults[k]) != v}
+        saved_given = with_defaults(FeedbackConfig, old["given"])
+        diff = {k: (saved_given[k], v) for k, v in given.items() if saved_given[k] != v}
         if diff:
             raise ValueError(f"{saved}: this feedback run was made with another config ("
                              + ", ".join(f"{k}: saved {a!r}, given {b!r}" for k, (a, b) in diff.items())
@@ -655,18 +653,23 @@ def _summary(est: dict) -> dict:
     return {k: est[k] for k in ("value", "lo", "hi", "n")}
 
 
+# The monitor's evaluate settings that feedback's own fields set (evaluate's -> feedback's)
+_MONITOR_FROM = {"episodes": "eval_episodes", "exec": "exec", "steps": "eval_steps",
+                 "seed": "monitor_seed", "batch": "batch", "progress": "progress"}
+
+
 def _monitor_config(policy_dir: str, out: Path, cfg: FeedbackConfig):
     from jaxact import evaluate
 
     return evaluate.EvalConfig(
-        checkpoint=policy_dir, split="all", episodes=cfg.eval_episodes, environment="B",
-        batch=cfg.batch, exec=cfg.exec, steps=cfg.eval_steps, seed=cfg.monitor_seed,
-        out=str(out), expert=False, progress=cfg.progress)
+        checkpoint=policy_dir, split="all", environment="B", out=str(out), expert=False,
+        **{e: getattr(cfg, f) for e, f in _MONITOR_FROM.items()})
 
 
-# evaluate's settings -> the feedback flags that set them (what a user would change)
-_MONITOR_FLAGS = {"checkpoint": "the policy", "episodes": "--eval-episodes",
-                  "exec": "--exec", "steps": "--eval-steps", "seed": "--monitor-seed"}
+def _monitor_setting(key: str) -> str:
+    """An evaluate setting by what a feedback user would change (its flag, or the policy)."""
+    return "the policy" if key == "checkpoint" else (
+        _flag(_MONITOR_FROM[key]) if key in _MONITOR_FROM else key)
 
 
 def _monitor_key(config: dict) -> dict:
@@ -696,7 +699,7 @@ def monitor_differs(rec: dict, rdir: Path, cfg: FeedbackConfig) -> list[str]:
     if got is None:
         return ["(no record of its settings)"]
     want = _monitor_key(_monitor_config(rec["policy"], rdir / "monitor", cfg).to_dict())
-    return sorted(_MONITOR_FLAGS.get(k, k) for k in got.keys() | want.keys()
+    return sorted(_monitor_setting(k) for k in got.keys() | want.keys()
                   if got.get(k) != want.get(k))
 
 

@@ -356,10 +356,11 @@ def open_data(cfg: TrainConfig, resume_meta: dict | None, log, init_meta: dict |
         except ValueError as e:
             # With the starting checkpoint's split seed, whatever --seed this run trains with:
             # another training seed must not move the checkpoint's episodes across the split.
-            seed = int((rec.get("split") or {}).get("seed", cfg.seed))
+            their_split = rec.get("split") or {}
+            seed = int(their_split.get("seed", cfg.seed))
             split = {**split, "seed": seed}
             train_ids, val = jd.split_episodes(ds, cfg.val_fraction, seed=seed, base=base)
-            same = np.array_equal(val, (rec.get("split") or {}).get("val_episodes", []))
+            same = np.array_equal(val, their_split.get("val_episodes", []))
             log(f"{e}: its split does not apply; {path} is split afresh"
                 + (f" over its first {base} episodes (--split-base; the {ds.num_episodes - base}"
                    f" after them train)" if base < ds.num_episodes else "")
